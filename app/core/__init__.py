@@ -1,0 +1,1 @@
+"""GUI-free application logic.  Never imports Qt (ruff TID251 enforces it)."""

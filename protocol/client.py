@@ -1,0 +1,146 @@
+"""The one client interface the app's core talks to, whatever protocol is underneath.
+
+Threading: a client owns a reader thread.  Listeners are plain callables called **on that
+thread** (never on the caller's); they must be quick and must not call back into the
+client synchronously.  GUI code re-emits them as queued Qt signals (``app/qt/bridge.py``).
+
+Events delivered to listeners, as ``(event_name, payload)``:
+
+=================  ==================================================================
+``telemetry``      :class:`protocol.types.TelemetrySample`
+``reference``      :class:`protocol.types.ReferenceSample`
+``status``         :class:`protocol.types.StatusSample`
+``raw``            ``(direction, data: bytes, t_mono_s: float)``; direction ``"rx"``/``"tx"``,
+                   one whole frame each (for the recorder)
+``bad_frame``      ``reason: str`` (a dropped frame on receive)
+``gain``           ``(GainKey, Gain)`` confirmed by the device (read back or ACKed)
+``link_lost``      ``reason: str``; fired once when an up link dies unintentionally
+``control``        ``str`` who has control (MAVLink gimbal manager), free text
+=================  ==================================================================
+"""
+
+from __future__ import annotations
+
+import threading
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from protocol.types import DeviceInfo, Gain, GainKey
+
+Listener = Callable[[str, Any], None]
+
+# Capability names a client may offer; the GUI greys out what a client lacks and shows why.
+CAPABILITIES = ("JPOS", "JVEL", "ATT", "RATE", "DUTY", "GAINS", "FLASH", "CAL", "LIMITS", "TRATE", "SIM")
+
+
+class GimbalClient(ABC):
+    """Abstract gimbal client.  Angles in rad, rates in rad/s, vectors (yaw, roll, pitch)."""
+
+    #: human-readable protocol name, e.g. "uart" or "mavlink"
+    protocol_name: str = "?"
+
+    def __init__(self) -> None:
+        self._listeners: list[Listener] = []
+        self._listeners_lock = threading.Lock()
+
+    # -- events -----------------------------------------------------------------------
+    def add_listener(self, listener: Listener) -> None:
+        with self._listeners_lock:
+            self._listeners.append(listener)
+
+    def remove_listener(self, listener: Listener) -> None:
+        with self._listeners_lock:
+            if listener in self._listeners:
+                self._listeners.remove(listener)
+
+    def _emit(self, event: str, payload: Any) -> None:
+        with self._listeners_lock:
+            listeners = list(self._listeners)
+        for listener in listeners:
+            try:
+                listener(event, payload)
+            except Exception:  # a broken listener must not kill the reader thread
+                import logging
+
+                logging.getLogger(__name__).exception("listener failed on %s", event)
+
+    # -- capabilities -------------------------------------------------------------------
+    def capabilities(self) -> dict[str, str | None]:
+        """Map capability name -> None when supported, or the reason it is not."""
+        return {name: None for name in CAPABILITIES}
+
+    # -- lifecycle ------------------------------------------------------------------------
+    @abstractmethod
+    def close(self) -> None: ...
+
+    @property
+    @abstractmethod
+    def connected(self) -> bool: ...
+
+    # -- commands (all block until the reply; raise CommandRejected / ReplyTimeout) -------
+    @abstractmethod
+    def ping(self) -> DeviceInfo: ...
+
+    @abstractmethod
+    def set_mode(self, mode: str) -> None: ...
+
+    @abstractmethod
+    def set_setpoint(self, mode: str, values: Sequence[float]) -> None:
+        """SI values: JPOS rad, JVEL rad/s, ATT rad, RATE rad/s, DUTY permille."""
+
+    @abstractmethod
+    def stop(self) -> None: ...
+
+    @abstractmethod
+    def get_gain(self, key: GainKey) -> Gain: ...
+
+    @abstractmethod
+    def set_gain(self, key: GainKey, gain: Gain) -> None: ...
+
+    def get_all_gains(self) -> dict[GainKey, Gain]:
+        from protocol.types import all_gain_keys
+
+        return {key: self.get_gain(key) for key in all_gain_keys()}
+
+    @abstractmethod
+    def save_gains(self) -> None: ...
+
+    @abstractmethod
+    def load_gains(self) -> None: ...
+
+    @abstractmethod
+    def default_gains(self) -> None: ...
+
+    @abstractmethod
+    def set_telemetry_rate(self, hz: int) -> None: ...
+
+    def calibrate(self) -> None:
+        from protocol.errors import Unsupported
+
+        raise Unsupported("CAL", f"not available over {self.protocol_name}")
+
+    def get_limits(self, axis: str) -> tuple[float, float]:
+        from protocol.errors import Unsupported
+
+        raise Unsupported("LIM?", f"not available over {self.protocol_name}")
+
+    def sim_base(self, axis: str, amplitude_rad: float, freq_hz: float) -> None:
+        """Simulator only: sinusoidal base motion about one base axis (``$SIM,BASE``)."""
+        from protocol.errors import Unsupported
+
+        raise Unsupported("SIM", "simulator only")
+
+    # -- device time -----------------------------------------------------------------------
+    @property
+    @abstractmethod
+    def last_tick(self) -> int | None:
+        """Newest control-loop tick seen in telemetry (100 Hz, unwrapped), or None."""
+
+    @abstractmethod
+    def wait_ticks(self, n: int, timeout_s: float = 10.0) -> int:
+        """Block until the device has advanced ``n`` ticks past ``last_tick``; return the tick.
+
+        On the lock-step simulator this *grants* the ticks (the simulation runs only when
+        asked); on hardware it waits for telemetry.  Raises ReplyTimeout / LinkLost.
+        """

@@ -1,0 +1,131 @@
+"""Domain vocabulary shared by the UART and MAVLink protocols, the plant and the app.
+
+Units are in the names (``_rad``, ``_rad_s``, ``_permille``).  Vectors are always ordered
+(yaw, roll, pitch) = (joint 1, joint 2, joint 3), as in uart-v1.md and the seed thesis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+AXES: tuple[str, ...] = ("YAW", "ROLL", "PITCH")
+LOOPS: tuple[str, ...] = ("POS", "VEL")
+DIRECTIONS: tuple[str, ...] = ("P", "N")
+TERMS: tuple[str, ...] = ("K", "Ti", "Td")
+MODES: tuple[str, ...] = ("IDLE", "JPOS", "JVEL", "ATT", "RATE", "DUTY")
+SETPOINT_MODES: tuple[str, ...] = ("JPOS", "JVEL", "ATT", "RATE", "DUTY")
+
+# Range checks of uart-v1.md "Rules"; the single source for firmware, clients and GUI.
+GAIN_RANGES: dict[str, tuple[float, float]] = {"K": (0.0, 1000.0), "Ti": (0.0, 100.0), "Td": (0.0, 10.0)}
+
+# Power-up joint limits of uart-v1.md (rad), per axis.
+DEFAULT_JOINT_LIMITS_RAD: dict[str, tuple[float, float]] = {
+    "YAW": (-3.1, 3.1),
+    "ROLL": (-0.9, 0.9),
+    "PITCH": (-1.6, 1.0),
+}
+
+
+class NakCode(str, Enum):
+    """Reasons a device rejects a command (uart-v1.md NAK codes)."""
+
+    UNKNOWN = "UNKNOWN"
+    FIELDS = "FIELDS"
+    RANGE = "RANGE"
+    MODE = "MODE"
+    BUSY = "BUSY"
+    UNSUPPORTED = "UNSUPPORTED"
+
+
+@dataclass(frozen=True, order=True)
+class GainKey:
+    """One PID gain set: loop ``POS``/``VEL``, axis ``YAW``/``ROLL``/``PITCH``, direction ``P``/``N``."""
+
+    loop: str
+    axis: str
+    direction: str
+
+    def __post_init__(self) -> None:
+        if self.loop not in LOOPS or self.axis not in AXES or self.direction not in DIRECTIONS:
+            raise ValueError(f"bad gain key {self.loop}/{self.axis}/{self.direction}")
+
+    def __str__(self) -> str:
+        return f"{self.loop}.{self.axis}.{self.direction}"
+
+    @classmethod
+    def parse(cls, text: str) -> GainKey:
+        """Parse ``POS.PITCH.P`` (case-insensitive; ``+``/``-`` accepted for P/N)."""
+        parts = text.replace("/", ".").split(".")
+        if len(parts) != 3:
+            raise ValueError(f"bad gain key {text!r}: expected LOOP.AXIS.DIR")
+        loop, axis, direction = (p.strip().upper() for p in parts)
+        direction = {"+": "P", "-": "N", "POS": "P", "NEG": "N"}.get(direction, direction)
+        return cls(loop, axis, direction)
+
+
+def all_gain_keys() -> list[GainKey]:
+    """The 12 gain sets in a stable order: loop, axis, direction."""
+    return [GainKey(lp, ax, d) for lp in LOOPS for ax in AXES for d in DIRECTIONS]
+
+
+@dataclass(frozen=True)
+class Gain:
+    """Ideal (ISA) PID terms u = K [e + (1/Ti) int e + Td de/dt]; Ti = 0 means no integral."""
+
+    K: float
+    Ti_s: float
+    Td_s: float = 0.0
+
+    def check(self) -> None:
+        """Raise ValueError naming the term that is out of range."""
+        for term, value in (("K", self.K), ("Ti", self.Ti_s), ("Td", self.Td_s)):
+            lo, hi = GAIN_RANGES[term]
+            if not (lo <= value <= hi):
+                raise ValueError(f"{term}={value} outside {lo}..{hi}")
+
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class TelemetrySample:
+    """One ``$T`` sentence (or its MAVLink equivalent), decoded to SI."""
+
+    tick: int
+    theta_rad: Vec3            # joint angles from the encoders
+    omega_rad_s: Vec3          # joint rates from the encoders
+    gyro_rad_s: Vec3           # camera-frame rates yaw (z3), roll (x3), pitch (y3)
+    attitude_rad: Vec3         # camera attitude estimate alpha yaw, roll, pitch
+    motor_permille: Vec3       # motor commands -1000..1000
+
+
+@dataclass(frozen=True)
+class ReferenceSample:
+    """One ``$R`` sentence: the joint references the cascade is tracking."""
+
+    tick: int
+    theta_ref_rad: Vec3
+    omega_ref_rad_s: Vec3
+
+
+@dataclass(frozen=True)
+class StatusSample:
+    """One ``$S`` sentence (once a second)."""
+
+    tick: int
+    mode: str
+    motors_on: bool
+    vbat_v: float
+    rx_bad: int
+    tx_drop: int
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What ``$PING`` (or MAVLink discovery) tells about the device."""
+
+    protocol_version: int
+    firmware_id: str
+    system_id: int | None = None       # MAVLink only
+    component_id: int | None = None    # MAVLink only
