@@ -7,7 +7,7 @@ import random
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from protocol.mavlink import codec, params
@@ -162,6 +162,7 @@ def test_parser_survives_random_bytes_and_still_decodes():
         junk = bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 200)))
         got += parser.feed(junk)
         got += parser.feed(b"".join(good))
+    got += parser.feed(bytes(300))  # a stream can only reject a junk header once its length has arrived
     names = [m.get_type() for m in got]
     # every good burst decodes: a junk start marker costs one byte, not the next frame
     assert names.count("HEARTBEAT") == 400 and names.count("COMMAND_LONG") == 400
