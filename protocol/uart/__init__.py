@@ -1,0 +1,20 @@
+"""UART protocol v1: pure codec, split-safe framing, typed messages and the client.
+
+``from protocol.uart import FrameDecoder, Frame, encode_frame`` is the short path to the
+pieces a device or a tool needs; :mod:`protocol.uart.messages` has every message type.
+The client lives in :mod:`protocol.uart.client` (imported lazily: it starts threads).
+"""
+
+from protocol.uart.codec import LINE_END, MAX_FRAME_BYTES, checksum, encode_frame, format_number, parse_number
+from protocol.uart.framing import Frame, FrameDecoder
+
+__all__ = [
+    "LINE_END",
+    "MAX_FRAME_BYTES",
+    "Frame",
+    "FrameDecoder",
+    "checksum",
+    "encode_frame",
+    "format_number",
+    "parse_number",
+]
