@@ -1,0 +1,46 @@
+"""Start the ground station window (``kardan`` / ``kardan gui``).
+
+Environment (for scripted screenshots and smoke tests):
+
+* ``KARDAN_SCREENSHOT=path.png`` grab the window into ``path.png`` just before quitting;
+* ``KARDAN_QUIT_AFTER_S=seconds`` quit by itself after that many seconds.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from PySide6.QtCore import QTimer
+from PySide6.QtWidgets import QApplication
+
+from app.core.session import Session
+from app.core.settings import Settings
+from app.qt.main_window import MainWindow
+
+
+def run(link: str = "sim", baud: int = 921600, speed: float = 1.0, telemetry_hz: int | None = None) -> int:
+    """Open the main window on ``link`` and run the Qt event loop; returns the exit code."""
+    app = QApplication.instance() or QApplication(sys.argv[:1])
+    app.setApplicationName("Kardan")
+    app.setStyle("Fusion")
+    settings = Settings()
+    if telemetry_hz is None:
+        telemetry_hz = int(settings.get("telemetry_hz", 100 if link == "sim" else 50))
+    open_kwargs = {"speed": speed} if link == "sim" else {}
+    session = Session(link, baud=baud, telemetry_hz=telemetry_hz, **open_kwargs)
+    window = MainWindow(session, settings)
+    window.show()
+    session.connect()
+
+    screenshot = os.environ.get("KARDAN_SCREENSHOT")
+    quit_after = os.environ.get("KARDAN_QUIT_AFTER_S")
+    if quit_after:
+        def finish() -> None:
+            if screenshot:
+                window.grab().save(screenshot)
+            window.close()
+            app.quit()
+
+        QTimer.singleShot(int(float(quit_after) * 1000), finish)
+    return app.exec()

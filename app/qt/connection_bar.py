@@ -1,0 +1,144 @@
+"""Connection bar: link and baud pickers, connect/disconnect, state, rates, link budget."""
+
+from __future__ import annotations
+
+from PySide6.QtCore import QTimer
+from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QPushButton, QToolButton, QWidget
+
+from app.core.session import now_s
+
+BAUDS = (115200, 230400, 460800, 921600)
+TRATES_HZ = (1, 2, 4, 5, 10, 20, 25, 50, 100)  # divisors of the 100 Hz loop
+STATE_COLOURS = {"connected": "#3fbf5f", "connecting": "#e0c040", "reconnecting": "#e09030",
+                 "lost": "#e04040", "disconnected": "#909090"}
+
+
+def serial_ports() -> list[str]:
+    """``uart:<device>`` for every serial port pyserial can see (empty when it cannot look)."""
+    try:
+        from serial.tools import list_ports
+
+        return [f"uart:{p.device}" for p in sorted(list_ports.comports(), key=lambda p: p.device)]
+    except Exception:  # an odd platform must not stop the window from opening
+        return []
+
+
+class ConnectionBar(QWidget):
+    """Drives ``session.connect()/disconnect()`` and shows what the link is doing."""
+
+    def __init__(self, session, bridge, parent: QWidget | None = None, poll_ms: int = 500) -> None:
+        super().__init__(parent)
+        self.session = session
+        self._last = (now_s(), session.stats.rx_frames)
+        self.rx_rate_hz = 0.0
+        layout = QHBoxLayout(self)
+        layout.setContentsMargins(4, 2, 4, 2)
+        self.link_box = QComboBox()
+        self.link_box.setEditable(True)
+        self.link_box.setMinimumContentsLength(18)
+        self.link_box.setToolTip("sim, uart:/dev/ttyUSB0, uart:socket://host:port, mavlink:udpin:0.0.0.0:14550")
+        self.refresh_ports()
+        self.link_box.setCurrentText(session.link)
+        self.link_box.currentTextChanged.connect(self._link_edited)
+        ports = QToolButton()
+        ports.setText("↻")
+        ports.setToolTip("Look for serial ports again")
+        ports.clicked.connect(self.refresh_ports)
+        self.baud_box = QComboBox()
+        for b in BAUDS:
+            self.baud_box.addItem(str(b), b)
+        self.baud_box.setCurrentText(str(session.baud))
+        self.baud_box.setToolTip("UART baud rate (uart: links only)")
+        self.baud_box.currentIndexChanged.connect(self._baud_chosen)
+        self.connect_button = QPushButton("Connect")
+        self.connect_button.clicked.connect(self._toggle)
+        self.state_label = QLabel()
+        self.trate_box = QComboBox()
+        for hz in TRATES_HZ:
+            self.trate_box.addItem(f"{hz} Hz", hz)
+        self.trate_box.setToolTip("Telemetry rate ($TRATE)")
+        self.trate_box.setCurrentText(f"{session.telemetry_hz or 50} Hz")
+        self.trate_box.currentIndexChanged.connect(self._trate_chosen)
+        self.rx_label = QLabel()
+        self.budget_label = QLabel()
+        for w in (QLabel("Link"), self.link_box, ports, self.baud_box, self.connect_button, self.state_label,
+                  QLabel("Telemetry"), self.trate_box, self.rx_label, self.budget_label):
+            layout.addWidget(w)
+        layout.addStretch(1)
+        bridge.event_received.connect(self._on_event)
+        self._timer = QTimer(self)
+        self._timer.timeout.connect(self.update_stats)
+        self._timer.start(poll_ms)
+        self._show_state(session.state, "")
+        self._link_edited(session.link)
+        self.update_stats()
+
+    # -- pickers ---------------------------------------------------------------------------
+    def refresh_ports(self) -> None:
+        current = self.link_box.currentText()
+        self.link_box.blockSignals(True)
+        self.link_box.clear()
+        self.link_box.addItems(["sim", *serial_ports()])
+        self.link_box.setCurrentText(current or self.session.link)
+        self.link_box.blockSignals(False)
+
+    def _link_edited(self, text: str) -> None:
+        self.baud_box.setEnabled(text.strip().startswith("uart:"))
+
+    def _baud_chosen(self) -> None:
+        self.session.baud = int(self.baud_box.currentData())
+        self.update_stats()
+
+    def _trate_chosen(self) -> None:
+        hz = int(self.trate_box.currentData())
+        if self.session.state == "connected":
+            self.session.set_telemetry_rate(hz)
+        else:
+            self.session.telemetry_hz = hz  # sent after the next connect
+        self.update_stats()
+
+    def _toggle(self) -> None:
+        if self.session.state == "disconnected":
+            link = self.link_box.currentText().strip()
+            if not link:
+                return
+            self.session.link = link
+            self.session.baud = int(self.baud_box.currentData())
+            self.session.connect()
+        else:
+            self.session.disconnect()
+
+    # -- display ------------------------------------------------------------------------------
+    def _on_event(self, event: str, payload) -> None:
+        if event == "state":
+            self._show_state(*payload)
+        elif event == "capabilities":
+            reason = payload.get("TRATE")
+            self.trate_box.setEnabled(reason is None)
+            self.trate_box.setToolTip(reason or "Telemetry rate ($TRATE)")
+
+    def _show_state(self, state: str, detail: str) -> None:
+        colour = STATE_COLOURS.get(state, "#909090")
+        self.state_label.setText(f"<b style='color:{colour}'>● {state}</b>")
+        self.state_label.setToolTip(detail)
+        self.connect_button.setText("Connect" if state == "disconnected" else "Disconnect")
+        self.link_box.setEnabled(state == "disconnected")
+
+    def update_stats(self) -> None:
+        stats = self.session.stats
+        t, frames = now_s(), stats.rx_frames
+        dt = t - self._last[0]
+        if dt > 0.2:
+            self.rx_rate_hz = (frames - self._last[1]) / dt
+            self._last = (t, frames)
+        self.rx_label.setText(f"rx {self.rx_rate_hz:.0f} frames/s · bad {stats.bad_frames + stats.device_rx_bad}"
+                              f" · device tx drops {stats.device_tx_drop}")
+        budget = self.session.budget()
+        text = (f"budget {budget.need_bytes_s / 1000:.1f} of {budget.capacity_bytes_s / 1000:.1f} kB/s"
+                f" ({100 * budget.load:.0f} %)")
+        if not budget.fits:
+            self.budget_label.setText(f"<b style='color:#ff5050'>⚠ {text}: telemetry does not fit, "
+                                      "lower the rate or raise the baud</b>")
+        else:
+            self.budget_label.setText(text)
+        self.budget_fits = budget.fits

@@ -1,0 +1,198 @@
+"""The main window: composes the panels around one Session; no gimbal logic of its own."""
+
+from __future__ import annotations
+
+import base64
+import importlib
+import logging
+
+from PySide6.QtCore import QByteArray, Qt
+from PySide6.QtGui import QKeySequence, QShortcut
+from PySide6.QtWidgets import (
+    QDockWidget,
+    QHBoxLayout,
+    QLabel,
+    QMainWindow,
+    QPushButton,
+    QVBoxLayout,
+    QWidget,
+)
+
+from app.qt.bridge import SessionBridge
+from app.qt.connection_bar import ConnectionBar
+from app.qt.gains_panel import GainsPanel
+from app.qt.plot_panel import PlotPanel
+from app.qt.setpoint_panel import SetpointPanel
+
+log = logging.getLogger(__name__)
+
+STOP_STYLE = ("QPushButton{background:#c81e1e;color:white;font-weight:bold;font-size:16px;"
+              "padding:6px 22px;border-radius:4px} QPushButton:pressed{background:#901010}")
+
+
+class MainWindow(QMainWindow):
+    """Main window on a :class:`app.core.session.Session`.
+
+    Parameters
+    ----------
+    session : Session
+    settings : app.core.settings.Settings, optional
+        Restored now, saved on close.
+    redraw_ms : int
+        Plot timer period.
+    """
+
+    def __init__(self, session, settings=None, redraw_ms: int = 33) -> None:
+        super().__init__()
+        self.session = session
+        self.settings = settings
+        self.messages: list[str] = []
+        self.setWindowTitle(f"Kardan — {session.link}")
+        self.bridge = SessionBridge(session, self)
+        self.bridge.event_received.connect(self._on_event)
+
+        self.connection_bar = ConnectionBar(session, self.bridge)
+        self.stop_button = QPushButton("STOP")
+        self.stop_button.setStyleSheet(STOP_STYLE)
+        self.stop_button.setToolTip("Emergency stop: motors off, mode IDLE (Esc)")
+        self.stop_button.clicked.connect(self.stop)
+        # Esc anywhere in the window, even while an editor has focus
+        self._esc = QShortcut(QKeySequence(Qt.Key.Key_Escape), self)
+        self._esc.setContext(Qt.ShortcutContext.ApplicationShortcut)
+        self._esc.activated.connect(self.stop)
+
+        self.plot_panel = PlotPanel(session.store, redraw_ms=redraw_ms)
+        top = QHBoxLayout()
+        top.setContentsMargins(0, 0, 0, 0)
+        top.addWidget(self.connection_bar, 1)
+        top.addWidget(self.stop_button)
+        central = QWidget()
+        column = QVBoxLayout(central)
+        column.setContentsMargins(2, 2, 2, 2)
+        column.addLayout(top)
+        column.addWidget(self.plot_panel, 1)
+        self.setCentralWidget(central)
+
+        self.setpoint_panel = SetpointPanel(session, session.store)
+        self.gains_panel = GainsPanel(session, self.bridge)
+        self.docks: dict[str, QDockWidget] = {}
+        self._add_dock("Setpoints", self.setpoint_panel)
+        self._add_dock("Gains", self.gains_panel)
+        self.sim_panel = None
+        self.pose_view = None
+        self._add_optional_panels()
+
+        self.firmware_label = QLabel("firmware: ?")
+        self.statusBar().addPermanentWidget(self.firmware_label)
+        if settings is not None:
+            self.restore_settings()
+            if settings.problem:
+                self.show_message(settings.problem, error=True)
+
+    def _add_dock(self, title: str, widget: QWidget, tab_with: str | None = None) -> QDockWidget:
+        dock = QDockWidget(title, self)
+        dock.setObjectName(f"dock-{title}")  # saveState needs stable names
+        dock.setWidget(widget)
+        dock.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetMovable
+                         | QDockWidget.DockWidgetFeature.DockWidgetFloatable)
+        self.addDockWidget(Qt.DockWidgetArea.RightDockWidgetArea, dock)
+        if tab_with is not None and tab_with in self.docks:
+            self.tabifyDockWidget(self.docks[tab_with], dock)
+        self.docks[title] = dock
+        return dock
+
+    def _add_optional_panels(self) -> None:
+        """Panels that need a simulator, the plant's kinematics or other engineers' modules."""
+        try:
+            from app.qt.pose_view import PoseView
+
+            self.pose_view = PoseView(self.session.store)
+            self._add_dock("3D view", self.pose_view)
+        except ImportError as exc:  # plant.kinematics not there: the rest of the window works
+            log.info("3D view unavailable: %s", exc)
+        if self.session.link == "sim":
+            try:
+                from app.qt.sim_panel import SimPanel
+
+                self.sim_panel = SimPanel(self.session, self.bridge)
+                self._add_dock("Simulator", self.sim_panel, tab_with="3D view")
+            except ImportError as exc:
+                log.info("simulator panel unavailable: %s", exc)
+        for module, cls, title in (("app.qt.replay_panel", "ReplayPanel", "Replay"),
+                                   ("app.qt.runs_panel", "RunsPanel", "Runs")):
+            try:
+                panel_cls = getattr(importlib.import_module(module), cls)
+                panel = panel_cls(self.session)
+            except Exception as exc:  # not written yet, or another constructor: skip, say why
+                log.info("%s panel unavailable: %s", title, exc)
+                continue
+            self._add_dock(title, panel, tab_with="Gains")
+        if "3D view" in self.docks:
+            self.docks["3D view"].raise_()
+
+    # -- actions -----------------------------------------------------------------------
+    def stop(self) -> None:
+        self.session.stop()
+        self.setpoint_panel.stopped()
+        self.show_message("STOP sent")
+
+    def show_message(self, text: str, error: bool = False) -> None:
+        """One line in the status bar (kept 10 s; errors also logged)."""
+        self.messages.append(text)
+        if error:
+            log.warning(text)
+        self.statusBar().showMessage(("⚠ " if error else "") + text, 10_000)
+
+    def _on_event(self, event: str, payload) -> None:
+        if event == "error":
+            self.show_message(payload, error=True)
+        elif event == "device_info":
+            self.firmware_label.setText(f"firmware {payload.firmware_id} · protocol v{payload.protocol_version}")
+        elif event == "state":
+            state, detail = payload
+            if state == "connected":
+                self.show_message(f"connected to {self.session.link}")
+            elif state in ("lost", "reconnecting"):
+                self.show_message(f"link {state}: {detail}", error=state == "lost")
+        elif event == "capabilities":
+            self.setpoint_panel.apply_capabilities(payload)
+        elif event == "status":
+            self.setpoint_panel.show_device_mode(payload.mode, payload.motors_on)
+
+    # -- settings ------------------------------------------------------------------------
+    def restore_settings(self) -> None:
+        s = self.settings
+        try:
+            geometry = s.get("window_geometry")
+            if geometry:
+                self.restoreGeometry(QByteArray(base64.b64decode(geometry)))
+            else:
+                self.resize(1500, 900)
+            state = s.get("window_state")
+            if state:
+                self.restoreState(QByteArray(base64.b64decode(state)))
+            self.plot_panel.restore_state(s.get("plots", {}))
+        except (ValueError, TypeError) as exc:
+            self.show_message(f"some settings were ignored: {exc}", error=True)
+
+    def save_settings(self) -> None:
+        s = self.settings
+        if s is None:
+            return
+        s.set("window_geometry", base64.b64encode(bytes(self.saveGeometry())).decode())
+        s.set("window_state", base64.b64encode(bytes(self.saveState())).decode())
+        s.set("last_link", self.session.link)
+        s.set("baud", self.session.baud)
+        if self.session.telemetry_hz is not None:
+            s.set("telemetry_hz", self.session.telemetry_hz)
+        s.set("plots", self.plot_panel.save_state())
+        try:
+            s.save()
+        except OSError as exc:
+            log.warning("cannot save settings: %s", exc)
+
+    def closeEvent(self, event) -> None:  # noqa: N802 (Qt override)
+        self.save_settings()
+        self.bridge.detach()
+        self.session.close()
+        super().closeEvent(event)

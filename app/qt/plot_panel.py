@@ -1,0 +1,372 @@
+"""Live plots: one row per axis (yaw, roll, pitch), columns angle / rate / motor command.
+
+A QTimer pulls a window from the :class:`TelemetryStore` and draws it after one min/max
+decimation over all curves (see ../shared/TOOLCHAIN.md "Plotting": per-curve built-in
+downsampling cannot keep up with long windows).  X axes are linked, only the bottom row
+draws tick labels, and ``updateMatrix()`` follows ``setXRange`` so a frame paints once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import Qt, QTimer, Signal
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QFileDialog,
+    QHBoxLayout,
+    QLabel,
+    QMenu,
+    QPushButton,
+    QSpinBox,
+    QToolButton,
+    QVBoxLayout,
+    QWidget,
+)
+
+from app.core.telemetry_store import (
+    REFERENCE_CHANNELS,
+    TELEMETRY_CHANNELS,
+    Snapshot,
+    TelemetryStore,
+    minmax_decimate,
+    write_csv,
+)
+from protocol.types import AXES
+
+DEG = 180.0 / math.pi
+COLUMNS = (("angle", "angle", "deg"), ("rate", "rate", "deg/s"), ("motor", "motor", "‰"))
+
+
+@dataclass(frozen=True)
+class PlotSignal:
+    """One plotted quantity (drawn in each axis row)."""
+
+    name: str          # key for show/hide and settings
+    label: str
+    column: str        # "angle", "rate" or "motor"
+    stream: str        # "telemetry" or "reference"
+    quantity: str      # channel prefix in the store
+    scale: float       # SI -> display units
+    color: str
+    dashed: bool = False
+
+
+SIGNALS: tuple[PlotSignal, ...] = (
+    PlotSignal("theta", "θ joint", "angle", "telemetry", "theta_rad", DEG, "#4da6ff"),
+    PlotSignal("theta_ref", "θ ref", "angle", "reference", "theta_ref_rad", DEG, "#e0e0e0", True),
+    PlotSignal("attitude", "α estimate", "angle", "telemetry", "attitude_rad", DEG, "#ff9933"),
+    PlotSignal("omega", "ω joint", "rate", "telemetry", "omega_rad_s", DEG, "#33cc66"),
+    PlotSignal("omega_ref", "ω ref", "rate", "reference", "omega_ref_rad_s", DEG, "#e0e0e0", True),
+    PlotSignal("gyro", "gyro", "rate", "telemetry", "gyro_rad_s", DEG, "#dd55dd"),
+    PlotSignal("motor", "motor", "motor", "telemetry", "motor_permille", 1.0, "#f0d040"),
+)
+
+N_BINS = 900  # about one min/max pair per horizontal pixel of a column at 1280 px wide
+
+
+def _rows(stream: str) -> dict[str, int]:
+    channels = TELEMETRY_CHANNELS if stream == "telemetry" else REFERENCE_CHANNELS
+    return {name: i for i, name in enumerate(channels)}
+
+
+class PlotPanel(QWidget):
+    """The live plots of one :class:`TelemetryStore`.
+
+    Parameters
+    ----------
+    store : TelemetryStore
+    redraw_ms : int
+        Redraw timer period; 0 leaves the timer stopped (call :meth:`redraw`).
+    """
+
+    redrawn = Signal()  # after every frame (for the bench and tests)
+
+    def __init__(self, store: TelemetryStore, redraw_ms: int = 33, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.store = store
+        self.window_s = 10.0
+        self.paused = False
+        self.autoscale = True
+        self.hidden: set[str] = set()
+        self.frames = 0
+        self._frozen: Snapshot | None = None
+        self._tel_rows = _rows("telemetry")
+        self._ref_rows = _rows("reference")
+        self._build()
+        self._timer = QTimer(self)
+        self._timer.timeout.connect(self.redraw)
+        if redraw_ms > 0:
+            self._timer.start(redraw_ms)
+
+    # -- construction -------------------------------------------------------------------
+    def _build(self) -> None:
+        bar = QHBoxLayout()
+        bar.addWidget(QLabel("Window"))
+        self.window_spin = QSpinBox()
+        self.window_spin.setRange(5, 60)
+        self.window_spin.setSuffix(" s")
+        self.window_spin.setValue(int(self.window_s))
+        self.window_spin.setToolTip("Length of the scrolling time window (5-60 s)")
+        self.window_spin.valueChanged.connect(self.set_window_s)
+        bar.addWidget(self.window_spin)
+        self.pause_button = QPushButton("Pause")
+        self.pause_button.setCheckable(True)
+        self.pause_button.setToolTip("Freeze the plots; drag the cursor to read values (Space)")
+        self.pause_button.setShortcut("Space")
+        self.pause_button.toggled.connect(self.set_paused)
+        bar.addWidget(self.pause_button)
+        self.autoscale_box = QCheckBox("Autoscale Y")
+        self.autoscale_box.setChecked(True)
+        self.autoscale_box.toggled.connect(self.set_autoscale)
+        bar.addWidget(self.autoscale_box)
+        self.signals_button = QToolButton()
+        self.signals_button.setText("Signals")
+        self.signals_button.setPopupMode(QToolButton.ToolButtonPopupMode.InstantPopup)
+        menu = QMenu(self.signals_button)
+        self.signal_actions = {}
+        for sig in SIGNALS:
+            action = menu.addAction(sig.label)
+            action.setCheckable(True)
+            action.setChecked(True)
+            action.toggled.connect(lambda on, name=sig.name: self.set_signal_visible(name, on))
+            self.signal_actions[sig.name] = action
+        self.signals_button.setMenu(menu)
+        bar.addWidget(self.signals_button)
+        png = QPushButton("Export PNG…")
+        png.clicked.connect(self._ask_png)
+        csv = QPushButton("Export CSV…")
+        csv.clicked.connect(self._ask_csv)
+        bar.addWidget(png)
+        bar.addWidget(csv)
+        self.readout = QLabel("")
+        self.readout.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+        bar.addWidget(self.readout, 1)
+
+        self.graphics = pg.GraphicsLayoutWidget()
+        self.graphics.setBackground("#101418")
+        self.plots: dict[tuple[str, str], pg.PlotItem] = {}
+        self.curves: dict[tuple[str, str], pg.PlotDataItem] = {}
+        self.cursors: list[pg.InfiniteLine] = []
+        master = None
+        for row, axis in enumerate(AXES):
+            for col, (column, title, unit) in enumerate(COLUMNS):
+                plot = self.graphics.addPlot(row=row, col=col)
+                plot.showGrid(x=True, y=True, alpha=0.25)
+                plot.getAxis("left").setLabel(f"{axis.lower()} {title} [{unit}]")
+                plot.getAxis("left").setWidth(58)
+                plot.setMenuEnabled(False)
+                plot.hideButtons()
+                if row == 0:
+                    plot.setTitle({"angle": "Angles", "rate": "Rates", "motor": "Motor command"}[column],
+                                  size="9pt")
+                if row < len(AXES) - 1:
+                    plot.getAxis("bottom").setStyle(showValues=False)
+                else:
+                    plot.setLabel("bottom", "device time [s]")
+                if master is None:
+                    master = plot
+                else:
+                    plot.setXLink(master)
+                plot.setMouseEnabled(x=False, y=True)
+                legend = plot.addLegend(offset=(4, 4), labelTextSize="7pt") if row == 0 else None
+                for sig in SIGNALS:
+                    if sig.column != column:
+                        continue
+                    pen = pg.mkPen(sig.color, width=1,
+                                   style=Qt.PenStyle.DashLine if sig.dashed else Qt.PenStyle.SolidLine)
+                    curve = plot.plot(pen=pen, name=sig.label if legend is not None else None,
+                                      skipFiniteCheck=True)
+                    self.curves[(sig.name, axis)] = curve
+                cursor = pg.InfiniteLine(angle=90, movable=True, pen=pg.mkPen("#ffffff", width=1))
+                cursor.setVisible(False)
+                cursor.sigPositionChanged.connect(self._cursor_moved)
+                plot.addItem(cursor, ignoreBounds=True)
+                self.cursors.append(cursor)
+                self.plots[(axis, column)] = plot
+        self._master = master
+
+        layout = QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        layout.addLayout(bar)
+        layout.addWidget(self.graphics, 1)
+
+    # -- controls -----------------------------------------------------------------------
+    def set_window_s(self, seconds: float) -> None:
+        self.window_s = float(min(60.0, max(5.0, seconds)))
+        if self.window_spin.value() != int(self.window_s):
+            self.window_spin.setValue(int(self.window_s))
+        if self.paused:
+            self._draw(self._frozen_range())
+
+    def set_autoscale(self, on: bool) -> None:
+        self.autoscale = bool(on)
+        if self.autoscale_box.isChecked() != self.autoscale:
+            self.autoscale_box.setChecked(self.autoscale)
+        for plot in self.plots.values():
+            if on:
+                plot.enableAutoRange(axis="y")
+            else:
+                plot.disableAutoRange(axis="y")
+
+    def set_signal_visible(self, name: str, visible: bool) -> None:
+        if visible:
+            self.hidden.discard(name)
+        else:
+            self.hidden.add(name)
+        if self.signal_actions[name].isChecked() != visible:
+            self.signal_actions[name].setChecked(visible)
+        for (sig_name, _axis), curve in self.curves.items():
+            if sig_name == name:
+                curve.setVisible(visible)
+        if self.paused:
+            self._draw(self._frozen_range())
+
+    def set_paused(self, paused: bool) -> None:
+        """Freeze on the present window (a copy of it), or go back to live scrolling."""
+        self.paused = bool(paused)
+        if self.pause_button.isChecked() != self.paused:
+            self.pause_button.setChecked(self.paused)
+        self.pause_button.setText("Resume" if self.paused else "Pause")
+        for plot in self.plots.values():
+            plot.setMouseEnabled(x=self.paused, y=True)
+        if self.paused:
+            t_end = self.store.last_t() or 0.0
+            # keep 60 s so the window can still be widened or panned while frozen
+            self._frozen = self.store.snapshot(t_end - 60.0, t_end)
+            lo, hi = self._frozen_range()
+            for cursor in self.cursors:
+                cursor.blockSignals(True)
+                cursor.setValue(hi - 0.2 * (hi - lo))
+                cursor.blockSignals(False)
+                cursor.setVisible(True)
+            self._draw((lo, hi))
+            self._cursor_moved(self.cursors[0])
+        else:
+            self._frozen = None
+            for cursor in self.cursors:
+                cursor.setVisible(False)
+            self.readout.setText("")
+
+    def _frozen_range(self) -> tuple[float, float]:
+        t = self._frozen.t_s if self._frozen is not None else np.zeros(0)
+        hi = float(t[-1]) if t.size else 0.0
+        return hi - self.window_s, hi
+
+    # -- drawing ------------------------------------------------------------------------
+    def redraw(self) -> None:
+        """One frame: pull the live window (no-op when paused, the frozen copy stays)."""
+        if self.paused:
+            return
+        t_end = self.store.last_t()
+        if t_end is None:
+            return
+        self._draw((t_end - self.window_s, t_end))
+
+    def visible_range(self) -> tuple[float, float]:
+        lo, hi = self._master.getViewBox().viewRange()[0]
+        return float(lo), float(hi)
+
+    def _snapshot(self, lo: float, hi: float) -> Snapshot:
+        if self._frozen is not None:
+            f = self._frozen
+            a, b = np.searchsorted(f.t_s, [lo, hi])
+            c, d = np.searchsorted(f.t_ref_s, [lo, hi])
+            return Snapshot(f.t_s[a:b], f.telemetry[:, a:b], f.t_ref_s[c:d], f.reference[:, c:d])
+        return self.store.snapshot(lo, hi)
+
+    def _draw(self, x_range: tuple[float, float]) -> None:
+        lo, hi = x_range
+        snap = self._snapshot(lo, hi)
+        t, tel = minmax_decimate(snap.t_s, snap.telemetry, N_BINS)
+        tr, ref = minmax_decimate(snap.t_ref_s, snap.reference, N_BINS)
+        for sig in SIGNALS:
+            if sig.name in self.hidden:
+                continue
+            rows, tt, data = ((self._tel_rows, t, tel) if sig.stream == "telemetry"
+                              else (self._ref_rows, tr, ref))
+            for axis in AXES:
+                y = data[rows[f"{sig.quantity}.{axis}"]]
+                self.curves[(sig.name, axis)].setData(tt, y * sig.scale if sig.scale != 1.0 else y)
+        vb = self._master.getViewBox()
+        vb.setXRange(lo, hi, padding=0.0)
+        vb.updateMatrix()  # else the X change and the data change paint twice
+        self.frames += 1
+        self.redrawn.emit()
+
+    # -- cursor readout -----------------------------------------------------------------------
+    def _cursor_moved(self, line) -> None:
+        x = float(line.value())
+        for cursor in self.cursors:
+            if cursor is not line:
+                cursor.blockSignals(True)
+                cursor.setValue(x)
+                cursor.blockSignals(False)
+        self.readout.setText(self.readout_text(x))
+
+    def readout_text(self, t_s: float) -> str:
+        """Values of the visible signals at ``t_s`` (nearest sample), in display units."""
+        snap = self._frozen
+        if snap is None or snap.t_s.size == 0:
+            return ""
+        parts = [f"t={t_s:.2f} s"]
+        for axis in AXES:
+            vals = []
+            for sig in SIGNALS:
+                if sig.name in self.hidden:
+                    continue
+                ts, v = snap.channel(f"{sig.quantity}.{axis}")
+                if ts.size == 0:
+                    continue
+                i = int(np.clip(np.searchsorted(ts, t_s), 0, ts.size - 1))
+                vals.append(f"{sig.label.split()[0]} {v[i] * sig.scale:.1f}")
+            parts.append(f"{axis.lower()}: " + " ".join(vals))
+        return " | ".join(parts)
+
+    # -- export ---------------------------------------------------------------------------------
+    def export_png(self, path: str) -> None:
+        if not self.graphics.grab().save(path):
+            raise OSError(f"cannot write {path}")
+
+    def export_csv(self, path: str) -> int:
+        lo, hi = self.visible_range()
+        if self._frozen is not None:
+            snap = self._snapshot(lo, hi)
+        else:
+            snap = self.store.snapshot(lo, hi)
+        return write_csv(path, snap)
+
+    def _ask_png(self) -> None:
+        path, _ = QFileDialog.getSaveFileName(self, "Export plots as PNG", "kardan-plots.png", "PNG (*.png)")
+        if path:
+            self._guarded(lambda: self.export_png(path))
+
+    def _ask_csv(self) -> None:
+        path, _ = QFileDialog.getSaveFileName(self, "Export visible window as CSV", "kardan-plots.csv",
+                                              "CSV (*.csv)")
+        if path:
+            self._guarded(lambda: self.export_csv(path))
+
+    def _guarded(self, fn) -> None:
+        try:
+            fn()
+        except OSError as exc:
+            window = self.window()
+            if hasattr(window, "show_message"):
+                window.show_message(f"export failed: {exc}", error=True)
+
+    # -- settings ------------------------------------------------------------------------------
+    def save_state(self) -> dict:
+        return {"window_s": self.window_s, "autoscale": self.autoscale, "hidden": sorted(self.hidden)}
+
+    def restore_state(self, state: dict) -> None:
+        if "window_s" in state:
+            self.set_window_s(float(state["window_s"]))
+        if "autoscale" in state:
+            self.set_autoscale(bool(state["autoscale"]))
+        for name in state.get("hidden", []):
+            if name in self.signal_actions:
+                self.set_signal_visible(name, False)

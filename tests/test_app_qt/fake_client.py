@@ -1,0 +1,182 @@
+"""A fake GimbalClient for GUI and session tests: no plant, no protocol, real threads.
+
+A reader thread emits synthetic (seeded) telemetry and reference samples on its own
+thread, like a real client; gains live in a dict and out-of-range values get NAK RANGE.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+
+from protocol.client import GimbalClient
+from protocol.errors import CommandRejected, LinkLost, ReplyTimeout
+from protocol.types import (
+    DeviceInfo,
+    Gain,
+    GainKey,
+    ReferenceSample,
+    StatusSample,
+    TelemetrySample,
+    all_gain_keys,
+)
+
+FACTORY = {key: Gain(10.0 if key.loop == "POS" else 1.0, 0.0 if key.loop == "POS" else 0.05, 0.0)
+           for key in all_gain_keys()}
+
+
+class FakeClient(GimbalClient):
+    """Synthetic device.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Telemetry pairs per wall-clock second produced by the reader thread (0: none;
+        drive it with :meth:`emit_ticks`).
+    reply_delay_s : float
+        Time every command takes (a slow device).
+    seed : int
+        Noise seed.
+    """
+
+    protocol_name = "fake"
+
+    def __init__(self, rate_hz: float = 100.0, reply_delay_s: float = 0.0, seed: int = 0,
+                 caps: dict | None = None) -> None:
+        super().__init__()
+        self.rate_hz = rate_hz
+        self.reply_delay_s = reply_delay_s
+        self.rng = np.random.default_rng(seed)
+        self.gains = dict(FACTORY)
+        self.flash = dict(FACTORY)
+        self.mode = "IDLE"
+        self.setpoint: tuple | None = None
+        self.commands: list[tuple] = []
+        self.base: dict = {}
+        self.trate_hz = 50
+        self.dead = False
+        self.hang = False          # commands time out (a device that stopped answering)
+        self._tick = 0
+        self._caps = caps
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = None
+        if rate_hz > 0:
+            self._thread = threading.Thread(target=self._run, daemon=True, name="fake-reader")
+            self._thread.start()
+
+    # -- synthetic telemetry ---------------------------------------------------------
+    def emit_ticks(self, n: int) -> None:
+        """Emit ``n`` telemetry/reference pairs now, on the caller's thread."""
+        for _ in range(n):
+            with self._lock:
+                self._tick += 1
+                tick = self._tick
+            t = tick * 0.01
+            s = (0.3 * math.sin(2 * math.pi * 0.5 * t), 0.1 * math.sin(2 * math.pi * 0.3 * t),
+                 -0.2 * math.cos(2 * math.pi * 0.7 * t))
+            noise = self.rng.normal(0.0, 0.002, 3)
+            theta = tuple(float(v) for v in np.add(s, noise))
+            self._emit("telemetry", TelemetrySample(
+                tick, theta, (0.5, -0.2, 0.1), (0.4, -0.1, 0.2), theta, (100.0, -50.0, 25.0)))
+            self._emit("reference", ReferenceSample(tick, s, (0.5, -0.2, 0.1)))
+            self._emit("raw", ("rx", b"$T," + b"0" * 90, time.monotonic()))
+            self._emit("raw", ("rx", b"$R," + b"0" * 70, time.monotonic()))
+            if tick % 100 == 0:
+                self._emit("status", StatusSample(tick, self.mode, self.mode != "IDLE", 12.1, 0, 0))
+
+    def _run(self) -> None:
+        period_s = 1.0 / self.rate_hz
+        next_s = time.monotonic()
+        while not self._stop.is_set() and not self.dead:
+            self.emit_ticks(1)
+            next_s += period_s
+            self._stop.wait(max(0.0, next_s - time.monotonic()))
+
+    # -- failure injection -------------------------------------------------------------
+    def kill(self, reason: str = "cable pulled") -> None:
+        """The link dies: the reader stops, commands raise LinkLost, listeners hear link_lost."""
+        self.dead = True
+        self._emit("link_lost", reason)
+
+    # -- GimbalClient ---------------------------------------------------------------------
+    def capabilities(self):
+        return dict(self._caps) if self._caps is not None else super().capabilities()
+
+    def _command(self, *record) -> None:
+        if self.dead:
+            raise LinkLost("fake link is gone")
+        if self.reply_delay_s:
+            time.sleep(self.reply_delay_s)
+        if self.hang:
+            raise ReplyTimeout(f"{record[0]}: no reply")
+        self.commands.append(record)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(1.0)
+
+    @property
+    def connected(self) -> bool:
+        return not self.dead and not self._stop.is_set()
+
+    def ping(self) -> DeviceInfo:
+        self._command("PING")
+        return DeviceInfo(1, "fake-fw-0.1")
+
+    def set_mode(self, mode: str) -> None:
+        self._command("MODE", mode)
+        self.mode = mode
+
+    def set_setpoint(self, mode: str, values) -> None:
+        self._command("SP", mode, tuple(values))
+        self.mode = mode
+        self.setpoint = tuple(values)
+
+    def stop(self) -> None:
+        self._command("STOP")
+        self.mode = "IDLE"
+
+    def get_gain(self, key: GainKey) -> Gain:
+        self._command("GAIN?", key)
+        return self.gains[key]
+
+    def set_gain(self, key: GainKey, gain: Gain) -> None:
+        self._command("GAIN", key, gain)
+        try:
+            gain.check()
+        except ValueError as exc:
+            raise CommandRejected("GAIN", "RANGE", str(exc)) from None
+        self.gains[key] = gain
+
+    def save_gains(self) -> None:
+        self._command("SAVE")
+        self.flash = dict(self.gains)
+
+    def load_gains(self) -> None:
+        self._command("LOAD")
+        self.gains = dict(self.flash)
+
+    def default_gains(self) -> None:
+        self._command("DEFAULTS")
+        self.gains = dict(FACTORY)
+
+    def set_telemetry_rate(self, hz: int) -> None:
+        self._command("TRATE", hz)
+        self.trate_hz = hz
+
+    def sim_base(self, axis: str, amplitude_rad: float, freq_hz: float) -> None:
+        self._command("SIM", axis, amplitude_rad, freq_hz)
+        self.base[axis] = (amplitude_rad, freq_hz)
+
+    @property
+    def last_tick(self):
+        return self._tick or None
+
+    def wait_ticks(self, n: int, timeout_s: float = 10.0) -> int:
+        self.emit_ticks(n)
+        return self._tick
