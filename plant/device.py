@@ -1,0 +1,221 @@
+"""``SimulatedGimbal``: the simulator, the firmware and a UART byte port with a real baud budget.
+
+One control tick (10 ms of device time) is, in this order:
+
+1. ``before`` hooks (e.g. a MAVLink server feeding its commands);
+2. 10 physics steps of 1 ms (``Simulator.step``) with the duty of the previous tick;
+3. the UART commands received since the last tick are answered, in order (replies go into
+   the transmit buffer and are never dropped);
+4. sensors are sampled and the firmware ticks; its duty goes to the motors;
+5. telemetry due this tick is queued: ``$T``+``$R`` as one pair, ``$S`` once a second.  A
+   sentence that does not fit into the free space of the 512-byte transmit buffer is
+   dropped whole and counted in ``tx_drop`` (the control loop never waits on the link);
+6. the UART drains ``baud / 10 * 0.01`` bytes from the buffer (8N1: 921.6 B per tick at
+   921600 baud, 115.2 at 115200) into what ``uart_read()`` returns;
+7. ``after`` hooks (a MAVLink server sending its telemetry).
+
+There is no wall clock here: ``advance_ticks(n)`` runs as fast as the CPU allows.
+``plant.realtime.RealtimeRunner`` paces it by wall clock.  Every public method takes
+``self.lock`` (re-entrant), so a UART thread, a MAVLink thread and the pacing thread can
+share one device; hooks run inside the lock.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+
+from plant.firmware import Firmware, NvStore
+from protocol.uart.codec import encode_frame
+from protocol.uart.framing import FrameDecoder
+
+TICK_S = 0.01
+#: the firmware's UART transmit ring buffer (bytes): room for two $T/$R pairs and replies
+TX_BUFFER_BYTES = 512
+
+TickHook = Callable[["SimulatedGimbal"], None]
+
+
+class SimulatedGimbal:
+    """A complete simulated gimbal behind a UART byte port.
+
+    Parameters
+    ----------
+    params
+        ``plant.params.GimbalParams`` (``load_params()`` default preset if None).
+    seed
+        Sensor-noise seed; the same seed and the same command bytes at the same ticks
+        give the same bytes out.
+    baud
+        Emulated UART rate; 8N1 carries baud/10 bytes a second.
+    physics_dt_s
+        Physics step; must divide 10 ms.
+    fixed_point
+        Controller arithmetic in IQ24 (``plant.firmware.Firmware``).
+    nv_path
+        File backing the simulated non-volatile gain memory (None: in memory only).
+    noise_scale
+        Sensor noise multiplier passed to the simulator.
+    simulator
+        An existing simulator object (tests); built from ``params`` when None.
+    tick0
+        Initial 32-bit tick counter value.
+    """
+
+    def __init__(self, params=None, *, seed: int = 0, baud: int = 921600, physics_dt_s: float = 1e-3,
+                 fixed_point: bool = False, nv_path: str | Path | None = None, noise_scale: float = 1.0,
+                 simulator=None, tick0: int = 0, tx_buffer_bytes: int = TX_BUFFER_BYTES) -> None:
+        if simulator is None:
+            from plant.params import load_params
+            from plant.simulator import Simulator
+
+            params = params if params is not None else load_params()
+            simulator = Simulator(params, dt_s=physics_dt_s, seed=seed, noise_scale=noise_scale)
+        self.params = params
+        self.sim = simulator
+        steps = TICK_S / physics_dt_s
+        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+            raise ValueError(f"physics_dt_s={physics_dt_s} does not divide the 10 ms control tick")
+        self.steps_per_tick = round(steps)
+        self.lock = threading.RLock()
+        #: notified (under ``lock``) whenever ``uart_read`` has new bytes
+        self.output_ready = threading.Condition(self.lock)
+        nv = NvStore(nv_path)
+        if params is not None:
+            self.firmware = Firmware.from_params(params, fixed_point=fixed_point, nv_store=nv, sim=self,
+                                                 tick0=tick0)
+        else:
+            self.firmware = Firmware(fixed_point=fixed_point, nv_store=nv, sim=self, tick0=tick0)
+        self.decoder = FrameDecoder(accept_bare_cr=True)  # a terminal's Enter sends a lone \r
+        self._inbox: deque = deque()
+        self._txq = bytearray()
+        self._out = bytearray()
+        self.tx_buffer_bytes = tx_buffer_bytes
+        self.baud = baud
+        self._credit = 0.0
+        self._base_amp: dict[str, float] = {}
+        self._before: list[TickHook] = []
+        self._after: list[TickHook] = []
+        #: control ticks run since power-up (not wrapped)
+        self.ticks = 0
+        self.bytes_sent = 0
+
+    # -- configuration --------------------------------------------------------------------
+    @property
+    def baud(self) -> int:
+        return self._baud
+
+    @baud.setter
+    def baud(self, value: int) -> None:
+        if value <= 0:
+            raise ValueError("baud must be positive")
+        self._baud = int(value)
+        self._budget = value / 10.0 * TICK_S  # bytes per tick, 8N1
+
+    @property
+    def t_s(self) -> float:
+        """Device time since power-up (ticks x 10 ms)."""
+        return self.ticks * TICK_S
+
+    def add_tick_hook(self, hook: TickHook, *, before: bool = False) -> None:
+        """Call ``hook(device)`` on every tick, before the physics or after the telemetry."""
+        with self.lock:
+            (self._before if before else self._after).append(hook)
+
+    def remove_tick_hook(self, hook: TickHook) -> None:
+        with self.lock:
+            for hooks in (self._before, self._after):
+                if hook in hooks:
+                    hooks.remove(hook)
+
+    # -- the simulator back end the firmware's $SIM uses ----------------------------------------
+    def set_base_motion(self, axis: str, amplitude_rad: float, freq_hz: float) -> None:
+        with self.lock:
+            self.sim.set_base_motion(axis, amplitude_rad, freq_hz)
+            self._base_amp[axis] = amplitude_rad
+
+    def base_moving(self) -> bool:
+        return any(a > 0.0 for a in self._base_amp.values())
+
+    # -- UART byte port -----------------------------------------------------------------------
+    def uart_write(self, data: bytes) -> None:
+        """Bytes from the host; frames are answered at the next tick."""
+        with self.lock:
+            frames = self.decoder.feed(bytes(data))
+            self.firmware.rx_bad = self.decoder.dropped_total
+            self._inbox.extend(frames)
+
+    def uart_read(self, max_bytes: int | None = None) -> bytes:
+        """Bytes the UART has transmitted so far and nobody has read yet."""
+        with self.lock:
+            if max_bytes is None or max_bytes >= len(self._out):
+                data = bytes(self._out)
+                self._out.clear()
+            else:
+                data = bytes(self._out[:max_bytes])
+                del self._out[:max_bytes]
+            return data
+
+    @property
+    def output_pending(self) -> int:
+        """Bytes waiting in ``uart_read``."""
+        return len(self._out)
+
+    def awaiting_reply(self) -> bool:
+        """True while a received command is unanswered (queued, or a ``$CAL`` running)."""
+        with self.lock:
+            return bool(self._inbox) or self.firmware.calibrating
+
+    # -- time ---------------------------------------------------------------------------------
+    def advance_ticks(self, n: int = 1) -> int:
+        """Run ``n`` control ticks; returns the firmware's (32-bit) tick counter."""
+        fw = self.firmware
+        sim = self.sim
+        steps = self.steps_per_tick
+        for _ in range(n):
+            with self.lock:
+                for hook in self._before:
+                    hook(self)
+                sim.step(steps)
+                txq = self._txq
+                inbox = self._inbox
+                while inbox:
+                    frame = inbox.popleft()
+                    reply = fw.handle(frame.type, frame.fields)
+                    if reply is not None:
+                        txq += encode_frame(*reply)
+                duty = fw.tick(sim.read_sensors())
+                sim.set_duty_permille(duty)
+                self.ticks += 1
+                if fw.outbox:
+                    for reply in fw.outbox:
+                        txq += encode_frame(*reply)
+                    fw.outbox.clear()
+                cap = self.tx_buffer_bytes
+                pair = fw.telemetry_pair()
+                if pair is not None:
+                    if len(txq) + len(pair) <= cap:
+                        txq += pair
+                    else:
+                        fw.tx_drop += 2
+                status = fw.status_frame()
+                if status is not None:
+                    if len(txq) + len(status) <= cap:
+                        txq += status
+                    else:
+                        fw.tx_drop += 1
+                if txq:
+                    credit = self._credit + self._budget
+                    k = min(len(txq), int(credit))
+                    if k:
+                        self._out += txq[:k]
+                        del txq[:k]
+                        self.bytes_sent += k
+                        self.output_ready.notify_all()
+                    # an idle UART cannot bank time: credit never exceeds one tick's worth
+                    self._credit = min(credit - k, self._budget) if txq else 0.0
+                for hook in self._after:
+                    hook(self)
+        return fw.tick_count

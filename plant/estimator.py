@@ -1,0 +1,271 @@
+"""Sensor processing of the firmware: encoders (seed (3.6)-(3.8)) and the IMU attitude filter.
+
+Everything here runs once per 10 ms control tick on scalars (``math``, no numpy): the
+closed-loop simulation must reach 200x real time, i.e. 50 us per tick for everything.
+
+Encoders
+    ``theta_raw = 2 pi n / 1024 - pi`` (10-bit, 180 deg offset, ERRATA "encoder mapping").
+    Counts are unwrapped across the 0/1023 seam (a step of more than half a turn between
+    two samples is taken the short way), so the filtered angle stays continuous across
+    +/-pi; telemetry wraps it again.
+
+    Velocity gate (the seed's "if the angular distance ... is large enough", (3.6)): the
+    difference is taken against the last *accepted* sample, not always the previous one.
+    A new raw velocity ``(n_k - n_anchor) / (m Ts)`` is accepted once the displacement is at
+    least ``GATE_COUNTS`` = 2 counts (12.3 mrad), or after ``GATE_WINDOW`` = 8 samples
+    (80 ms) whatever it is (then 0 or 1 count: 0 or 0.077 rad/s); in between the last raw
+    velocity is held.  One count per sample is 0.614 rad/s, so without a window a slow
+    joint reads as bursts of 0.614 rad/s, and a one-count flicker at rest as +/-0.614 rad/s
+    spikes.  The window resolves 0.077 rad/s and rejects the flicker (2 counts needed).
+    The EMAs (3.7) ``theta = theta/2 + theta_raw/2`` and (3.8) ``omega = 3/4 omega + 1/4
+    omega_raw`` follow.
+
+IMU
+    Gyro words are sign + 15 bits at +/-2000 deg/s (1.065e-3 rad/s per LSB), ordered
+    (yaw z3, roll x3, pitch y3); a bias measured by ``$CAL`` is subtracted.  The attitude
+    alpha = (yaw, roll, pitch) of gR3 = Rz Rx Ry integrates the exact Z-X-Y Euler kinematics
+    ``alpha_dot = J^-1(alpha) Phi`` (the (2.37) structure, midpoint rule), then a
+    complementary filter pulls roll and pitch toward the accelerometer tilt with gain
+    ``K_TILT`` = 1.0 1/s (time constant 1 s) and yaw toward the magnetometer with
+    ``K_YAW`` = 0.5 1/s (2 s).  The accelerometer is ignored while its magnitude is more than
+    15 % away from g (the camera is accelerating), so base shaking does not tilt the
+    estimate.  A residual gyro bias b leaves a steady error b / K: run ``$CAL`` first.
+"""
+
+from __future__ import annotations
+
+import math
+
+from plant import iq24
+
+TWO_PI = 2.0 * math.pi
+GATE_COUNTS = 2
+GATE_WINDOW = 8
+K_TILT = 1.0
+K_YAW = 0.5
+ACCEL_TRUST = 0.15
+GRAVITY_M_S2 = 9.81
+
+
+def wrap(a: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    return (a + math.pi) % TWO_PI - math.pi
+
+
+# -- scalar kinematics (fast twins of plant.kinematics, tested equal) --------------------------
+def rot_zxy(a: float, b: float, c: float) -> tuple[float, ...]:
+    """Rz(a) Rx(b) Ry(c) as a row-major 9-tuple (0R3 of (2.22), gR3 of (2.24))."""
+    ca, sa, cb, sb, cc, sc = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(c), math.sin(c)
+    return (
+        ca * cc - sa * sb * sc, -sa * cb, ca * sc + sa * sb * cc,
+        sa * cc + ca * sb * sc, ca * cb, sa * sc - ca * sb * cc,
+        -cb * sc, sb, cb * cc,
+    )
+
+
+def matmul(m: tuple[float, ...], n: tuple[float, ...]) -> tuple[float, ...]:
+    """Product of two row-major 3x3 9-tuples."""
+    m0, m1, m2, m3, m4, m5, m6, m7, m8 = m
+    n0, n1, n2, n3, n4, n5, n6, n7, n8 = n
+    return (
+        m0 * n0 + m1 * n3 + m2 * n6, m0 * n1 + m1 * n4 + m2 * n7, m0 * n2 + m1 * n5 + m2 * n8,
+        m3 * n0 + m4 * n3 + m5 * n6, m3 * n1 + m4 * n4 + m5 * n7, m3 * n2 + m4 * n5 + m5 * n8,
+        m6 * n0 + m7 * n3 + m8 * n6, m6 * n1 + m7 * n4 + m8 * n7, m6 * n2 + m7 * n5 + m8 * n8,
+    )
+
+
+def transpose(m: tuple[float, ...]) -> tuple[float, ...]:
+    """Transpose of a row-major 3x3 9-tuple."""
+    return (m[0], m[3], m[6], m[1], m[4], m[7], m[2], m[5], m[8])
+
+
+def ik_zxy(r: tuple[float, ...]) -> tuple[float, float, float]:
+    """(2.30) with the (2.29) fix: yaw, roll, pitch of a row-major rotation 9-tuple."""
+    s2 = r[7]
+    s2 = 1.0 if s2 > 1.0 else -1.0 if s2 < -1.0 else s2
+    return math.atan2(-r[1], r[4]), math.asin(s2), math.atan2(-r[6], r[8])
+
+
+def joint_target_from_attitude(theta, alpha, alpha_des) -> tuple[float, float, float]:
+    """Seed 2.2.2 with the exact error 3Re = gR3(alpha)^T gR3(alpha_des): IK(0R3(theta) 3Re)."""
+    r_err = matmul(transpose(rot_zxy(*alpha)), rot_zxy(*alpha_des))
+    return ik_zxy(matmul(rot_zxy(*theta), r_err))
+
+
+def jinv_apply(roll: float, pitch: float, p_yaw: float, p_roll: float, p_pitch: float):
+    """J^-1 (2.37) at (roll, pitch) applied to (yaw, roll, pitch) camera rates ((2.38) order fix)."""
+    c2, s2, c3, s3 = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    w1 = (c3 * p_yaw - s3 * p_roll) / c2
+    return w1, s3 * p_yaw + c3 * p_roll, p_pitch - s2 * w1
+
+
+# -- encoders ----------------------------------------------------------------------------------
+class EncoderChannel:
+    """One joint's encoder processing: unwrap, gated backward difference, the two EMAs.
+
+    In ``fixed_point`` mode the angle, velocity and both EMAs are computed in IQ24 with
+    integer shifts as on the target (``theta``/``omega`` are then IQ24 ints, and the float
+    views ``theta_rad``/``omega_rad_s`` are their exact values).
+    """
+
+    __slots__ = (
+        "counts", "step_rad", "offset_rad", "fs_hz", "fixed", "_n_prev", "_unw", "_anchor", "_age",
+        "_w_raw", "theta", "omega", "_step_iq", "_offset_iq",
+    )
+
+    def __init__(self, counts: int = 1024, offset_rad: float = math.pi, fs_hz: float = 100.0,
+                 fixed_point: bool = False) -> None:
+        self.counts = counts
+        self.step_rad = TWO_PI / counts
+        self.offset_rad = offset_rad
+        self.fs_hz = fs_hz
+        self.fixed = fixed_point
+        self._step_iq = iq24.to_iq(self.step_rad)
+        self._offset_iq = iq24.to_iq(offset_rad)
+        self._n_prev: int | None = None
+        self._unw = 0        # unwrapped counts
+        self._anchor = 0     # counts at the last accepted velocity sample
+        self._age = 0        # samples since then
+        self._w_raw = 0
+        self.theta = 0
+        self.omega = 0
+
+    @property
+    def theta_rad(self) -> float:
+        return self.theta * iq24.LSB if self.fixed else self.theta
+
+    @property
+    def omega_rad_s(self) -> float:
+        return self.omega * iq24.LSB if self.fixed else self.omega
+
+    def update(self, n: int) -> None:
+        """Process one 10-bit reading ``n`` (0..counts-1)."""
+        if self._n_prev is None:  # first sample: start the filters at the reading
+            self._n_prev = n
+            self._unw = self._anchor = n
+            self.theta = self._theta_of(n)
+            self.omega = self._w_raw = 0 if self.fixed else 0.0
+            return
+        dn = n - self._n_prev
+        half = self.counts >> 1
+        if dn > half:
+            dn -= self.counts
+        elif dn < -half:
+            dn += self.counts
+        self._n_prev = n
+        unw = self._unw + dn
+        self._unw = unw
+        self._age += 1
+        d = unw - self._anchor
+        if d >= GATE_COUNTS or d <= -GATE_COUNTS or self._age >= GATE_WINDOW:
+            if self.fixed:
+                self._w_raw = iq24.sat(d * self._step_iq * int(self.fs_hz) // self._age)
+            else:
+                self._w_raw = d * self.step_rad * self.fs_hz / self._age
+            self._anchor = unw
+            self._age = 0
+        if self.fixed:
+            # (3.7), (3.8) as shifts: arithmetic >> rounds toward -inf like the C code.
+            self.theta = iq24.sat((self.theta + self._theta_of(unw)) >> 1)
+            self.omega = iq24.sat((3 * self.omega + self._w_raw) >> 2)
+        else:
+            self.theta = 0.5 * self.theta + 0.5 * (unw * self.step_rad - self.offset_rad)
+            self.omega = 0.75 * self.omega + 0.25 * self._w_raw
+
+    def _theta_of(self, unw: int):
+        if self.fixed:
+            return iq24.sat(unw * self._step_iq - self._offset_iq)
+        return unw * self.step_rad - self.offset_rad
+
+
+# -- IMU ---------------------------------------------------------------------------------------
+class AttitudeEstimator:
+    """Gyro bias removal, Z-X-Y attitude integration and the complementary filter.
+
+    Attributes
+    ----------
+    rate_rad_s
+        Bias-corrected camera rates (yaw z3, roll x3, pitch y3) of the last sample.
+    alpha_rad
+        Attitude estimate (yaw, roll, pitch), yaw wrapped to +/-pi.
+    bias_rad_s
+        The gyro bias subtracted (from ``$CAL``; zero at power-up).
+    """
+
+    def __init__(self, gyro_lsb_rad_s: float, ts_s: float = 0.01, k_tilt: float = K_TILT,
+                 k_yaw: float = K_YAW, gravity_m_s2: float = GRAVITY_M_S2) -> None:
+        self.lsb = gyro_lsb_rad_s
+        self.ts_s = ts_s
+        self.k_tilt = k_tilt
+        self.k_yaw = k_yaw
+        self.g = gravity_m_s2
+        self.bias_rad_s = [0.0, 0.0, 0.0]
+        self.rate_rad_s = [0.0, 0.0, 0.0]
+        self.alpha_rad = [0.0, 0.0, 0.0]
+        self._started = False
+        self._cal_left = 0
+        self._cal_n = 0
+        self._cal_sum = [0, 0, 0]
+
+    # calibration ------------------------------------------------------------------------
+    @property
+    def calibrating(self) -> bool:
+        return self._cal_left > 0
+
+    def start_calibration(self, samples: int = 100) -> None:
+        """Average the next ``samples`` raw gyro words into the bias (about 1 s at 100 Hz)."""
+        self._cal_left = samples
+        self._cal_n = samples
+        self._cal_sum = [0, 0, 0]
+
+    def tilt_from_accel(self, fx: float, fy: float, fz: float) -> tuple[float, float] | None:
+        """(roll, pitch) from the specific force in the camera frame, or None if not trusted.
+
+        At rest the specific force is minus gravity, -gR3^T (0, 0, g) = -g (-c2 s3, s2, c2 c3)
+        (2.55 with z down), so roll = asin(-fy/g), pitch = atan2(fx, -fz).
+        """
+        norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+        if abs(norm - self.g) > ACCEL_TRUST * self.g:
+            return None
+        return math.atan2(-fy, math.sqrt(fx * fx + fz * fz)), math.atan2(fx, -fz)
+
+    def update(self, gyro_lsb, accel_m_s2, mag_yaw_rad: float) -> bool:
+        """Process one IMU sample; returns True on the sample that finishes a calibration."""
+        g0, g1, g2 = gyro_lsb
+        done = False
+        if self._cal_left > 0:
+            s = self._cal_sum
+            s[0] += g0
+            s[1] += g1
+            s[2] += g2
+            self._cal_left -= 1
+            if self._cal_left == 0:
+                k = self.lsb / self._cal_n
+                self.bias_rad_s = [s[0] * k, s[1] * k, s[2] * k]
+                done = True
+        lsb, b = self.lsb, self.bias_rad_s
+        p_yaw, p_roll, p_pitch = g0 * lsb - b[0], g1 * lsb - b[1], g2 * lsb - b[2]
+        r = self.rate_rad_s
+        r[0], r[1], r[2] = p_yaw, p_roll, p_pitch
+        fx, fy, fz = accel_m_s2
+        tilt = self.tilt_from_accel(fx, fy, fz)
+        a = self.alpha_rad
+        if not self._started:
+            self._started = True
+            if tilt is not None:
+                a[1], a[2] = tilt
+            a[0] = wrap(mag_yaw_rad)
+            return done
+        ts = self.ts_s
+        # midpoint rule on alpha_dot = J^-1(alpha) Phi
+        d1, d2, d3 = jinv_apply(a[1], a[2], p_yaw, p_roll, p_pitch)
+        h = 0.5 * ts
+        d1, d2, d3 = jinv_apply(a[1] + h * d2, a[2] + h * d3, p_yaw, p_roll, p_pitch)
+        yaw, roll, pitch = a[0] + ts * d1, a[1] + ts * d2, a[2] + ts * d3
+        if tilt is not None:
+            kt = self.k_tilt * ts
+            roll += kt * (tilt[0] - roll)
+            pitch += kt * wrap(tilt[1] - pitch)
+        yaw += self.k_yaw * ts * wrap(mag_yaw_rad - yaw)
+        a[0], a[1], a[2] = wrap(yaw), roll, wrap(pitch)
+        return done

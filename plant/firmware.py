@@ -1,0 +1,718 @@
+"""The gimbal control unit's firmware: seed chapter 3 at 100 Hz, speaking uart-v1.md.
+
+One :meth:`Firmware.tick` per 10 ms sample: encoders and IMU (``plant.estimator``), the
+mode's references, the cascade position P -> velocity PI per axis (``plant.controller``,
+Algorithm 3.1), PWM permille out.  Commands arrive between ticks through
+:meth:`Firmware.handle` (UART: TYPE and text fields in, one reply out) or through the
+Python API (``set_mode``, ``set_setpoint`` ... for the MAVLink server), which raises
+:class:`protocol.errors.CommandRejected` exactly where the UART answers NAK.
+
+Modes (see docs/firmware.md for the whole story)
+
+* ``IDLE``  motors off.
+* ``JPOS``  joint angles; the references are clamped to the joint limits.
+* ``JVEL``  joint rates, clamped to :data:`MAX_JOINT_RATE_RAD_S`; the position loop is off
+  (seed: "the angular position control output is ... set to 0"); theta_r integrates the
+  setpoint for ``$R``.  0.5 s after the last ``$SP`` the joints hold where they are.
+* ``ATT``   camera attitude: every tick theta_r = IK(0R3(theta) gR3(alpha)^T gR3(alpha_d))
+  (exact error rotation) and the velocity feed-forward Omega - J^-1 Phi cancels the base
+  motion the gyro sees ((3.4) with Phi_d = 0).
+* ``RATE``  camera rates: Omega_d = J^-1 (Phi_d - Phi) + Omega ((3.4), (2.38) order fix);
+  expires like JVEL.
+* ``DUTY``  open-loop permille, expires to zero output.
+
+Mode switches start from the present state (theta_r = theta, alpha_d = alpha, zero rates,
+integrators cleared).  ``$STOP`` sets IDLE, so the very next sample outputs zero.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from plant import iq24
+from plant.controller import Pid, PidIQ24
+from plant.estimator import AttitudeEstimator, EncoderChannel, jinv_apply, joint_target_from_attitude, wrap
+from protocol.errors import CommandRejected
+from protocol.types import (
+    AXES,
+    DEFAULT_JOINT_LIMITS_RAD,
+    DIRECTIONS,
+    LOOPS,
+    MODES,
+    SETPOINT_MODES,
+    Gain,
+    GainKey,
+    NakCode,
+    all_gain_keys,
+)
+from protocol.uart.codec import encode_frame_unchecked, parse_int, parse_number
+
+PROTOCOL_VERSION = 1
+FIRMWARE_ID = "kardan-sim-1.0"
+FS_HZ = 100
+TS_S = 1.0 / FS_HZ
+#: JVEL/RATE/DUTY setpoints expire this many ticks (0.5 s) after the last one.
+EXPIRY_TICKS = 50
+#: JVEL setpoints, RATE setpoints and RATE joint-rate references are clamped to this
+#: (clarification 8): a bit above the fastest axis's no-load speed (pitch, 8.8 rad/s).
+MAX_JOINT_RATE_RAD_S = 10.0
+#: gain of the joint-limit barrier on the velocity reference: near a limit the joint may
+#: approach it no faster than LIMIT_GAIN * (distance left), like a P loop on the limit.
+LIMIT_GAIN_1_S = 40.0
+CAL_TICKS = 100
+DEFAULT_TRATE_HZ = 50
+TRATE_DIVISORS = (1, 2, 4, 5, 10, 20, 25, 50, 100)
+MAX_FIELD_CHARS = 24
+U32 = 0xFFFFFFFF
+RATE_SAT = 999_999
+
+
+def _vel_gains(table: dict[str, tuple[float, float]]) -> dict[GainKey, Gain]:
+    out = {}
+    for axis in AXES:
+        for d, suffix in (("P", "pos"), ("N", "neg")):
+            k, ti = table[f"{axis.lower()}_{suffix}"]
+            out[GainKey("VEL", axis, d)] = Gain(k, ti, 0.0)
+    return out
+
+
+#: Table 3.1, hardware column (Ti in s), Td = 0
+SEED_HARDWARE_VEL = {
+    "yaw_pos": (1.5, 0.05), "yaw_neg": (1.5, 0.05), "roll_pos": (0.8, 0.05),
+    "roll_neg": (0.4, 0.05), "pitch_pos": (0.08, 0.01), "pitch_neg": (0.07, 0.01),
+}
+#: Table 3.1, simulation column (the seed's Simulink gains)
+SEED_SIMULATION_VEL = {
+    "yaw_pos": (1.5, 0.007), "yaw_neg": (1.8, 0.008), "roll_pos": (0.8, 0.02),
+    "roll_neg": (0.5, 0.02), "pitch_pos": (0.08, 0.005), "pitch_neg": (0.07, 0.005),
+}
+POS_GAIN_FACTORY = 40.0
+
+
+def factory_gains() -> dict[GainKey, Gain]:
+    """The factory set: Table 3.1 hardware values for VEL, position K = 40 (Ti = Td = 0)."""
+    gains = {GainKey("POS", a, d): Gain(POS_GAIN_FACTORY, 0.0, 0.0) for a in AXES for d in DIRECTIONS}
+    gains.update(_vel_gains(SEED_HARDWARE_VEL))
+    return dict(sorted(gains.items()))
+
+
+def seed_simulation_gains() -> dict[GainKey, Gain]:
+    """Table 3.1 simulation values for VEL with position K = 40 (ERRATA section 4)."""
+    gains = factory_gains()
+    gains.update(_vel_gains(SEED_SIMULATION_VEL))
+    return gains
+
+
+def nearest_trate(hz: int) -> int:
+    """The telemetry rate used for a requested ``hz`` (clarification 4: ties to the lower)."""
+    if hz <= 0:
+        return 0
+    return min(TRATE_DIVISORS, key=lambda d: (abs(d - hz), d))
+
+
+def format_reply_number(x: float) -> str:
+    """Decimal text without exponent and with at least 6 significant digits (clarification 2)."""
+    if x == 0.0:
+        return "0.000000"
+    decimals = max(6, 5 - math.floor(math.log10(abs(x))))
+    return f"{x:.{decimals}f}"
+
+
+class NvStore:
+    """The simulated non-volatile gain memory, optionally backed by a JSON file.
+
+    ``read()`` returns the stored set or None when empty or invalid (a corrupt or
+    out-of-range file is treated like an erased flash page: factory gains are used).
+    """
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        self.path = Path(path) if path is not None else None
+        self._data: dict[str, list[float]] | None = None
+        if self.path is not None and self.path.exists():
+            try:
+                self._data = json.loads(self.path.read_text())
+            except (OSError, ValueError):
+                self._data = None
+
+    def read(self) -> dict[GainKey, Gain] | None:
+        data = self._data
+        if not isinstance(data, dict):
+            return None
+        out: dict[GainKey, Gain] = {}
+        try:
+            for key in all_gain_keys():
+                k, ti, td = (float(v) for v in data[str(key)])
+                gain = Gain(k, ti, td)
+                gain.check()
+                out[key] = gain
+        except (KeyError, TypeError, ValueError):
+            return None
+        return out
+
+    def write(self, gains: dict[GainKey, Gain]) -> None:
+        self._data = {str(k): [g.K, g.Ti_s, g.Td_s] for k, g in gains.items()}
+        if self.path is not None:
+            # write-then-rename: a crash mid-write must not leave a half-written "flash"
+            tmp = self.path.with_suffix(self.path.suffix + ".tmp")
+            tmp.write_text(json.dumps(self._data, indent=1, sort_keys=True))
+            os.replace(tmp, self.path)
+
+
+def _reject(command: str, code: NakCode, detail: str = "") -> CommandRejected:
+    return CommandRejected(command, code.value, detail)
+
+
+class Firmware:
+    """The 100 Hz controller.  Not thread-safe: the owner (``SimulatedGimbal``) serialises.
+
+    Parameters
+    ----------
+    fixed_point
+        Run the encoder filters and the PID cascade in IQ24 (seed 3.2.1).  The kinematics
+        (IK, Jacobian) and the IMU filter stay in floating point; their results are
+        quantised to IQ24 on the way into the controller.
+    nv_store
+        The non-volatile gain memory (a fresh empty one if None).
+    sim
+        The simulator back end for ``$SIM`` (``set_base_motion(axis, amp, hz)`` and
+        ``base_moving() -> bool``), or None on "hardware" (``NAK,SIM,UNSUPPORTED``).
+    gyro_lsb_rad_s, vbat_v, encoder_counts, encoder_offset_rad
+        Sensor and supply constants (see :meth:`from_params`).
+    tick0
+        Initial value of the 32-bit tick counter (tests of the wrap).
+    """
+
+    def __init__(self, *, fixed_point: bool = False, nv_store: NvStore | None = None, sim: Any = None,
+                 gyro_lsb_rad_s: float = math.radians(2000.0) / 32768, vbat_v: float = 17.0,
+                 encoder_counts: int = 1024, encoder_offset_rad: float = math.pi,
+                 limits_rad: dict[str, tuple[float, float]] | None = None, tick0: int = 0,
+                 firmware_id: str = FIRMWARE_ID) -> None:
+        self.fixed_point = fixed_point
+        self.nv = nv_store if nv_store is not None else NvStore()
+        self.sim = sim
+        self.vbat_mv = int(round(vbat_v * 1000))
+        self.firmware_id = firmware_id + ("-iq24" if fixed_point else "")
+        limits = limits_rad or DEFAULT_JOINT_LIMITS_RAD
+        self.limits_rad = [tuple(limits[a]) for a in AXES]
+        self.tick_count = tick0 & U32
+        self.enc = [EncoderChannel(encoder_counts, encoder_offset_rad, FS_HZ, fixed_point) for _ in AXES]
+        self.imu = AttitudeEstimator(gyro_lsb_rad_s, TS_S)
+        self.mode = "IDLE"
+        self.trate_hz = DEFAULT_TRATE_HZ
+        self.rx_bad = 0
+        self.tx_drop = 0
+        self.motor_permille = [0, 0, 0]
+        self.theta_ref_rad = [0.0, 0.0, 0.0]
+        self.omega_ref_rad_s = [0.0, 0.0, 0.0]
+        self._omega_sp = [0.0, 0.0, 0.0]       # JVEL rad/s, RATE Phi_d rad/s
+        self._alpha_d = [0.0, 0.0, 0.0]
+        self._duty_sp = [0, 0, 0]
+        self._rate_active = False              # JVEL/RATE: a live setpoint (else: hold)
+        self._sp_tick = 0
+        self._cal_callbacks: list[Callable[[], None]] = []
+        #: deferred replies (``ACK,CAL``) the UART layer sends after the tick
+        self.outbox: list[tuple[str, tuple[str, ...]]] = []
+        self._pid_cls = PidIQ24 if fixed_point else Pid
+        stored = self.nv.read()
+        self._gains = stored if stored is not None else factory_gains()
+        self._build_pids()
+        self._handlers = {
+            "PING": self._h_ping, "MODE": self._h_mode, "SP": self._h_sp, "GAIN": self._h_gain,
+            "GAIN?": self._h_gain_q, "LIM?": self._h_lim, "TRATE": self._h_trate, "CAL": self._h_cal,
+            "SAVE": self._h_save, "LOAD": self._h_load, "DEFAULTS": self._h_defaults, "STOP": self._h_stop,
+            "SIM": self._h_sim,
+        }
+        self._limit_gain_iq = iq24.to_iq(LIMIT_GAIN_1_S)
+        self._limits_iq = [(iq24.to_iq(lo), iq24.to_iq(hi)) for lo, hi in self.limits_rad]
+
+    @classmethod
+    def from_params(cls, params, **kw) -> Firmware:
+        """A firmware for a ``plant.params.GimbalParams`` (gyro scale, supply, encoder)."""
+        s = params.sensors
+        kw.setdefault("gyro_lsb_rad_s", math.radians(s.gyro_full_scale_dps) / (1 << s.gyro_bits))
+        kw.setdefault("vbat_v", params.V_batt)
+        kw.setdefault("encoder_counts", 1 << s.encoder_bits)
+        kw.setdefault("encoder_offset_rad", s.encoder_offset_rad)
+        return cls(**kw)
+
+    # ------------------------------------------------------------------ state getters
+    @property
+    def motors_on(self) -> bool:
+        return self.mode != "IDLE"
+
+    @property
+    def calibrating(self) -> bool:
+        return self.imu.calibrating
+
+    @property
+    def joint_angles_rad(self) -> tuple[float, float, float]:
+        return tuple(ch.theta_rad for ch in self.enc)
+
+    @property
+    def joint_rates_rad_s(self) -> tuple[float, float, float]:
+        return tuple(ch.omega_rad_s for ch in self.enc)
+
+    @property
+    def attitude_rad(self) -> tuple[float, float, float]:
+        return tuple(self.imu.alpha_rad)
+
+    @property
+    def gyro_rad_s(self) -> tuple[float, float, float]:
+        return tuple(self.imu.rate_rad_s)
+
+    @property
+    def gyro_bias_rad_s(self) -> tuple[float, float, float]:
+        return tuple(self.imu.bias_rad_s)
+
+    @property
+    def references(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return tuple(self.theta_ref_rad), tuple(self.omega_ref_rad_s)
+
+    # ------------------------------------------------------------------ the 100 Hz tick
+    def tick(self, reading) -> tuple[int, int, int]:
+        """One control sample from a ``SensorReading``; returns the duty in permille."""
+        self.tick_count = (self.tick_count + 1) & U32
+        enc = reading.encoder_counts
+        gyro = reading.gyro_lsb
+        acc = reading.accel_m_s2
+        if hasattr(enc, "tolist"):  # numpy scalars are slow in scalar arithmetic
+            enc, gyro, acc = enc.tolist(), gyro.tolist(), acc.tolist()
+        e0, e1, e2 = self.enc
+        e0.update(enc[0])
+        e1.update(enc[1])
+        e2.update(enc[2])
+        if self.imu.update(gyro, acc, float(reading.mag_yaw_rad)):
+            self.outbox.append(("ACK", ("CAL",)))
+            callbacks, self._cal_callbacks = self._cal_callbacks, []
+            for cb in callbacks:
+                cb()
+        mode = self.mode
+        if mode == "IDLE":
+            th = self.joint_angles_rad
+            self.theta_ref_rad = list(th)
+            self.omega_ref_rad_s = [0.0, 0.0, 0.0]
+            duty = (0, 0, 0)
+        elif mode == "DUTY":
+            if self.tick_age() >= EXPIRY_TICKS:
+                self._duty_sp = [0, 0, 0]
+            duty = tuple(self._duty_sp)
+        else:
+            duty = self._closed_loop(mode)
+        self.motor_permille = list(duty)
+        return duty
+
+    def tick_age(self) -> int:
+        """Ticks since the last setpoint (32-bit safe)."""
+        return (self.tick_count - self._sp_tick) & U32
+
+    def _closed_loop(self, mode: str) -> tuple[int, int, int]:
+        th = [ch.theta_rad for ch in self.enc]
+        om = [ch.omega_rad_s for ch in self.enc]
+        th_r = self.theta_ref_rad
+        if mode in ("JVEL", "RATE") and self._rate_active and self.tick_age() >= EXPIRY_TICKS:
+            self._hold(th)  # clarification 9: zero rate, hold the present position
+        if mode == "JPOS" or (mode in ("JVEL", "RATE") and not self._rate_active):
+            ff = (0.0, 0.0, 0.0)
+            pos_on = True
+        elif mode == "JVEL":
+            ff = self._omega_sp
+            pos_on = False
+        elif mode == "RATE":
+            p = self.imu.rate_rad_s
+            sp = self._omega_sp
+            w1, w2, w3 = jinv_apply(th[1], th[2], sp[0] - p[0], sp[1] - p[1], sp[2] - p[2])
+            m = MAX_JOINT_RATE_RAD_S
+            ff = [max(-m, min(m, w + o)) for w, o in zip((w1, w2, w3), om, strict=True)]
+            pos_on = False
+        else:  # ATT
+            t = joint_target_from_attitude(th, self.imu.alpha_rad, self._alpha_d)
+            th_r = [min(hi, max(lo, v)) for v, (lo, hi) in zip(t, self.limits_rad, strict=True)]
+            self.theta_ref_rad = th_r
+            p = self.imu.rate_rad_s
+            w1, w2, w3 = jinv_apply(th[1], th[2], p[0], p[1], p[2])
+            ff = (om[0] - w1, om[1] - w2, om[2] - w3)
+            pos_on = True
+        if not pos_on:
+            # $R shows theta_r = the integral of the rate reference, within the limits
+            th_r = [min(hi, max(lo, r + TS_S * w)) for r, w, (lo, hi) in zip(th_r, ff, self.limits_rad,
+                                                                               strict=True)]
+            self.theta_ref_rad = th_r
+        if self.fixed_point:
+            return self._cascade_iq(th_r, ff, pos_on)
+        return self._cascade(th_r, ff, pos_on, th, om)
+
+    def _cascade(self, th_r, ff, pos_on, th, om) -> tuple[int, int, int]:
+        duty = [0, 0, 0]
+        w_ref = self.omega_ref_rad_s
+        for i in range(3):
+            w_r = ff[i]
+            if pos_on:
+                e = th_r[i] - th[i]
+                w_r += self._pos[i].step(e, e >= 0.0)
+            lo, hi = self.limits_rad[i]
+            top = LIMIT_GAIN_1_S * (hi - th[i])
+            bottom = LIMIT_GAIN_1_S * (lo - th[i])
+            if w_r > top:
+                w_r = top
+            elif w_r < bottom:
+                w_r = bottom
+            w_ref[i] = w_r
+            u = self._vel[i].step(w_r - om[i], w_r >= 0.0)
+            duty[i] = round(u * 1000.0)
+        return duty[0], duty[1], duty[2]
+
+    def _cascade_iq(self, th_r, ff, pos_on) -> tuple[int, int, int]:
+        to_iq, sat = iq24.to_iq, iq24.sat
+        duty = [0, 0, 0]
+        w_ref = self.omega_ref_rad_s
+        for i in range(3):
+            ch = self.enc[i]
+            th, om = ch.theta, ch.omega
+            w_r = to_iq(ff[i])
+            if pos_on:
+                e = sat(to_iq(th_r[i]) - th)
+                w_r = sat(w_r + self._pos[i].step(e, e >= 0))
+            lo, hi = self._limits_iq[i]
+            top = sat((self._limit_gain_iq * sat(hi - th)) >> 24)
+            bottom = sat((self._limit_gain_iq * sat(lo - th)) >> 24)
+            if w_r > top:
+                w_r = top
+            elif w_r < bottom:
+                w_r = bottom
+            w_ref[i] = w_r * iq24.LSB
+            u = self._vel[i].step(sat(w_r - om), w_r >= 0)
+            duty[i] = (u * 1000 + (1 << 23)) >> 24  # rounded permille of the IQ24 output
+        return duty[0], duty[1], duty[2]
+
+    # ------------------------------------------------------------------ mode machinery
+    def _build_pids(self) -> None:
+        g = self._gains
+        cls = self._pid_cls
+        self._pos = [cls(TS_S, False, g[GainKey("POS", a, "P")], g[GainKey("POS", a, "N")]) for a in AXES]
+        self._vel = [cls(TS_S, True, g[GainKey("VEL", a, "P")], g[GainKey("VEL", a, "N")]) for a in AXES]
+
+    def _reset_pids(self) -> None:
+        for pid in (*self._pos, *self._vel):
+            pid.reset()
+
+    def _hold(self, th) -> None:
+        self._rate_active = False
+        self._omega_sp = [0.0, 0.0, 0.0]
+        self.theta_ref_rad = [min(hi, max(lo, v)) for v, (lo, hi) in zip(th, self.limits_rad, strict=True)]
+        for pid in self._pos:
+            pid.reset()
+
+    def _enter(self, mode: str) -> None:
+        """Switch to ``mode`` from the present state: no reference jump, no integrator carried."""
+        self._reset_pids()
+        th = list(self.joint_angles_rad)
+        self.theta_ref_rad = [min(hi, max(lo, v)) for v, (lo, hi) in zip(th, self.limits_rad, strict=True)]
+        self.omega_ref_rad_s = [0.0, 0.0, 0.0]
+        self._omega_sp = [0.0, 0.0, 0.0]
+        self._rate_active = False
+        self._alpha_d = list(self.imu.alpha_rad)
+        self._duty_sp = [0, 0, 0]
+        self._sp_tick = self.tick_count
+        self.mode = mode
+        if mode == "IDLE":
+            self.motor_permille = [0, 0, 0]
+
+    def _check_busy(self, command: str) -> None:
+        if self.imu.calibrating:
+            raise _reject(command, NakCode.BUSY, "calibration running")
+
+    # ------------------------------------------------------------------ Python API
+    def set_mode(self, mode: str) -> None:
+        """Switch mode (``$MODE``); the present mode again changes nothing."""
+        self._check_busy("MODE")
+        mode = str(mode).upper()
+        if mode not in MODES:
+            raise _reject("MODE", NakCode.FIELDS, f"unknown mode {mode}")
+        if mode != self.mode:
+            self._enter(mode)
+
+    def set_setpoint(self, mode: str, values: Sequence[float]) -> None:
+        """``$SP``: SI values (JPOS/ATT rad, JVEL/RATE rad/s, DUTY permille); switches mode."""
+        self._check_busy("SP")
+        mode = str(mode).upper()
+        if mode not in SETPOINT_MODES:
+            raise _reject("SP", NakCode.FIELDS, f"no setpoint for mode {mode}")
+        try:
+            v = [float(x) for x in values]
+        except (TypeError, ValueError):
+            raise _reject("SP", NakCode.FIELDS, "values must be numbers") from None
+        if len(v) != 3 or not all(math.isfinite(x) for x in v):
+            raise _reject("SP", NakCode.FIELDS, "three finite values needed")
+        if mode == "DUTY" and any(abs(x) > 1000.0 for x in v):
+            raise _reject("SP", NakCode.RANGE, "duty outside -1000..1000 permille")
+        if mode == "ATT":
+            # clarification 16: check the joint solution against the base attitude now
+            t = joint_target_from_attitude(self.joint_angles_rad, self.imu.alpha_rad, v)
+            for axis, x, (lo, hi) in zip(AXES, t, self.limits_rad, strict=True):
+                if not lo <= x <= hi:
+                    raise _reject("SP", NakCode.RANGE, f"{axis} would need {x:.4f} rad, limits {lo}..{hi}")
+        if mode != self.mode:
+            self._enter(mode)
+        self._sp_tick = self.tick_count
+        m = MAX_JOINT_RATE_RAD_S
+        if mode == "JPOS":
+            self.theta_ref_rad = [min(hi, max(lo, x)) for x, (lo, hi) in zip(v, self.limits_rad, strict=True)]
+        elif mode in ("JVEL", "RATE"):
+            if not self._rate_active:
+                for pid in self._pos:
+                    pid.reset()
+            self._omega_sp = [max(-m, min(m, x)) for x in v]
+            self._rate_active = True
+        elif mode == "ATT":
+            self._alpha_d = v
+        else:
+            self._duty_sp = [round(x) for x in v]
+
+    def stop(self) -> None:
+        """Emergency stop: IDLE, motors off from this sample on (allowed during CAL)."""
+        self._enter("IDLE")
+
+    def get_gain(self, key: GainKey) -> Gain:
+        self._check_busy("GAIN?")
+        return self._gains[key]
+
+    def set_gain(self, key: GainKey, gain: Gain) -> None:
+        """Set one PID (live, in every mode); RANGE if a term is out of its range."""
+        self._check_busy("GAIN")
+        try:
+            gain.check()
+        except ValueError as exc:
+            raise _reject("GAIN", NakCode.RANGE, str(exc)) from None
+        self._gains[key] = gain
+        pids = self._pos if key.loop == "POS" else self._vel
+        pids[AXES.index(key.axis)].set_gain(key.direction == "P", gain)
+
+    def all_gains(self) -> dict[GainKey, Gain]:
+        return dict(self._gains)
+
+    def _apply_gains(self, gains: dict[GainKey, Gain]) -> None:
+        for key, gain in gains.items():
+            self._gains[key] = gain
+            pids = self._pos if key.loop == "POS" else self._vel
+            pids[AXES.index(key.axis)].set_gain(key.direction == "P", gain)
+
+    def save_gains(self) -> None:
+        self._check_busy("SAVE")
+        self.nv.write(self._gains)
+
+    def load_gains(self) -> None:
+        """Restore the stored set; with nothing stored, the factory set (clarification 12)."""
+        self._check_busy("LOAD")
+        stored = self.nv.read()
+        self._apply_gains(stored if stored is not None else factory_gains())
+
+    def default_gains(self) -> None:
+        self._check_busy("DEFAULTS")
+        self._apply_gains(factory_gains())
+
+    def set_telemetry_rate(self, hz: int) -> int:
+        """``$TRATE``; returns the rate used (nearest divisor of 100, ties to the lower)."""
+        self._check_busy("TRATE")
+        if isinstance(hz, bool) or not isinstance(hz, int):
+            raise _reject("TRATE", NakCode.FIELDS, "integer Hz needed")
+        if not 0 <= hz <= 100:
+            raise _reject("TRATE", NakCode.RANGE, "0..100 Hz")
+        self.trate_hz = nearest_trate(hz)
+        return self.trate_hz
+
+    def calibrate(self, on_done: Callable[[], None] | None = None) -> None:
+        """Start the ~1 s gyro bias calibration (IDLE and no base motion, else MODE)."""
+        self._check_busy("CAL")
+        if self.mode != "IDLE" or (self.sim is not None and self.sim.base_moving()):
+            raise _reject("CAL", NakCode.MODE, "needs IDLE and a still base")
+        self.imu.start_calibration(CAL_TICKS)
+        if on_done is not None:
+            self._cal_callbacks.append(on_done)
+
+    def get_limits(self, axis: str) -> tuple[float, float]:
+        self._check_busy("LIM?")
+        axis = str(axis).upper()
+        if axis not in AXES:
+            raise _reject("LIM?", NakCode.FIELDS, f"unknown axis {axis}")
+        return self.limits_rad[AXES.index(axis)]
+
+    def sim_base(self, axis: str, amplitude_rad: float, freq_hz: float) -> None:
+        """``$SIM,BASE``: base sine about one axis (simulator only)."""
+        if self.sim is None:
+            raise _reject("SIM", NakCode.UNSUPPORTED, "not a simulator")
+        self._check_busy("SIM")
+        axis = str(axis).upper()
+        if axis not in AXES:
+            raise _reject("SIM", NakCode.FIELDS, f"unknown axis {axis}")
+        if not 0.0 <= amplitude_rad <= 1.0 or (amplitude_rad > 0.0 and not 0.0 < freq_hz <= 10.0):
+            raise _reject("SIM", NakCode.RANGE, "0 <= amp <= 1 rad, 0 < hz <= 10")
+        self.sim.set_base_motion(axis, amplitude_rad, freq_hz if amplitude_rad > 0.0 else 0.0)
+
+    # ------------------------------------------------------------------ UART commands
+    def handle(self, type_: str, fields: Sequence[str]) -> tuple[str, tuple[str, ...]] | None:
+        """Answer one command frame; None when the reply is deferred (``CAL``, via ``outbox``)."""
+        handler = self._handlers.get(type_)
+        if handler is None:
+            return "NAK", (type_, NakCode.UNKNOWN.value)
+        try:
+            if self.imu.calibrating and type_ not in ("PING", "STOP"):
+                raise _reject(type_, NakCode.BUSY)
+            if any(len(f) > MAX_FIELD_CHARS for f in fields):
+                raise _reject(type_, NakCode.FIELDS)
+            return handler(tuple(fields))
+        except CommandRejected as exc:
+            return "NAK", (type_, exc.code)
+
+    @staticmethod
+    def _need(fields, n: int, command: str) -> None:
+        if len(fields) != n:
+            raise _reject(command, NakCode.FIELDS, f"{n} fields expected")
+
+    @staticmethod
+    def _num(text: str, command: str) -> float:
+        try:
+            return parse_number(text)
+        except ValueError:
+            raise _reject(command, NakCode.FIELDS, f"bad number {text!r}") from None
+
+    @staticmethod
+    def _key(fields, command: str) -> GainKey:
+        loop, axis, d = fields[0], fields[1], fields[2]
+        if loop not in LOOPS or axis not in AXES or d not in DIRECTIONS:
+            raise _reject(command, NakCode.FIELDS, "unknown loop, axis or direction")
+        return GainKey(loop, axis, d)
+
+    def _h_ping(self, f):
+        self._need(f, 0, "PING")
+        return "PONG", (str(PROTOCOL_VERSION), self.firmware_id)
+
+    def _h_mode(self, f):
+        self._need(f, 1, "MODE")
+        if f[0] not in MODES:
+            raise _reject("MODE", NakCode.FIELDS)
+        self.set_mode(f[0])
+        return "ACK", ("MODE",)
+
+    def _h_sp(self, f):
+        self._need(f, 4, "SP")
+        if f[0] not in SETPOINT_MODES:
+            raise _reject("SP", NakCode.FIELDS)
+        self.set_setpoint(f[0], [self._num(x, "SP") for x in f[1:]])
+        return "ACK", ("SP",)
+
+    def _h_gain(self, f):
+        self._need(f, 6, "GAIN")
+        key = self._key(f, "GAIN")
+        k, ti, td = (self._num(x, "GAIN") for x in f[3:])
+        self.set_gain(key, Gain(k, ti, td))
+        return "ACK", ("GAIN",)
+
+    def _h_gain_q(self, f):
+        self._need(f, 3, "GAIN?")
+        key = self._key(f, "GAIN?")
+        g = self.get_gain(key)
+        return "GAIN", (key.loop, key.axis, key.direction, *map(format_reply_number, (g.K, g.Ti_s, g.Td_s)))
+
+    def _h_lim(self, f):
+        self._need(f, 1, "LIM?")
+        if f[0] not in AXES:
+            raise _reject("LIM?", NakCode.FIELDS)
+        lo, hi = self.get_limits(f[0])
+        return "LIM", (f[0], format_reply_number(lo), format_reply_number(hi))
+
+    def _h_trate(self, f):
+        self._need(f, 1, "TRATE")
+        try:
+            hz = parse_int(f[0])
+        except ValueError:
+            raise _reject("TRATE", NakCode.FIELDS) from None
+        self.set_telemetry_rate(hz)
+        return "ACK", ("TRATE",)
+
+    def _h_cal(self, f):
+        self._need(f, 0, "CAL")
+        self.calibrate()
+        return None
+
+    def _h_save(self, f):
+        self._need(f, 0, "SAVE")
+        self.save_gains()
+        return "ACK", ("SAVE",)
+
+    def _h_load(self, f):
+        self._need(f, 0, "LOAD")
+        self.load_gains()
+        return "ACK", ("LOAD",)
+
+    def _h_defaults(self, f):
+        self._need(f, 0, "DEFAULTS")
+        self.default_gains()
+        return "ACK", ("DEFAULTS",)
+
+    def _h_stop(self, f):
+        self._need(f, 0, "STOP")
+        self.stop()
+        return "ACK", ("STOP",)
+
+    def _h_sim(self, f):
+        if self.sim is None:
+            raise _reject("SIM", NakCode.UNSUPPORTED)
+        if not f or f[0] != "BASE":
+            raise _reject("SIM", NakCode.FIELDS, "unknown SIM sub-command")
+        self._need(f, 4, "SIM")
+        if f[1] not in AXES:
+            raise _reject("SIM", NakCode.FIELDS)
+        self.sim_base(f[1], self._num(f[2], "SIM"), self._num(f[3], "SIM"))
+        return "ACK", ("SIM",)
+
+    # ------------------------------------------------------------------ telemetry
+    def telemetry_pair(self) -> bytes | None:
+        """``$T`` + ``$R`` of this tick when the ``$TRATE`` schedule says so, else None."""
+        hz = self.trate_hz
+        if hz == 0 or self.tick_count % (FS_HZ // hz):
+            return None
+        return self.encode_pair()
+
+    def encode_pair(self) -> bytes:
+        """``$T`` and ``$R`` frames of the present state (angles wrapped, rates saturated)."""
+        tk = self.tick_count
+        th = self.joint_angles_rad
+        om = self.joint_rates_rad_s
+        g = self.imu.rate_rad_s
+        a = self.imu.alpha_rad
+        d = self.motor_permille
+        tr = self.theta_ref_rad
+        wr = self.omega_ref_rad_s
+        s = RATE_SAT
+        pi, tau = math.pi, 2.0 * math.pi
+
+        def ang(x: float) -> int:
+            return round(((x + pi) % tau - pi) * 1e4)
+
+        def rate(x: float) -> int:
+            n = round(x * 1e4)
+            return s if n > s else -s if n < -s else n
+
+        t = (f"T,{tk},{ang(th[0])},{ang(th[1])},{ang(th[2])},{rate(om[0])},{rate(om[1])},{rate(om[2])},"
+             f"{rate(g[0])},{rate(g[1])},{rate(g[2])},{ang(a[0])},{ang(a[1])},{ang(a[2])},{d[0]},{d[1]},{d[2]}")
+        r = f"R,{tk},{ang(tr[0])},{ang(tr[1])},{ang(tr[2])},{rate(wr[0])},{rate(wr[1])},{rate(wr[2])}"
+        return encode_frame_unchecked(t) + encode_frame_unchecked(r)
+
+    def status_frame(self) -> bytes | None:
+        """``$S`` once a second (tick a multiple of 100), whatever ``$TRATE`` is."""
+        if self.tick_count % FS_HZ:
+            return None
+        return encode_frame_unchecked(
+            f"S,{self.tick_count},{self.mode},{int(self.motors_on)},{self.vbat_mv},{self.rx_bad & U32},"
+            f"{self.tx_drop & U32}")
+
+
+__all__ = [
+    "CAL_TICKS", "EXPIRY_TICKS", "FIRMWARE_ID", "Firmware", "MAX_JOINT_RATE_RAD_S", "NvStore", "factory_gains",
+    "format_reply_number", "nearest_trate", "seed_simulation_gains", "wrap",
+]

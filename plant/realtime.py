@@ -1,0 +1,115 @@
+"""Advance a ``SimulatedGimbal`` by wall clock x speed on a thread (GUI, ``kardan sim``).
+
+The device itself has no clock; this runner converts elapsed monotonic time into control
+ticks.  When the CPU cannot keep up (speed too high) it runs flat out and, once more than
+``MAX_LAG_TICKS`` behind, forgets the missed time instead of spiralling; ``lagged_ticks``
+counts what was skipped.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+TICK_S = 0.01
+#: how far behind the runner may fall before it gives the time up
+MAX_LAG_TICKS = 25
+#: ticks run in one go while catching up, so other threads get the device lock
+BATCH_TICKS = 5
+
+
+class RealtimeRunner:
+    """A daemon thread calling ``device.advance_ticks`` in step with the wall clock.
+
+    Parameters
+    ----------
+    device
+        Anything with ``advance_ticks(n)``.
+    speed
+        Device seconds per wall-clock second (1.0 = real time; 10 = ten times faster).
+    on_error
+        Called with the exception if a tick raises; the runner then stops.
+    """
+
+    def __init__(self, device, speed: float = 1.0, on_error=None) -> None:
+        if not speed > 0.0:
+            raise ValueError(f"speed must be > 0, got {speed}")
+        self.device = device
+        self._speed = float(speed)
+        self.on_error = on_error
+        self.lagged_ticks = 0
+        self.ticks_run = 0
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._paused = threading.Event()
+        self._rebase = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def speed(self) -> float:
+        return self._speed
+
+    @speed.setter
+    def speed(self, value: float) -> None:
+        if not value > 0.0:
+            raise ValueError(f"speed must be > 0, got {value}")
+        self._speed = float(value)
+        self._rebase.set()
+
+    @property
+    def paused(self) -> bool:
+        return self._paused.is_set()
+
+    def pause(self) -> None:
+        self._paused.set()
+
+    def resume(self) -> None:
+        self._paused.clear()
+        self._rebase.set()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> RealtimeRunner:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="kardan-sim-realtime", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        done = 0
+        while not self._stop.is_set():
+            if self._rebase.is_set() or self._paused.is_set():
+                self._rebase.clear()
+                if self._paused.is_set():
+                    self._stop.wait(0.02)
+                t0 = time.monotonic()
+                done = 0
+                continue
+            target = int((time.monotonic() - t0) * self._speed / TICK_S)
+            behind = target - done
+            if behind <= 0:
+                wait_s = (done + 1) * TICK_S / self._speed - (time.monotonic() - t0)
+                self._stop.wait(max(0.0, min(wait_s, 0.05)))
+                continue
+            if behind > MAX_LAG_TICKS:
+                self.lagged_ticks += behind - BATCH_TICKS
+                done = target - BATCH_TICKS
+                behind = BATCH_TICKS
+            n = min(behind, BATCH_TICKS)
+            try:
+                self.device.advance_ticks(n)
+            except BaseException as exc:  # report, then stop: a dead runner must be visible
+                self.error = exc
+                if self.on_error is not None:
+                    self.on_error(exc)
+                return
+            done += n
+            self.ticks_run += n
