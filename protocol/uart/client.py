@@ -1,0 +1,463 @@
+"""``UartClient``: the :class:`protocol.client.GimbalClient` over the UART protocol v1.
+
+Threads
+    One reader thread reads the transport, decodes frames and calls the listeners (on
+    that thread, never the caller's).  Commands block the calling thread; one command is
+    in flight at a time (a lock), as the spec requires.  ``raw`` ``tx`` events are queued
+    and emitted by the reader too, before the reply they caused.
+
+Request/reply
+    A command of TYPE X is answered by ``$ACK,X``, ``$NAK,X,<CODE>`` or its data reply
+    (``PING`` -> ``PONG``; ``GAIN?`` -> ``GAIN`` with the same loop/axis/direction;
+    ``LIM?`` -> ``LIM`` with the same axis).  Each attempt waits ``timeout_s`` (200 ms);
+    an unanswered command is sent again up to ``retries`` (3) more times, then
+    :class:`ReplyTimeout`.  ``$CAL`` waits up to 2 s and is never retried
+    (clarification 1).  A NAK raises :class:`CommandRejected` (``Unsupported`` for
+    ``UNSUPPORTED``).  Without sequence numbers a very late reply to a retried command can
+    only be matched to a later command of the same TYPE; replies that match nothing are
+    ignored (counted in ``stats()["rx_unmatched"]``).
+
+Ticks
+    Telemetry ticks are unsigned 32-bit and wrap; the client unwraps them
+    (:func:`protocol.uart.codec.unwrap_u32`) and emits samples whose ``tick`` is the
+    unwrapped value.  ``last_tick`` is the newest tick of any ``$T``/``$R``/``$S``.
+
+Lock-step handshake (``wait_ticks`` on an in-process simulator)
+    If the transport has ``advance_ticks(n)``, ``wait_ticks(n)`` calls it (the device runs
+    n ticks synchronously and queues its output for ``read``), then waits until the
+    reader has decoded and delivered every byte produced so far.  It knows "every byte"
+    from the transport, which must offer one of:
+
+    * ``produced_bytes() -> int`` (preferred): total bytes ever made readable on this
+      transport.  The client returns once its own count of bytes read *and processed*
+      reaches that number.  Exact, no wall-clock waits.
+    * ``pending_bytes() -> int``: bytes made readable but not yet returned by ``read``.
+      The client waits until it is 0 and then for one more reader cycle to finish, so
+      that a chunk already taken by ``read`` is processed too; ``read`` should therefore
+      return promptly (a short ``timeout_s`` is passed: ``lockstep_read_timeout_s``).
+
+    Without ``advance_ticks`` it waits for telemetry ticks with a wall-clock timeout.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from protocol.client import GimbalClient
+from protocol.errors import CommandRejected, LinkError, LinkLost, ProtocolError, ReplyTimeout, Unsupported
+from protocol.types import (
+    AXES,
+    MODES,
+    SETPOINT_MODES,
+    DeviceInfo,
+    Gain,
+    GainKey,
+    ReferenceSample,
+    StatusSample,
+    TelemetrySample,
+)
+from protocol.uart import messages as msg
+from protocol.uart.codec import unwrap_u32
+from protocol.uart.framing import FrameDecoder
+
+log = logging.getLogger(__name__)
+
+CAL_TIMEOUT_S = 2.0
+READ_CHUNK_BYTES = 4096
+
+
+class _Pending:
+    """The command in flight: what answers it and where the answer goes."""
+
+    __slots__ = ("type", "match", "done", "reply", "error", "on_ack")
+
+    def __init__(self, type_: str, match: Callable[[Any], bool], on_ack: tuple[str, Any] | None) -> None:
+        self.type = type_
+        self.match = match
+        self.done = threading.Event()
+        self.reply: Any = None
+        self.error: BaseException | None = None
+        self.on_ack = on_ack
+
+
+class UartClient(GimbalClient):
+    """GimbalClient over a byte :class:`protocol.links.Transport` speaking uart-v1.
+
+    Parameters
+    ----------
+    transport
+        An open transport; the client owns it from now on (``close()`` closes it).
+    timeout_s
+        Reply timeout of one attempt (spec: 200 ms).
+    retries
+        Extra attempts of an unanswered command (spec: up to 3).
+    read_timeout_s
+        How long one ``read`` may block; bounds how fast ``close()`` returns.
+    """
+
+    protocol_name = "uart"
+
+    def __init__(
+        self,
+        transport,
+        *,
+        timeout_s: float = 0.2,
+        retries: int = 3,
+        read_timeout_s: float = 0.05,
+        lockstep_read_timeout_s: float = 0.002,
+        name: str | None = None,
+    ) -> None:
+        super().__init__()
+        self.transport = transport
+        self.name = name or getattr(transport, "name", "uart")
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self._lockstep = hasattr(transport, "advance_ticks")
+        self._read_timeout_s = lockstep_read_timeout_s if self._lockstep else read_timeout_s
+        self._decoder = FrameDecoder(on_drop=self._on_drop)
+        self._cmd_lock = threading.Lock()
+        self._state = threading.Condition()  # guards the fields below and wakes waiters
+        self._pending: _Pending | None = None
+        self._tx_events: collections.deque[tuple[str, bytes, float]] = collections.deque()
+        self._last_tick: int | None = None
+        self._rx_done_bytes = 0
+        self._reader_cycles = 0
+        self._connected = True
+        self._closing = False
+        self._lost_reason: str | None = None
+        self.last_status: StatusSample | None = None
+        self._counts = dict.fromkeys(
+            ("rx_bytes", "rx_frames", "rx_bad", "rx_unmatched", "tx_frames", "tx_bytes", "retries", "timeouts",
+             "naks"), 0)
+        self._reader = threading.Thread(target=self._run, name=f"uart-reader:{self.name}", daemon=True)
+        self._reader.start()
+
+    # -- lifecycle ------------------------------------------------------------------------
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    def close(self) -> None:
+        """Stop the reader and close the transport; no ``link_lost`` event."""
+        with self._state:
+            if self._closing:
+                return
+            self._closing = True
+            self._connected = False
+            self._fail_pending(LinkLost(f"link {self.name} closed"))
+        try:
+            self.transport.close()
+        finally:
+            if threading.current_thread() is not self._reader:
+                self._reader.join(timeout=2.0)
+
+    def __enter__(self) -> UartClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- counters -------------------------------------------------------------------------
+    def stats(self) -> dict[str, int]:
+        """Counters for the GUI: rx_bytes, rx_frames, rx_bad (dropped + undecodable),
+        rx_unmatched, tx_frames, tx_bytes, retries, timeouts, naks, and the decoder's
+        drop reasons (``drop_checksum`` ...)."""
+        with self._state:
+            out = dict(self._counts)
+        d = self._decoder
+        out.update(drop_checksum=d.dropped_checksum, drop_too_long=d.dropped_too_long,
+                   drop_truncated=d.dropped_truncated, drop_grammar=d.dropped_grammar)
+        return out
+
+    @property
+    def last_tick(self) -> int | None:
+        return self._last_tick
+
+    # -- reader thread ----------------------------------------------------------------------
+    def _on_drop(self, reason: str, raw: bytes) -> None:
+        self._counts["rx_bad"] += 1
+        self._emit("bad_frame", f"{reason}: {raw[:40]!r}")
+
+    def _flush_tx_events(self) -> None:
+        while self._tx_events:
+            try:
+                direction, data, t = self._tx_events.popleft()
+            except IndexError:
+                break
+            self._emit("raw", (direction, data, t))
+
+    def _run(self) -> None:
+        transport = self.transport
+        try:
+            while not self._closing:
+                data = transport.read(READ_CHUNK_BYTES, self._read_timeout_s)
+                self._flush_tx_events()
+                if data:
+                    t = time.monotonic()
+                    self._counts["rx_bytes"] += len(data)
+                    for frame in self._decoder.feed(data):
+                        try:
+                            self._handle(frame, t)
+                        except Exception:  # never let one frame kill the reader
+                            log.exception("handling %r failed", frame.raw)
+                with self._state:
+                    self._rx_done_bytes += len(data)
+                    self._reader_cycles += 1
+                    self._state.notify_all()
+        except (LinkError, OSError) as exc:
+            self._link_lost(str(exc) or type(exc).__name__)
+        except Exception as exc:  # pragma: no cover - a bug; still tell the app the link is dead
+            log.exception("UART reader crashed")
+            self._link_lost(f"reader crashed: {exc}")
+
+    def _link_lost(self, reason: str) -> None:
+        with self._state:
+            if self._closing or self._lost_reason is not None:
+                return
+            self._lost_reason = reason
+            self._connected = False
+            self._fail_pending(LinkLost(reason))
+            self._state.notify_all()
+        self._flush_tx_events()
+        self._emit("link_lost", reason)
+
+    def _fail_pending(self, exc: BaseException) -> None:
+        pending = self._pending
+        if pending is not None and not pending.done.is_set():
+            pending.error = exc
+            pending.done.set()
+
+    def _set_tick(self, raw_tick: int) -> int:
+        tick = unwrap_u32(self._last_tick, raw_tick)
+        if self._last_tick is None or tick > self._last_tick:
+            self._last_tick = tick
+        return tick
+
+    def _handle(self, frame, t: float) -> None:
+        self._counts["rx_frames"] += 1
+        self._emit("raw", ("rx", frame.raw, t))
+        try:
+            message = msg.decode_reply(frame)
+        except ProtocolError as exc:
+            self._counts["rx_bad"] += 1
+            self._emit("bad_frame", str(exc))
+            return
+        kind = type(message)
+        if kind is TelemetrySample:
+            tick = self._set_tick(message.tick)
+            if tick != message.tick:
+                message = TelemetrySample(tick, message.theta_rad, message.omega_rad_s, message.gyro_rad_s,
+                                          message.attitude_rad, message.motor_permille)
+            self._emit("telemetry", message)
+        elif kind is ReferenceSample:
+            tick = self._set_tick(message.tick)
+            if tick != message.tick:
+                message = ReferenceSample(tick, message.theta_ref_rad, message.omega_ref_rad_s)
+            self._emit("reference", message)
+        elif kind is StatusSample:
+            tick = self._set_tick(message.tick)
+            if tick != message.tick:
+                message = StatusSample(tick, message.mode, message.motors_on, message.vbat_v, message.rx_bad,
+                                       message.tx_drop)
+            self.last_status = message
+            self._emit("status", message)
+        else:
+            if kind is msg.GainReply:
+                self._emit("gain", (message.key, message.gain))
+            self._match_reply(message)
+
+    def _match_reply(self, message) -> None:
+        with self._state:
+            pending = self._pending
+            if pending is None or pending.done.is_set():
+                matched = None
+            elif isinstance(message, msg.Nak) and message.command == pending.type:
+                matched = pending
+                pending.error = (Unsupported(message.command) if message.code == "UNSUPPORTED"
+                                 else CommandRejected(message.command, message.code))
+                self._counts["naks"] += 1
+            elif pending.match(message):
+                matched = pending
+                pending.reply = message
+            else:
+                matched = None
+            if matched is None:
+                self._counts["rx_unmatched"] += 1
+                return
+        if matched.error is None and matched.on_ack is not None:
+            self._emit(*matched.on_ack)
+        matched.done.set()
+
+    # -- request/reply ----------------------------------------------------------------------
+    def _request(self, command: msg.Command, match: Callable[[Any], bool], *, timeout_s: float | None = None,
+                 retries: int | None = None, on_ack: tuple[str, Any] | None = None):
+        raw = command.encode()
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        retries = self.retries if retries is None else retries
+        with self._cmd_lock:
+            if not self._connected:
+                raise LinkLost(self._lost_reason or f"link {self.name} is closed")
+            pending = _Pending(command.TYPE, match, on_ack)
+            with self._state:
+                self._pending = pending
+            try:
+                for attempt in range(retries + 1):
+                    if attempt:
+                        with self._state:
+                            self._counts["retries"] += 1
+                    self._tx_events.append(("tx", raw, time.monotonic()))
+                    self.transport.write(raw)
+                    with self._state:
+                        self._counts["tx_frames"] += 1
+                        self._counts["tx_bytes"] += len(raw)
+                    if pending.done.wait(timeout_s):
+                        break
+                    with self._state:
+                        self._counts["timeouts"] += 1
+                else:
+                    raise ReplyTimeout(
+                        f"no reply to ${command.TYPE} from {self.name} within {timeout_s * 1000:.0f} ms"
+                        + (f" after {retries} retries" if retries else ""))
+            except LinkError as exc:
+                if not isinstance(exc, LinkLost):
+                    raise
+                self._link_lost(str(exc))
+                raise
+            finally:
+                with self._state:
+                    self._pending = None
+            if pending.error is not None:
+                raise pending.error
+            return pending.reply
+
+    def _ack(self, command: msg.Command, **kw):
+        t = command.TYPE
+        return self._request(command, lambda m: isinstance(m, msg.Ack) and m.command == t, **kw)
+
+    # -- commands ---------------------------------------------------------------------------
+    def ping(self) -> DeviceInfo:
+        pong = self._request(msg.Ping(), lambda m: isinstance(m, msg.Pong))
+        return DeviceInfo(pong.protocol_version, pong.firmware_id)
+
+    def set_mode(self, mode: str) -> None:
+        mode = mode.upper()
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r}: one of {', '.join(MODES)}")
+        self._ack(msg.Mode(mode))
+
+    def set_setpoint(self, mode: str, values: Sequence[float]) -> None:
+        mode = mode.upper()
+        if mode not in SETPOINT_MODES:
+            raise ValueError(f"setpoint mode {mode!r}: one of {', '.join(SETPOINT_MODES)}")
+        vals = tuple(float(v) for v in values)
+        if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"a setpoint needs 3 finite values (yaw, roll, pitch), got {values!r}")
+        if mode == "DUTY" and any(abs(v) > 1000 for v in vals):
+            raise ValueError("DUTY values are permille: -1000..1000")
+        self._ack(msg.Setpoint(mode, vals))
+
+    def stop(self) -> None:
+        self._ack(msg.Stop())
+
+    def get_gain(self, key: GainKey) -> Gain:
+        reply = self._request(msg.GainQuery(key), lambda m: isinstance(m, msg.GainReply) and m.key == key)
+        return reply.gain
+
+    def set_gain(self, key: GainKey, gain: Gain) -> None:
+        try:
+            gain.check()
+        except ValueError as exc:
+            raise ValueError(f"gain {key}: {exc}; not sent") from None
+        self._ack(msg.GainSet(key, gain), on_ack=("gain", (key, gain)))
+
+    def save_gains(self) -> None:
+        self._ack(msg.Save())
+
+    def load_gains(self) -> None:
+        self._ack(msg.Load())
+
+    def default_gains(self) -> None:
+        self._ack(msg.Defaults())
+
+    def set_telemetry_rate(self, hz: int) -> None:
+        if int(hz) != hz or not 0 <= hz <= 100:
+            raise ValueError(f"telemetry rate {hz!r}: an integer 0..100 Hz")
+        self._ack(msg.TRate(int(hz)))
+
+    def calibrate(self) -> None:
+        """Gyro bias calibration: the gimbal must be still, in IDLE; waits up to 2 s, no retry."""
+        self._ack(msg.Cal(), timeout_s=max(CAL_TIMEOUT_S, self.timeout_s), retries=0)
+
+    def get_limits(self, axis: str) -> tuple[float, float]:
+        axis = _axis(axis)
+        reply = self._request(msg.LimQuery(axis), lambda m: isinstance(m, msg.LimReply) and m.axis == axis)
+        return (reply.min_rad, reply.max_rad)
+
+    def sim_base(self, axis: str, amplitude_rad: float, freq_hz: float) -> None:
+        axis = _axis(axis)
+        if not (0.0 <= amplitude_rad <= msg.SIM_BASE_MAX_AMP_RAD and 0.0 < freq_hz <= msg.SIM_BASE_MAX_FREQ_HZ):
+            raise ValueError("base motion: amplitude 0..1 rad and frequency 0 < hz <= 10")
+        self._ack(msg.SimBase(axis, float(amplitude_rad), float(freq_hz)))
+
+    # -- device time ---------------------------------------------------------------------------
+    def wait_ticks(self, n: int, timeout_s: float = 10.0) -> int:
+        """Wait until the device is ``n`` ticks further (see the module docstring)."""
+        if n < 0:
+            raise ValueError("n must be >= 0")
+        if not self._connected:
+            raise LinkLost(self._lost_reason or f"link {self.name} is closed")
+        if self._lockstep:
+            self.transport.advance_ticks(n)
+            self._drain(timeout_s)
+            return self._last_tick if self._last_tick is not None else 0
+        deadline = time.monotonic() + timeout_s
+        with self._state:
+            while self._last_tick is None:  # the first tick tells where "now" is
+                self._wait_state(deadline, "first telemetry tick")
+            target = self._last_tick + n
+            while self._last_tick < target:
+                self._wait_state(deadline, f"tick {target}")
+            return self._last_tick
+
+    def _wait_state(self, deadline: float, what: str) -> None:
+        """One wait on the state condition (held by the caller) until ``deadline``."""
+        if not self._connected:
+            raise LinkLost(self._lost_reason or f"link {self.name} is closed")
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise ReplyTimeout(f"no {what} from {self.name}")
+        self._state.wait(remaining)
+
+    def _drain(self, timeout_s: float) -> None:
+        """Return once every byte the lock-step transport produced has been delivered."""
+        deadline = time.monotonic() + timeout_s
+        transport = self.transport
+        produced = getattr(transport, "produced_bytes", None)
+        with self._state:
+            if produced is not None:
+                target = produced()
+                while self._rx_done_bytes < target:
+                    self._wait_state(deadline, "telemetry of the granted ticks")
+                return
+            pending = getattr(transport, "pending_bytes", None)
+            if pending is None:
+                raise TypeError("a transport with advance_ticks() needs produced_bytes() or pending_bytes()")
+            while pending() > 0:
+                self._wait_state(deadline, "telemetry of the granted ticks")
+            # A chunk may have been taken by read() but not processed yet: one more cycle.
+            cycle = self._reader_cycles
+            while self._reader_cycles <= cycle:
+                self._wait_state(deadline, "telemetry of the granted ticks")
+
+
+def _axis(axis: str) -> str:
+    name = axis.upper()
+    if name not in AXES:
+        raise ValueError(f"unknown axis {axis!r}: one of {', '.join(AXES)}")
+    return name

@@ -1,0 +1,100 @@
+"""Transports: pyserial URLs (loop, socket, pty) and the in-process pipe; vanished ports."""
+
+import os
+import socket
+import threading
+import time
+import tty
+
+import pytest
+
+from protocol.errors import LinkError, LinkLost
+from protocol.links import Transport, open_serial_transport, pipe_pair
+from protocol.uart import messages as m
+from protocol.uart.client import UartClient
+
+
+def read_until(t, n, timeout_s=2.0):
+    out = b""
+    deadline = time.monotonic() + timeout_s
+    while len(out) < n and time.monotonic() < deadline:
+        out += t.read(4096, 0.05)
+    return out
+
+
+def test_missing_device_is_one_line_link_error():
+    with pytest.raises(LinkError) as info:
+        open_serial_transport("/dev/does-not-exist-kardan", 921600)
+    text = str(info.value)
+    assert "/dev/does-not-exist-kardan" in text and "\n" not in text
+    assert not isinstance(info.value, LinkLost)
+
+
+@pytest.mark.parametrize("url", ["nope://x", "", "socket://127.0.0.1:1"])
+def test_bad_urls_are_link_errors(url):
+    with pytest.raises(LinkError):
+        open_serial_transport(url, 115200)
+
+
+def test_loop_url_echoes():
+    t = open_serial_transport("loop://", 921600)
+    assert isinstance(t, Transport)
+    t.write(b"$PING*10\r\n")
+    assert read_until(t, 10) == b"$PING*10\r\n"
+    assert t.read(10, 0.01) == b""
+    t.close()
+    t.close()  # idempotent
+    with pytest.raises(LinkLost):
+        t.write(b"x")
+
+
+def test_pty_closed_by_device_is_link_lost():
+    master, slave = os.openpty()
+    tty.setraw(slave)  # clarification 17: the device side sets raw mode
+    tty.setraw(master)
+    t = open_serial_transport(os.ttyname(slave), 921600)
+    os.write(master, b"$PONG,1,x*00\r\n")
+    assert read_until(t, 14).startswith(b"$PONG")
+    os.close(master)
+    with pytest.raises(LinkLost):
+        for _ in range(50):
+            t.read(100, 0.02)
+    t.close()
+    os.close(slave)
+
+
+def test_socket_reset_is_link_lost_and_client_reports_once():
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    conns = []
+    threading.Thread(target=lambda: conns.append(server.accept()[0]), daemon=True).start()
+    client = UartClient(open_serial_transport(f"socket://127.0.0.1:{port}", 921600))
+    lost = []
+    client.add_listener(lambda e, p: lost.append(p) if e == "link_lost" else None)
+    deadline = time.monotonic() + 2
+    while not conns and time.monotonic() < deadline:
+        time.sleep(0.01)
+    conns[0].sendall(m.encode_pong("tcp"))
+    conns[0].close()
+    server.close()
+    deadline = time.monotonic() + 2
+    while not lost and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(lost) == 1 and not client.connected
+    client.close()
+
+
+def test_pipe_pair_both_ways_and_close():
+    a, b = pipe_pair()
+    a.write(b"hello")
+    assert b.read(3, 0.1) == b"hel" and b.read(10, 0.1) == b"lo"
+    b.write(b"x")
+    assert a.read(10, 0.1) == b"x"
+    assert a.read(10, 0.01) == b""
+    b.close()
+    with pytest.raises(LinkLost):
+        a.read(10, 0.01)
+    with pytest.raises(LinkLost):
+        a.write(b"y")
