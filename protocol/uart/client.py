@@ -28,9 +28,10 @@ Lock-step handshake (``wait_ticks`` on an in-process simulator)
     reader has decoded and delivered every byte produced so far.  It knows "every byte"
     from the transport, which must offer one of:
 
-    * ``produced_bytes() -> int`` (preferred): total bytes ever made readable on this
-      transport.  The client returns once its own count of bytes read *and processed*
-      reaches that number.  Exact, no wall-clock waits.
+    * ``produced_bytes() -> int`` (preferred), or an int attribute/property ``tx_total``
+      (what ``app.core.links.SimTransport`` offers): total bytes ever made readable on
+      this transport.  The client returns once its own count of bytes read *and
+      processed* reaches that number.  Exact, no wall-clock waits.
     * ``pending_bytes() -> int``: bytes made readable but not yet returned by ``read``.
       The client waits until it is 0 and then for one more reader cycle to finish, so
       that a chunk already taken by ``read`` is processed too; ``read`` should therefore
@@ -439,6 +440,9 @@ class UartClient(GimbalClient):
         deadline = time.monotonic() + timeout_s
         transport = self.transport
         produced = getattr(transport, "produced_bytes", None)
+        if produced is None and hasattr(transport, "tx_total"):
+            def produced() -> int:
+                return transport.tx_total
         with self._state:
             if produced is not None:
                 target = produced()
@@ -447,7 +451,8 @@ class UartClient(GimbalClient):
                 return
             pending = getattr(transport, "pending_bytes", None)
             if pending is None:
-                raise TypeError("a transport with advance_ticks() needs produced_bytes() or pending_bytes()")
+                raise TypeError("a transport with advance_ticks() needs produced_bytes(), tx_total or "
+                                "pending_bytes()")
             while pending() > 0:
                 self._wait_state(deadline, "telemetry of the granted ticks")
             # A chunk may have been taken by read() but not processed yet: one more cycle.
