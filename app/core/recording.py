@@ -549,8 +549,9 @@ R_COLUMNS: tuple[str, ...] = tuple(
     f"{q}_{a}_{u}" for q, u in (("theta_ref", "rad"), ("omega_ref", "rad_s")) for a in _AX
 )
 COLUMNS: tuple[str, ...] = ("t_s", "tick", "t_rx_s", *T_COLUMNS, *R_COLUMNS)
-_T_SCALE = np.array([1e-4] * 12 + [1.0] * 3)
-_R_SCALE = np.full(6, 1e-4)
+# Divisors, not LSB factors: n / 1e4 is the double nearest the decimal value, n * 1e-4 is not.
+_T_DIV = np.array([1e4] * 12 + [1.0] * 3)
+_R_DIV = np.full(6, 1e4)
 
 
 def unwrap_ticks(raw: np.ndarray) -> np.ndarray:
@@ -608,10 +609,10 @@ def decode_telemetry(session: Session) -> Telemetry:
     tick = unwrap_ticks(t_vals[:, 0])
     cols: dict[str, np.ndarray] = {}
     tick0 = int(tick[0]) if tick.size else 0
-    cols["t_s"] = (tick - tick0) * TICK_S
+    cols["t_s"] = (tick - tick0) / 100.0
     cols["tick"] = tick
     cols["t_rx_s"] = session.t_s[t_keep] - t0_mono
-    tv = t_vals[:, 1:] * _T_SCALE
+    tv = t_vals[:, 1:] / _T_DIV
     for j, name in enumerate(T_COLUMNS):
         cols[name] = tv[:, j]
     # $R rows join $T rows of the same tick (unwrapped next to the $T ticks).
@@ -627,7 +628,7 @@ def decode_telemetry(session: Session) -> Telemetry:
         at = np.searchsorted(tick[order], r_tick)
         at_c = np.clip(at, 0, tick.size - 1)
         hit = tick[order][at_c] == r_tick
-        rv[order[at_c[hit]]] = r_vals[hit, 1:] * _R_SCALE
+        rv[order[at_c[hit]]] = r_vals[hit, 1:] / _R_DIV
     for j, name in enumerate(R_COLUMNS):
         cols[name] = rv[:, j]
     telem = Telemetry(cols, {}, [], bad)

@@ -1,0 +1,269 @@
+"""Export a recorded session's decoded telemetry to CSV, MATLAB .mat, HDF5 or MCAP.
+
+Every format carries the same columns (:data:`app.core.recording.COLUMNS`, units in the
+names: ``t_s``, ``tick``, ``theta_pitch_rad``, ``omega_ref_yaw_rad_s``, ``motor_roll_permille``
+...) plus, where the format allows, the events (gain changes, test marks, commands and
+replies) and the ``$S`` status rows:
+
+=======  =====================================================================================
+csv      ``OUT`` one plain header row then numbers (PlotJuggler, spreadsheets); events in
+         ``OUT.events.csv``, status in ``OUT.status.csv`` (side files, same stem)
+mat      ``scipy.io.savemat`` v5: struct ``telemetry`` (one field per column), ``status``,
+         ``events_json`` (char rows), ``meta_json``; ``scipy.io.loadmat`` / Octave ``load``
+h5       groups ``telemetry`` and ``status`` (a dataset per column, ``unit`` attribute),
+         dataset ``events`` (JSON strings), file attribute ``meta_json``
+mcap     JSON-schema channels ``/kardan/telemetry``, ``/kardan/status``, ``/kardan/events``;
+         log time = device time (Foxglove, PlotJuggler)
+=======  =====================================================================================
+
+CSV numbers are written in fixed point with the telemetry's own resolution (1e-4 rad, 1
+permille, 10 ms ticks) by a vectorised formatter, so a 1 h session exports in about a
+second instead of the ~3 s that per-value ``%`` formatting takes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from app.core.recording import COLUMNS, R_COLUMNS, T_COLUMNS, Telemetry, decode_telemetry, open_session
+
+FORMATS = ("csv", "mat", "h5", "mcap")
+
+# decimals each column is written with in CSV (its resolution on the wire)
+_DECIMALS: dict[str, int] = {"t_s": 2, "tick": 0, "t_rx_s": 6}
+_DECIMALS.update({c: (0 if c.endswith("_permille") else 4) for c in (*T_COLUMNS, *R_COLUMNS)})
+
+
+def unit_of(column: str) -> str:
+    """The unit a column name ends with (``rad``, ``rad/s``, ``s``, ``permille``, ``1``)."""
+    if column == "tick":
+        return "1"
+    for suffix, unit in (("_rad_s", "rad/s"), ("_rad", "rad"), ("_permille", "permille"), ("_s", "s"),
+                         ("_v", "V")):
+        if column.endswith(suffix):
+            return unit
+    return "1"
+
+
+def load_telemetry(session_path: str | os.PathLike) -> Telemetry:
+    """Open a session and decode its telemetry (UART sessions).
+
+    Raises
+    ------
+    ValueError
+        The session is not a UART session (MAVLink decoding is not available yet).
+    """
+    session = open_session(session_path)
+    protocol = session.meta.get("protocol", "uart")
+    if protocol not in ("uart", "?", "replay"):
+        raise ValueError(f"{session_path}: export of {protocol} sessions is not supported yet (UART only)")
+    return decode_telemetry(session)
+
+
+def export_session(session_path: str | os.PathLike, fmt: str, out: str | os.PathLike) -> list[Path]:
+    """Write ``session_path`` as ``fmt`` to ``out``; return the files written.
+
+    Raises
+    ------
+    ValueError
+        Unknown format or an unsupported session.
+    OSError
+        The output cannot be written.
+    """
+    fmt = fmt.lower()
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    telem = load_telemetry(session_path)
+    out = Path(out)
+    if out.parent and not out.parent.exists():
+        raise OSError(f"output folder {out.parent} does not exist")
+    meta = {"source": str(session_path), "columns": {c: unit_of(c) for c in COLUMNS}}
+    writer = {"csv": write_csv, "mat": write_mat, "h5": write_h5, "mcap": write_mcap}[fmt]
+    return writer(telem, out, meta)
+
+
+# -- CSV -------------------------------------------------------------------------------------
+def format_fixed(values: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed-point text of ``values`` as a right-aligned uint8 matrix padded with 0 bytes.
+
+    Returns ``(chars[n, width], is_nan)``; NaN rows are all padding (an empty CSV field).
+    Rounds half away from zero to ``decimals`` (the values are exact multiples already).
+    """
+    x = np.asarray(values, dtype=float)
+    nan = ~np.isfinite(x)
+    scaled = np.where(nan, 0.0, x) * (10.0**decimals)
+    n = np.sign(scaled) * np.floor(np.abs(scaled) + 0.5)
+    a = np.abs(n).astype(np.int64)
+    neg = (n < 0) & ~nan
+    digits = max(decimals + 1, len(str(int(a.max()))) if a.size else 1)
+    width = digits + (1 if decimals else 0) + 1  # + '.' + sign
+    chars = np.zeros((x.size, width), np.uint8)
+    # number of digits of each value (at least decimals+1, for a leading "0.")
+    nd = np.maximum(decimals + 1, np.floor(np.log10(np.maximum(a, 1))).astype(np.int64) + 1)
+    col = width - 1
+    rem = a.copy()
+    for k in range(digits):
+        if decimals and k == decimals:
+            chars[:, col] = ord(".")
+            col -= 1
+        d = (rem % 10).astype(np.uint8) + ord("0")
+        chars[:, col] = np.where(k < nd, d, 0)
+        rem //= 10
+        col -= 1
+    # sign just left of the first digit
+    used = nd + (1 if decimals else 0)
+    rows = np.nonzero(neg)[0]
+    chars[rows, width - 1 - used[rows]] = ord("-")
+    chars[nan] = 0
+    return chars, nan
+
+
+def csv_text(telem: Telemetry, columns: tuple[str, ...] = COLUMNS) -> bytes:
+    """The CSV body (header row and one row per sample) as bytes."""
+    n = len(telem)
+    blocks = []
+    for i, name in enumerate(columns):
+        chars, _ = format_fixed(telem.columns[name], _DECIMALS.get(name, 6))
+        blocks.append(chars)
+        sep = np.full((n, 1), ord("\n") if i == len(columns) - 1 else ord(","), np.uint8)
+        blocks.append(sep)
+    mat = np.hstack(blocks) if n else np.zeros((0, 1), np.uint8)
+    body = mat[mat != 0].tobytes()
+    return (",".join(columns) + "\n").encode() + body
+
+
+def write_csv(telem: Telemetry, out: Path, meta: dict) -> list[Path]:
+    out.write_bytes(csv_text(telem))
+    events_path = out.with_name(out.stem + ".events.csv")
+    import csv
+
+    with open(events_path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["t_s", "t_mono_s", "type", "json"])
+        for ev in telem.events:
+            rest = {k: v for k, v in ev.items() if k not in ("t_s", "t_mono_s", "type")}
+            w.writerow([f"{ev['t_s']:.3f}", f"{ev['t_mono_s']:.6f}", ev.get("type", ""), json.dumps(rest)])
+    status_path = out.with_name(out.stem + ".status.csv")
+    with open(status_path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        names = ["t_s", "tick", "mode", "motors", "vbat_v", "rx_bad", "tx_drop"]
+        w.writerow(names)
+        for row in zip(*(telem.status[k].tolist() for k in names), strict=True):
+            w.writerow(row)
+    return [out, events_path, status_path]
+
+
+def read_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read an exported CSV back into columns (empty fields are NaN)."""
+    with open(path, encoding="ascii") as f:
+        header = f.readline().strip().split(",")
+        data = np.genfromtxt(f, delimiter=",", dtype=float, ndmin=2) if len(header) else None
+    if data is None or data.size == 0:
+        return {c: np.zeros(0) for c in header}
+    return {c: data[:, i] for i, c in enumerate(header)}
+
+
+# -- MAT -------------------------------------------------------------------------------------
+def write_mat(telem: Telemetry, out: Path, meta: dict) -> list[Path]:
+    import scipy.io
+
+    status = {k: (v.astype("U") if v.dtype.kind in "OU" else v) for k, v in telem.status.items()}
+    events = np.array([json.dumps(e) for e in telem.events] or [""], dtype=object)
+    scipy.io.savemat(
+        out,
+        {
+            "telemetry": {c: telem.columns[c].astype(float) for c in COLUMNS},
+            "status": status,
+            "events_json": events,
+            "meta_json": json.dumps(meta),
+        },
+        do_compression=True,
+        oned_as="column",
+    )
+    return [out]
+
+
+# -- HDF5 ------------------------------------------------------------------------------------
+def write_h5(telem: Telemetry, out: Path, meta: dict) -> list[Path]:
+    import h5py
+
+    with h5py.File(out, "w") as f:
+        f.attrs["meta_json"] = json.dumps(meta)
+        g = f.create_group("telemetry")
+        for c in COLUMNS:
+            ds = g.create_dataset(c, data=telem.columns[c], compression="gzip", compression_opts=1)
+            ds.attrs["unit"] = unit_of(c)
+        s = f.create_group("status")
+        for k, v in telem.status.items():
+            data = v.astype("S") if v.dtype.kind in "OU" else v
+            s.create_dataset(k, data=data)
+        str_t = h5py.string_dtype("utf-8")
+        f.create_dataset("events", data=np.array([json.dumps(e) for e in telem.events], dtype=object), dtype=str_t)
+    return [out]
+
+
+# -- MCAP ------------------------------------------------------------------------------------
+def _schema(properties: dict[str, str]) -> bytes:
+    return json.dumps(
+        {"type": "object", "properties": {k: {"type": t} for k, t in properties.items()}}
+    ).encode()
+
+
+def write_mcap(telem: Telemetry, out: Path, meta: dict) -> list[Path]:
+    from mcap.writer import Writer
+
+    ns = 1_000_000_000
+    with open(out, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="kardan")
+        tel_schema = w.register_schema(
+            name="kardan.Telemetry", encoding="jsonschema",
+            data=_schema({c: ("integer" if c == "tick" else "number") for c in COLUMNS}),
+        )
+        tel_ch = w.register_channel(topic="/kardan/telemetry", message_encoding="json", schema_id=tel_schema)
+        st_schema = w.register_schema(
+            name="kardan.Status", encoding="jsonschema",
+            data=_schema({"t_s": "number", "tick": "integer", "mode": "string", "motors": "integer",
+                          "vbat_v": "number", "rx_bad": "integer", "tx_drop": "integer"}),
+        )
+        st_ch = w.register_channel(topic="/kardan/status", message_encoding="json", schema_id=st_schema)
+        ev_schema = w.register_schema(
+            name="kardan.Event", encoding="jsonschema",
+            data=json.dumps({"type": "object", "properties": {"type": {"type": "string"},
+                                                               "t_s": {"type": "number"}}}).encode(),
+        )
+        ev_ch = w.register_channel(topic="/kardan/events", message_encoding="json", schema_id=ev_schema)
+        cols = [telem.columns[c].tolist() for c in COLUMNS]
+        names = list(COLUMNS)
+        for i, row in enumerate(zip(*cols, strict=True)):
+            msg = {k: (None if v != v else v) for k, v in zip(names, row, strict=True)}  # NaN -> null
+            t_ns = int(round(row[0] * ns))
+            w.add_message(tel_ch, log_time=t_ns, publish_time=t_ns, data=json.dumps(msg).encode(), sequence=i)
+        status_names = list(telem.status)
+        for row in zip(*(telem.status[k].tolist() for k in status_names), strict=True):
+            msg = dict(zip(status_names, row, strict=True))
+            t_ns = max(0, int(round(msg["t_s"] * ns)))
+            w.add_message(st_ch, log_time=t_ns, publish_time=t_ns, data=json.dumps(msg).encode())
+        for ev in telem.events:
+            t_ns = max(0, int(round(ev["t_s"] * ns)))
+            w.add_message(ev_ch, log_time=t_ns, publish_time=t_ns, data=json.dumps(ev).encode())
+        w.add_metadata("kardan", {"meta_json": json.dumps(meta)})
+        w.finish()
+    return [out]
+
+
+def read_mcap_telemetry(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read ``/kardan/telemetry`` of an exported MCAP back into columns (checks the export)."""
+    from mcap.reader import make_reader
+
+    rows = []
+    with open(path, "rb") as f:
+        for _sch, _chan, message in make_reader(f).iter_messages(topics=["/kardan/telemetry"]):
+            rows.append(json.loads(message.data))
+    if not rows:
+        return {c: np.zeros(0) for c in COLUMNS}
+    return {c: np.array([np.nan if r[c] is None else r[c] for r in rows], float) for c in rows[0]}
