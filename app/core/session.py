@@ -91,10 +91,14 @@ class SessionStats:
 
 
 class _Task:
-    __slots__ = ("name", "fn", "coalesce")
+    __slots__ = ("name", "fn", "coalesce", "on_fail")
 
-    def __init__(self, name: str, fn: Callable, coalesce: str | None) -> None:
-        self.name, self.fn, self.coalesce = name, fn, coalesce
+    def __init__(self, name: str, fn: Callable, coalesce: str | None, on_fail: Callable | None) -> None:
+        self.name, self.fn, self.coalesce, self.on_fail = name, fn, coalesce, on_fail
+
+    def fail(self, reason: str) -> None:
+        if self.on_fail is not None:
+            self.on_fail(reason)
 
 
 class Session:
@@ -170,19 +174,22 @@ class Session:
         self._emit("state", (state, detail))
 
     # -- worker -----------------------------------------------------------------------
-    def submit(self, name: str, fn: Callable, *, coalesce: str | None = None, front: bool = False) -> None:
+    def submit(self, name: str, fn: Callable, *, coalesce: str | None = None, front: bool = False,
+               on_fail: Callable[[str], None] | None = None) -> None:
         """Queue ``fn(client)`` for the worker; never blocks.
 
         ``coalesce``: a queued task with the same key is replaced (a new setpoint makes an
         older unsent one pointless).  ``front``: run before everything queued.
+        ``on_fail(reason)``: called if the task fails or is dropped unsent.
         """
-        task = _Task(name, fn, coalesce)
+        task = _Task(name, fn, coalesce, on_fail)
         with self._cv:
             if coalesce is not None:
                 for i, queued in enumerate(self._queue):
                     if queued.coalesce == coalesce:
                         self._queue[i] = task
                         self._cv.notify()
+                        queued.fail("superseded")
                         return
             if front:
                 self._queue.appendleft(task)
@@ -205,6 +212,7 @@ class Session:
             self._execute(task)
 
     def _execute(self, task: _Task) -> None:
+        reason = None
         try:
             if task.name.startswith("_"):   # internal tasks manage the client themselves
                 task.fn()
@@ -215,18 +223,31 @@ class Session:
             task.fn(client)
             self._emit("done", task.name)
         except CommandRejected as exc:
-            self._emit("error", f"{task.name}: rejected by the device: {exc.code}"
-                       + (f" ({exc.detail})" if exc.detail else ""))
+            reason = f"NAK {exc.code}" + (f" ({exc.detail})" if exc.detail else "")
+            self._emit("error", f"{task.name}: rejected by the device: {reason}")
         except ReplyTimeout:
+            reason = "no reply (timeout)"
             self._emit("error", f"{task.name}: no reply from the device (timeout)")
         except LinkLost as exc:
-            self._emit("error", f"{task.name}: link lost: {exc}")
+            reason = f"link lost: {exc}"
+            self._emit("error", f"{task.name}: {reason}")
             self._on_link_lost(str(exc))
         except (LinkError, ProtocolError, OSError, ValueError, TypeError) as exc:
-            self._emit("error", f"{task.name}: {exc}")
+            reason = str(exc) or type(exc).__name__
+            self._emit("error", f"{task.name}: {reason}")
         except Exception as exc:  # last resort: the worker must survive anything
             log.exception("command %s failed", task.name)
-            self._emit("error", f"{task.name}: {type(exc).__name__}: {exc}")
+            reason = f"{type(exc).__name__}: {exc}"
+            self._emit("error", f"{task.name}: {reason}")
+        if reason is not None:
+            task.fail(reason)
+
+    def _drop_queued(self, keep=lambda task: False, reason: str = "dropped") -> None:
+        with self._cv:
+            dropped = [t for t in self._queue if not keep(t)]
+            self._queue = collections.deque(t for t in self._queue if keep(t))
+        for task in dropped:
+            task.fail(reason)
 
     # -- connection ---------------------------------------------------------------------
     def connect(self) -> None:
@@ -239,8 +260,7 @@ class Session:
         """Close the link; queued commands are dropped."""
         self._wanted = False
         self._wake.set()
-        with self._cv:
-            self._queue.clear()
+        self._drop_queued(reason="not sent: disconnected")
         self.submit("_disconnect", self._close_client)
 
     def close(self, timeout_s: float = 3.0) -> None:
@@ -366,8 +386,7 @@ class Session:
 
     def stop(self) -> None:
         """Emergency stop: jumps the queue and drops unsent setpoints."""
-        with self._cv:
-            self._queue = collections.deque(t for t in self._queue if t.coalesce != "setpoint")
+        self._drop_queued(keep=lambda t: t.coalesce != "setpoint", reason="not sent: STOP")
         self.submit("STOP", lambda c: c.stop(), front=True)
 
     def set_telemetry_rate(self, hz: int) -> None:
@@ -385,28 +404,17 @@ class Session:
     # -- gains ------------------------------------------------------------------------------
     def set_gain(self, key: GainKey, gain: Gain) -> None:
         """Send one gain set (and its mirror under the both-directions lock), then read it back."""
-        for target in self.gains.edit_targets(key):
-            self.gains.mark_pending(target, gain)
-            self.submit(f"GAIN {target}", lambda c, k=target: self._send_gain(c, k, gain))
+        self.apply_gain_set({target: gain for target in self.gains.edit_targets(key)})
 
     def apply_gain_set(self, gains: dict[GainKey, Gain]) -> None:
         """Send a whole set (loaded from a file), key by key."""
         for key, gain in sorted(gains.items()):
             self.gains.mark_pending(key, gain)
-            self.submit(f"GAIN {key}", lambda c, k=key, g=gain: self._send_gain(c, k, g))
+            self.submit(f"GAIN {key}", lambda c, k=key, g=gain: self._send_gain(c, k, g),
+                        on_fail=lambda reason, k=key, g=gain: self.gains.reject(k, g, reason))
 
     def _send_gain(self, client, key: GainKey, gain: Gain) -> None:
-        try:
-            client.set_gain(key, gain)
-        except CommandRejected as exc:
-            self.gains.reject(key, gain, exc.code + (f" ({exc.detail})" if exc.detail else ""))
-            raise
-        except ReplyTimeout:
-            self.gains.reject(key, gain, "no reply (timeout)")
-            raise
-        except Exception as exc:
-            self.gains.reject(key, gain, str(exc) or type(exc).__name__)
-            raise
+        client.set_gain(key, gain)
         # "confirmed" means read back, not merely ACKed
         self.gains.confirm(key, client.get_gain(key))
 

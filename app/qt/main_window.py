@@ -129,6 +129,10 @@ class MainWindow(QMainWindow):
             self._add_dock(title, panel, tab_with="Gains")
         if "3D view" in self.docks:
             self.docks["3D view"].raise_()
+        order = [d for d in ("Setpoints", "Gains", "3D view") if d in self.docks]
+        sizes = {"Setpoints": 250, "Gains": 400, "3D view": 220}
+        self.resizeDocks([self.docks[d] for d in order], [sizes[d] for d in order], Qt.Orientation.Vertical)
+        self.resizeDocks([self.docks["Gains"]], [470], Qt.Orientation.Horizontal)
 
     # -- actions -----------------------------------------------------------------------
     def stop(self) -> None:

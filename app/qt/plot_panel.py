@@ -158,6 +158,7 @@ class PlotPanel(QWidget):
                 plot.showGrid(x=True, y=True, alpha=0.25)
                 plot.getAxis("left").setLabel(f"{axis.lower()} {title} [{unit}]")
                 plot.getAxis("left").setWidth(58)
+                plot.getAxis("left").enableAutoSIPrefix(False)  # "(x0.001)" on a deg axis misleads
                 plot.setMenuEnabled(False)
                 plot.hideButtons()
                 if row == 0:

@@ -192,7 +192,6 @@ class SetpointPanel(QWidget):
         layout.addLayout(top)
         layout.addLayout(grid)
         layout.addWidget(self.pad)
-        layout.addStretch(1)
 
     # -- units ---------------------------------------------------------------------------
     def _set_units(self, mode: str) -> None:

@@ -1,0 +1,116 @@
+"""A "3D" view of the gimbal pose: the three bodies and the camera axis as a projected
+wireframe, from the newest joint angles and references (``plant.kinematics``).
+
+Drawn with plain pyqtgraph lines: OpenGL under Xvfb is 2-5x slower (TOOLCHAIN.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import QTimer
+from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
+
+from plant import kinematics as kin  # the lead's kinematics: the view shows the model's geometry
+
+BODY_COLOURS = ("#9aa4b0", "#4da6ff", "#33cc66", "#ff9933")  # base, yaw link, roll link, cradle
+
+
+def pose_points(params, theta) -> list[np.ndarray]:
+    """Polylines (frame 0, metres) of body 0 (mount post), links 1-2, the cradle and the camera axis.
+
+    Follows the factorisation of ``plant.kinematics``: each link runs from its joint axis
+    along the offsets of its transform.
+    """
+    t01, t02, t03 = kin.fk_transforms(params, theta)
+
+    def at(t, p):
+        return (t @ np.array([*p, 1.0]))[:3]
+
+    o = np.zeros(3)
+    mount = np.array([0.0, 0.0, params.h1])
+    base = np.array([o + [0.0, 0.0, -0.03], o])
+    link1 = np.array([o, mount, at(t01, (0.0, 0.0, 0.0)), at(t01, (params.l2, 0.0, 0.0))])
+    link2 = np.array([at(t01, (params.l2, 0.0, 0.0)), at(t02, (0.0, 0.0, 0.0)),
+                      at(t02, (0.0, params.b2, 0.0)), at(t02, (0.0, params.b2 / 2, 0.0))])
+    cradle = np.array([at(t02, (0.0, params.b2 / 2, 0.0)), at(t03, (0.0, 0.0, 0.0))])
+    camera = np.array([at(t03, (0.0, 0.0, 0.0)), at(t03, (0.08, 0.0, 0.0))])
+    return [base, link1, link2, cradle, camera]
+
+
+def project(points: np.ndarray, azimuth_rad: float = math.radians(35),
+            elevation_rad: float = math.radians(25)) -> np.ndarray:
+    """Orthographic view of frame-0 points (z down) onto screen (x right, y up)."""
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    ca, sa = math.cos(azimuth_rad), math.sin(azimuth_rad)
+    right = y * ca - x * sa
+    depth = x * ca + y * sa
+    up = -z * math.cos(elevation_rad) + depth * math.sin(elevation_rad)
+    return np.column_stack((right, up))
+
+
+class PoseView(QWidget):
+    """Pose of the gimbal from a TelemetryStore, refreshed at ``refresh_ms``."""
+
+    def __init__(self, store, params=None, refresh_ms: int = 100, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        if params is None:
+            from plant.params import load_params
+
+            params = load_params()
+        self.store = store
+        self.params = params
+        self.theta_rad = np.zeros(3)
+        self.plot = pg.PlotWidget()
+        self.plot.setBackground("#101418")
+        self.plot.setAspectLocked(True)
+        self.plot.hideAxis("left")
+        self.plot.hideAxis("bottom")
+        self.plot.setMouseEnabled(False, False)
+        self.plot.setMenuEnabled(False)
+        span = 1.3 * max(params.l1, params.l2, params.h1 + params.h3, params.b2)
+        self.plot.setRange(xRange=(-span, span), yRange=(-span * 0.6, span * 1.0), padding=0)
+        names = ("mount", "yaw link", "roll link", "cradle", "camera axis")
+        colours = (*BODY_COLOURS, "#ff4060")
+        self.ghosts = [self.plot.plot(pen=pg.mkPen("#505860", width=1)) for _ in names]
+        self.lines = [self.plot.plot(pen=pg.mkPen(c, width=3 if n != "camera axis" else 2), name=n)
+                      for n, c in zip(names, colours, strict=True)]
+        self.label = QLabel("")
+        layout = QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        layout.addWidget(self.plot, 1)
+        layout.addWidget(self.label)
+        self.set_pose(np.zeros(3), None)
+        self._timer = QTimer(self)
+        self._timer.timeout.connect(self.refresh)
+        if refresh_ms > 0:
+            self._timer.start(refresh_ms)
+
+    def refresh(self) -> None:
+        if not self.isVisible():
+            return  # a hidden tab costs nothing
+        t = self.store.last_t()
+        if t is None:
+            return
+        snap = self.store.snapshot(t - 0.05, t)
+        if snap.t_s.size == 0:
+            return
+        theta = snap.telemetry[0:3, -1]
+        ref = snap.reference[0:3, -1] if snap.t_ref_s.size else None
+        self.set_pose(theta, ref)
+
+    def set_pose(self, theta_rad, theta_ref_rad=None) -> None:
+        """Draw the pose of ``theta_rad`` (and a grey ghost at the reference, if given)."""
+        self.theta_rad = np.asarray(theta_rad, dtype=float)
+        for line, pts in zip(self.lines, pose_points(self.params, self.theta_rad), strict=True):
+            xy = project(pts)
+            line.setData(xy[:, 0], xy[:, 1])
+        if theta_ref_rad is not None:
+            for ghost, pts in zip(self.ghosts, pose_points(self.params, theta_ref_rad), strict=True):
+                xy = project(pts)
+                ghost.setData(xy[:, 0], xy[:, 1])
+        deg = np.degrees(self.theta_rad)
+        self.label.setText(f"yaw {deg[0]:+.1f}°  roll {deg[1]:+.1f}°  pitch {deg[2]:+.1f}°"
+                           + ("   (grey: reference)" if theta_ref_rad is not None else ""))

@@ -1,0 +1,111 @@
+"""TelemetryStore / RingBuffer / min-max decimation / CSV export."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from app.core.telemetry_store import (
+    REFERENCE_CHANNELS,
+    TELEMETRY_CHANNELS,
+    RingBuffer,
+    TelemetryStore,
+    minmax_decimate,
+    write_csv,
+)
+from protocol.types import ReferenceSample, TelemetrySample
+
+
+def test_ring_keeps_the_newest_rows_in_order_after_wrapping():
+    ring = RingBuffer(2, capacity=5)
+    for i in range(12):
+        ring.append(float(i), (i, -i))
+    t, v = ring.window()
+    assert t.tolist() == [7, 8, 9, 10, 11]
+    assert v[1].tolist() == [-7, -8, -9, -10, -11]
+    t, v = ring.window(8.5, 10.0)
+    assert t.tolist() == [9, 10] and v[0].tolist() == [9, 10]
+
+
+def test_ring_window_is_a_copy():
+    ring = RingBuffer(1, capacity=4)
+    for i in range(3):
+        ring.append(float(i), (i,))
+    t, v = ring.window()
+    v[0, 0] = 99
+    assert ring.window()[1][0, 0] == 0
+
+
+def test_ring_extend_equals_appends_and_keeps_capacity():
+    a, b = RingBuffer(2, 7), RingBuffer(2, 7)
+    t = np.arange(20.0)
+    vals = np.vstack((t, 2 * t))
+    for i in range(20):
+        a.append(t[i], vals[:, i])
+    b.extend(t[:3], vals[:, :3])
+    b.extend(t[3:], vals[:, 3:])
+    assert np.array_equal(a.window()[0], b.window()[0])
+    assert np.array_equal(a.window()[1], b.window()[1])
+    assert len(b) == 7
+
+
+def test_time_going_backwards_starts_afresh():
+    ring = RingBuffer(1, 10)
+    for i in range(5):
+        ring.append(float(i), (i,))
+    ring.append(0.5, (42,))  # device restarted
+    t, v = ring.window()
+    assert t.tolist() == [0.5] and v[0].tolist() == [42]
+
+
+def test_store_listener_maps_fields_to_named_columns():
+    store = TelemetryStore(capacity=100)
+    store.on_client_event("telemetry", TelemetrySample(
+        7, (1, 2, 3), (4, 5, 6), (7, 8, 9), (10, 11, 12), (13, 14, 15)))
+    store.on_client_event("reference", ReferenceSample(7, (0.1, 0.2, 0.3), (0.4, 0.5, 0.6)))
+    store.on_client_event("status", object())  # ignored
+    snap = store.snapshot()
+    assert store.last_t() == pytest.approx(0.07)
+    assert snap.channel("gyro_rad_s.ROLL")[1].tolist() == [8]
+    assert snap.channel("motor_permille.PITCH")[1].tolist() == [15]
+    assert snap.channel("omega_ref_rad_s.YAW")[1].tolist() == [0.4]
+    assert len(TELEMETRY_CHANNELS) == 15 and len(REFERENCE_CHANNELS) == 6
+
+
+def test_minmax_decimation_keeps_every_peak_of_every_row():
+    rng = np.random.default_rng(1)
+    n = 100_003
+    t = np.arange(n) * 0.01
+    v = rng.normal(size=(4, n))
+    v[2, 12_345] = 50.0
+    v[3, 99_999] = -40.0
+    td, vd = minmax_decimate(t, v, 500)
+    assert vd.shape[0] == 4 and vd.shape[1] <= 2 * 500 + 2
+    assert np.allclose(vd.max(axis=1), v.max(axis=1))
+    assert np.allclose(vd.min(axis=1), v.min(axis=1))
+    assert td[0] == t[0] and td[-1] == t[-1]
+    assert np.all(np.diff(td) >= 0)
+
+
+def test_minmax_decimation_leaves_short_data_alone():
+    t = np.arange(10.0)
+    v = np.vstack((t, t))
+    td, vd = minmax_decimate(t, v, 100)
+    assert td is t and vd is v
+
+
+def test_csv_has_units_and_reference_matched_by_tick(tmp_path):
+    store = TelemetryStore(capacity=100)
+    for tick in range(1, 4):
+        store.append_telemetry(TelemetrySample(tick, (0.1 * tick, 0, 0), (0, 0, 0), (0, 0, 0),
+                                               (0, 0, 0), (tick, 0, 0)))
+    store.append_reference(ReferenceSample(2, (0.5, 0, 0), (0, 0, 0)))
+    path = tmp_path / "w.csv"
+    assert write_csv(path, store.snapshot()) == 3
+    rows = list(csv.reader(path.open()))
+    header = rows[0]
+    assert header[0] == "t_s" and "theta_yaw_rad" in header and "motor_pitch_permille" in header
+    assert "theta_ref_yaw_rad" in header and "omega_ref_pitch_rad_s" in header
+    ref_col = header.index("theta_ref_yaw_rad")
+    assert [r[ref_col] for r in rows[1:]] == ["", "0.5", ""]
+    assert float(rows[3][header.index("theta_yaw_rad")]) == pytest.approx(0.3)
