@@ -151,6 +151,17 @@ def f32(value: float) -> float:
     return struct.unpack("<f", struct.pack("<f", value))[0]
 
 
+def decimal_f32(value: float) -> float:
+    """The shortest decimal (7 significant digits) of a float32 value: 0.0799999982 -> 0.08.
+
+    Gains cross MAVLink as float32; this restores a value typed with up to 7 significant
+    digits exactly, so a gain set over MAVLink reads back the same over UART.
+    """
+    if not math.isfinite(value):
+        return value
+    return float(f"{value:.7g}")
+
+
 # ---------------------------------------------------------------------------------------
 # Rotations.  Plain ``math`` on tuples: these run per message and must be cheap.
 Quat = tuple[float, float, float, float]
