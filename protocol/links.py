@@ -141,7 +141,11 @@ def open_serial_transport(url_or_path: str, baud: int = 921600) -> SerialTranspo
     try:
         port = serial.serial_for_url(url_or_path, baudrate=int(baud), timeout=0.05, write_timeout=2.0)
     except (serial.SerialException, OSError, ValueError) as exc:
-        reason = str(exc).replace("\n", " ")
+        import os
+
+        errno_ = getattr(exc, "errno", None)
+        # pyserial repeats the port and errno in its message; the OS reason alone reads better.
+        reason = os.strerror(errno_) if isinstance(errno_, int) else str(exc).replace("\n", " ")
         raise LinkError(f"cannot open {url_or_path}: {reason}") from None
     return SerialTransport(port, url_or_path)
 

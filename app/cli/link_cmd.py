@@ -1,5 +1,325 @@
-"""Placeholder: this command group is not written yet."""
+"""Link commands: ``kardan ping | gains ... | setpoint | stop | monitor``.
+
+Every command takes ``--link`` (default ``sim``: a fresh in-process simulated gimbal,
+lock-step) and ``--baud`` (default 921600) and opens its client with
+``app.core.links.open_client``.  Angles are in degrees at this edge unless ``--rad``.
+
+Examples::
+
+    kardan ping --link uart:/dev/pts/5
+    kardan gains get --json
+    kardan gains set vel pitch + 0.8 0.05 0
+    kardan setpoint jpos 30 0 -20 --wait 2
+    kardan monitor --link uart:/dev/ttyUSB0 --baud 115200 --duration 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+from app.cli import CliError
+
+DEFAULT_LINK = "sim"
+DEFAULT_BAUD = 921600
+TICK_HZ = 100
 
 
-def register(sub) -> None:  # noqa: D103
-    pass
+def _open_client(link: str, baud: int):
+    """The one place this module gets a client (tests replace it)."""
+    from app.core.links import open_client
+
+    return open_client(link, baud=baud)
+
+
+def _link_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--link", default=DEFAULT_LINK,
+                        help="sim (default), uart:<pyserial URL or device path>, mavlink:<connection>")
+    parser.add_argument("--baud", type=int, default=DEFAULT_BAUD, help="UART baud rate (default 921600)")
+
+
+def register(sub) -> None:
+    """Add ``ping``, ``gains``, ``setpoint``, ``stop`` and ``monitor``."""
+    p = sub.add_parser("ping", help="check the link and show the device's firmware")
+    _link_args(p)
+    p.set_defaults(func=cmd_ping)
+
+    gains = sub.add_parser("gains", help="read, set, save, load or reset the PID gains")
+    gsub = gains.add_subparsers(dest="gains_command", metavar="ACTION")
+    g = gsub.add_parser("get", help="print all 12 gain sets")
+    _link_args(g)
+    g.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    g.set_defaults(func=cmd_gains_get)
+    g = gsub.add_parser("set", help="set one PID: LOOP AXIS DIR K TI TD (Ti, Td in s; Ti 0 = no integral)")
+    _link_args(g)
+    g.add_argument("loop", help="pos | vel")
+    g.add_argument("axis", help="yaw | roll | pitch")
+    g.add_argument("direction", metavar="dir", help="p | n (or + | -)")
+    g.add_argument("K")
+    g.add_argument("Ti")
+    g.add_argument("Td")
+    g.set_defaults(func=cmd_gains_set)
+    for action, text in (("save", "store the gains in the device's non-volatile memory"),
+                         ("load", "restore the stored gains"), ("defaults", "restore the factory gains")):
+        g = gsub.add_parser(action, help=text)
+        _link_args(g)
+        g.set_defaults(func=cmd_gains_flash, action=action)
+    gains.set_defaults(func=lambda args: _usage(gains))
+
+    p = sub.add_parser("setpoint", help="send a setpoint: MODE V1 V2 V3 (yaw, roll, pitch)")
+    _link_args(p)
+    p.add_argument("mode", help="jpos (deg) | jvel (deg/s) | att (deg) | rate (deg/s) | duty (permille)")
+    p.add_argument("values", nargs=3, metavar="V", help="yaw roll pitch")
+    p.add_argument("--rad", action="store_true", help="values are rad or rad/s instead of degrees")
+    p.add_argument("--wait", type=float, default=0.0, metavar="S",
+                   help="then follow the gimbal for S seconds of device time and print where it is")
+    p.set_defaults(func=cmd_setpoint)
+
+    p = sub.add_parser("stop", help="emergency stop: motors off, mode IDLE")
+    _link_args(p)
+    p.set_defaults(func=cmd_stop)
+
+    p = sub.add_parser("monitor", help="live table of telemetry, link rate and error counters")
+    _link_args(p)
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--refresh", type=float, default=0.5, metavar="S", help="redraw period (default 0.5 s)")
+    p.set_defaults(func=cmd_monitor)
+
+
+def _usage(parser: argparse.ArgumentParser) -> int:
+    parser.print_help(sys.stderr)
+    return 2
+
+
+class _Client:
+    """Open a client for a command and always close it."""
+
+    def __init__(self, args) -> None:
+        self.args = args
+
+    def __enter__(self):
+        self.client = _open_client(self.args.link, self.args.baud)
+        return self.client
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.client.close()
+        except Exception:  # closing a dead link must not hide the real error
+            pass
+
+
+# -- argument parsing ---------------------------------------------------------------------------
+def _number(text: str, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise CliError(f"{what} {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise CliError(f"{what} {text!r} is not a finite number")
+    return value
+
+
+def parse_gain_key(loop: str, axis: str, direction: str):
+    """``pos pitch +`` -> ``GainKey('POS', 'PITCH', 'P')`` (case-insensitive)."""
+    from protocol.types import GainKey
+
+    try:
+        return GainKey.parse(f"{loop}.{axis}.{direction}")
+    except ValueError:
+        raise CliError(f"bad gain key {loop} {axis} {direction}: LOOP pos|vel, AXIS yaw|roll|pitch, "
+                       "DIR p|n|+|-") from None
+
+
+def setpoint_si(mode: str, values, *, rad: bool) -> tuple[str, tuple[float, float, float]]:
+    """Mode name and SI values from the command line (degrees unless ``rad``; DUTY permille)."""
+    from protocol.types import SETPOINT_MODES
+
+    mode = mode.upper()
+    if mode not in SETPOINT_MODES:
+        raise CliError(f"unknown setpoint mode {mode.lower()!r}: one of {', '.join(m.lower() for m in SETPOINT_MODES)}")
+    nums = tuple(_number(v, "value") for v in values)
+    if mode == "DUTY":
+        if any(abs(v) > 1000 for v in nums):
+            raise CliError("duty values are permille of full voltage: -1000..1000")
+        return mode, nums
+    if not rad:
+        nums = tuple(math.radians(v) for v in nums)
+    return mode, nums
+
+
+# -- commands ------------------------------------------------------------------------------
+def cmd_ping(args) -> int:
+    with _Client(args) as client:
+        t0 = time.perf_counter()
+        info = client.ping()
+        dt_ms = (time.perf_counter() - t0) * 1000.0
+    print(f"{args.link}: protocol {info.protocol_version}, firmware {info.firmware_id} ({dt_ms:.1f} ms)")
+    return 0
+
+
+def cmd_gains_get(args) -> int:
+    with _Client(args) as client:
+        gains = client.get_all_gains()
+    if args.json:
+        print(json.dumps({str(k): {"K": g.K, "Ti_s": g.Ti_s, "Td_s": g.Td_s} for k, g in gains.items()}, indent=2))
+        return 0
+    print(f"{'loop':<5}{'axis':<7}{'dir':<5}{'K':>12}{'Ti [s]':>12}{'Td [s]':>12}")
+    for key, g in gains.items():
+        print(f"{key.loop:<5}{key.axis:<7}{key.direction:<5}{g.K:>12.6g}{g.Ti_s:>12.6g}{g.Td_s:>12.6g}")
+    return 0
+
+
+def cmd_gains_set(args) -> int:
+    from protocol.types import Gain
+
+    key = parse_gain_key(args.loop, args.axis, args.direction)
+    gain = Gain(_number(args.K, "K"), _number(args.Ti, "Ti"), _number(args.Td, "Td"))
+    try:
+        gain.check()
+    except ValueError as exc:
+        raise CliError(f"gain {key}: {exc}; nothing sent") from None
+    with _Client(args) as client:
+        client.set_gain(key, gain)
+        back = client.get_gain(key)
+    print(f"{key}: K={back.K:g} Ti={back.Ti_s:g} s Td={back.Td_s:g} s")
+    return 0
+
+
+def cmd_gains_flash(args) -> int:
+    with _Client(args) as client:
+        {"save": client.save_gains, "load": client.load_gains, "defaults": client.default_gains}[args.action]()
+    print(f"gains {args.action}: done")
+    return 0
+
+
+def cmd_setpoint(args) -> int:
+    mode, values = setpoint_si(args.mode, args.values, rad=args.rad)
+    if args.wait < 0:
+        raise CliError("--wait must be >= 0")
+    last = {}
+    with _Client(args) as client:
+        client.add_listener(lambda e, p: last.__setitem__(e, p) if e == "telemetry" else None)
+        client.set_setpoint(mode, values)
+        if args.wait > 0:
+            client.wait_ticks(round(args.wait * TICK_HZ), timeout_s=args.wait + 5.0)
+    unit = "permille" if mode == "DUTY" else ("rad" if args.rad else "deg") + ("/s" if mode in ("JVEL", "RATE")
+                                                                                 else "")
+    shown = values if mode == "DUTY" or args.rad else tuple(math.degrees(v) for v in values)
+    print(f"{mode} setpoint yaw {shown[0]:g} roll {shown[1]:g} pitch {shown[2]:g} {unit}: accepted")
+    sample = last.get("telemetry")
+    if sample is not None:
+        th = [math.degrees(v) for v in sample.theta_rad]
+        at = [math.degrees(v) for v in sample.attitude_rad]
+        print(f"tick {sample.tick}: joints {th[0]:.2f} {th[1]:.2f} {th[2]:.2f} deg, "
+              f"camera attitude {at[0]:.2f} {at[1]:.2f} {at[2]:.2f} deg")
+    return 0
+
+
+def cmd_stop(args) -> int:
+    with _Client(args) as client:
+        client.stop()
+    print("stopped: motors off, mode IDLE")
+    return 0
+
+
+# -- monitor -------------------------------------------------------------------------------
+class MonitorState:
+    """What the monitor shows, filled by the client's listener (reader thread)."""
+
+    def __init__(self) -> None:
+        self.telemetry = None
+        self.reference = None
+        self.status = None
+        self.frames = 0
+        self.bad = 0
+        self.lost: str | None = None
+
+    def __call__(self, event: str, payload) -> None:
+        if event == "telemetry":
+            self.telemetry = payload
+            self.frames += 1
+        elif event == "reference":
+            self.reference = payload
+            self.frames += 1
+        elif event == "status":
+            self.status = payload
+            self.frames += 1
+        elif event == "bad_frame":
+            self.bad += 1
+        elif event == "link_lost":
+            self.lost = payload
+
+
+def render_monitor(state: MonitorState, *, link: str, frame_rate_hz: float, stats: dict) -> str:
+    """The monitor table as text (degrees at this edge)."""
+    lines = []
+    st = state.status
+    t = state.telemetry
+    head = f"link {link}  tick {t.tick if t else '-'}  {frame_rate_hz:6.1f} frames/s"
+    if st is not None:
+        head += f"  mode {st.mode}  motors {'on' if st.motors_on else 'off'}  vbat {st.vbat_v:.2f} V"
+    lines.append(head)
+    dev = f"device rx_bad {st.rx_bad} tx_drop {st.tx_drop}" if st is not None else "device rx_bad - tx_drop -"
+    lines.append(f"host rx_bad {stats.get('rx_bad', 0)}  retries {stats.get('retries', 0)}  "
+                 f"timeouts {stats.get('timeouts', 0)}  {dev}")
+    lines.append(f"{'axis':<6}{'theta':>9}{'theta_r':>9}{'omega':>9}{'omega_r':>9}{'gyro':>9}{'att':>9}"
+                 f"{'motor':>8}")
+    lines.append(f"{'':<6}{'deg':>9}{'deg':>9}{'deg/s':>9}{'deg/s':>9}{'deg/s':>9}{'deg':>9}{'‰':>8}")
+    r = state.reference
+    for i, axis in enumerate(("YAW", "ROLL", "PITCH")):
+        if t is None:
+            lines.append(f"{axis:<6}" + f"{'-':>9}" * 6 + f"{'-':>8}")
+            continue
+        ref_th = f"{math.degrees(r.theta_ref_rad[i]):9.2f}" if r else f"{'-':>9}"
+        ref_om = f"{math.degrees(r.omega_ref_rad_s[i]):9.2f}" if r else f"{'-':>9}"
+        lines.append(f"{axis:<6}{math.degrees(t.theta_rad[i]):9.2f}{ref_th}{math.degrees(t.omega_rad_s[i]):9.2f}"
+                     f"{ref_om}{math.degrees(t.gyro_rad_s[i]):9.2f}{math.degrees(t.attitude_rad[i]):9.2f}"
+                     f"{t.motor_permille[i]:8.0f}")
+    if state.lost:
+        lines.append(f"LINK LOST: {state.lost}")
+    return "\n".join(lines)
+
+
+def cmd_monitor(args) -> int:
+    if args.refresh <= 0:
+        raise CliError("--refresh must be > 0")
+    if args.duration is not None and args.duration < 0:
+        raise CliError("--duration must be >= 0")
+    tty = sys.stdout.isatty()
+    state = MonitorState()
+    with _Client(args) as client:
+        client.add_listener(state)
+        lockstep = hasattr(getattr(client, "transport", None), "advance_ticks")
+        t_start = time.monotonic()
+        t_prev, frames_prev = t_start, 0
+        try:
+            while True:
+                if lockstep:
+                    # The lock-step simulator runs only when asked: grant one refresh of ticks,
+                    # then sleep the rest of it, so the monitor shows it in real time.
+                    client.wait_ticks(max(1, round(args.refresh * TICK_HZ)))
+                    remaining = args.refresh - (time.monotonic() - t_prev)
+                    if remaining > 0:
+                        time.sleep(remaining)
+                else:
+                    time.sleep(args.refresh)
+                now = time.monotonic()
+                rate = (state.frames - frames_prev) / max(now - t_prev, 1e-9)
+                t_prev, frames_prev = now, state.frames
+                stats = client.stats() if hasattr(client, "stats") else {}
+                text = render_monitor(state, link=args.link, frame_rate_hz=rate, stats=stats)
+                if tty:
+                    sys.stdout.write("\x1b[H\x1b[2J" + text + "\n")
+                else:
+                    sys.stdout.write(text + "\n\n")
+                sys.stdout.flush()
+                if state.lost:
+                    raise CliError(f"link lost: {state.lost}")
+                if args.duration is not None and now - t_start >= args.duration:
+                    break
+        except KeyboardInterrupt:
+            print()  # leave the table intact and the prompt on a fresh line
+    return 0

@@ -1,0 +1,140 @@
+"""``kardan ping/gains/setpoint/stop/monitor`` on the lock-step sim and on fake links."""
+
+import json
+import math
+import threading
+
+import pytest
+
+from app.cli import link_cmd, main
+from protocol.links import pipe_pair
+from protocol.uart import FrameDecoder
+from protocol.uart import messages as m
+from protocol.uart.client import UartClient
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_ping_on_sim(capsys):
+    code, out, err = run(capsys, "ping")
+    assert code == 0 and "protocol 1" in out and err == ""
+
+
+def test_gains_get_json_and_table(capsys):
+    code, out, _ = run(capsys, "gains", "get", "--json")
+    data = json.loads(out)
+    assert code == 0 and len(data) == 12 and set(data["POS.PITCH.P"]) == {"K", "Ti_s", "Td_s"}
+    code, out, _ = run(capsys, "gains", "get")
+    assert code == 0 and len(out.strip().splitlines()) == 13
+
+
+def test_gains_set_lower_case_and_sign(capsys):
+    code, out, err = run(capsys, "gains", "set", "vel", "pitch", "-", "0.812345", "0.05", "0")
+    assert code == 0, err
+    assert out.strip() == "VEL.PITCH.N: K=0.812345 Ti=0.05 s Td=0 s"
+
+
+@pytest.mark.parametrize(
+    ("argv", "text"),
+    [
+        (("gains", "set", "vel", "tilt", "p", "1", "0", "0"), "bad gain key"),
+        (("gains", "set", "vel", "yaw", "p", "1", "500", "0"), "Ti=500"),
+        (("gains", "set", "vel", "yaw", "p", "x", "0", "0"), "not a number"),
+        (("setpoint", "fly", "1", "2", "3"), "unknown setpoint mode"),
+        (("setpoint", "duty", "2000", "0", "0"), "permille"),
+        (("setpoint", "att", "0", "80", "0"), "RANGE"),  # the device NAKs an unreachable attitude
+        (("ping", "--link", "uart:/dev/does-not-exist"), "/dev/does-not-exist"),
+        (("ping", "--link", "bogus"), "unknown link"),
+        (("monitor", "--refresh", "0"), "--refresh"),
+    ],
+)
+def test_errors_are_one_line(capsys, argv, text):
+    code, out, err = run(capsys, *argv)
+    assert code != 0
+    assert err.startswith("kardan: error:") and text in err and err.count("\n") == 1
+
+
+def test_setpoint_degrees_moves_the_sim(capsys):
+    code, out, err = run(capsys, "setpoint", "jpos", "20", "0", "-10", "--wait", "3")
+    assert code == 0, err
+    line = out.splitlines()[1]
+    joints = [float(x) for x in line.split("joints ")[1].split(" deg")[0].split()]
+    assert joints == pytest.approx([20, 0, -10], abs=2.0)
+
+
+def test_setpoint_si_conversion():
+    assert link_cmd.setpoint_si("jpos", ["90", "0", "-45"], rad=False) == ("JPOS", (math.pi / 2, 0.0, -math.pi / 4))
+    assert link_cmd.setpoint_si("RATE", ["0.5", "0", "0"], rad=True) == ("RATE", (0.5, 0.0, 0.0))
+    assert link_cmd.setpoint_si("duty", ["100", "0", "-5"], rad=False) == ("DUTY", (100.0, 0.0, -5.0))
+
+
+def test_stop_and_flash(capsys):
+    assert run(capsys, "stop")[0] == 0
+    for action in ("save", "load", "defaults"):
+        code, out, _ = run(capsys, "gains", action)
+        assert code == 0 and action in out
+
+
+def test_monitor_on_sim_stops_by_itself(capsys):
+    code, out, err = run(capsys, "monitor", "--duration", "0.3", "--refresh", "0.1")
+    assert code == 0, err
+    tables = [t for t in out.split("\n\n") if t.strip()]
+    assert len(tables) >= 3
+    last = tables[-1].splitlines()
+    assert last[0].startswith("link sim  tick ")  # ($S, with the mode, comes once a second)
+    assert [row.split()[0] for row in last[4:7]] == ["YAW", "ROLL", "PITCH"]
+    assert float(last[0].split("frames/s")[0].split()[-1]) > 0
+
+
+def silent_link(monkeypatch, close_after_s=None):
+    host, dev = pipe_pair()
+    if close_after_s is not None:
+        threading.Timer(close_after_s, dev.close).start()
+    monkeypatch.setattr(link_cmd, "_open_client", lambda link, baud: UartClient(host, timeout_s=0.02))
+    return dev
+
+
+def test_timeout_is_one_line(capsys, monkeypatch):
+    silent_link(monkeypatch)
+    code, out, err = run(capsys, "ping", "--link", "uart:fake")
+    assert code == 2 and "no reply to $PING" in err and err.count("\n") == 1
+
+
+def test_monitor_reports_link_lost(capsys, monkeypatch):
+    dev = silent_link(monkeypatch, close_after_s=0.2)
+    # Sent once the monitor listens (a sample read before that would not be shown).
+    threading.Timer(0.08, dev.write, [m.encode_telemetry_t(7, (0.1, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0),
+                                                             (0, 0, 0))]).start()
+    code, out, err = run(capsys, "monitor", "--link", "uart:fake", "--refresh", "0.05", "--duration", "5")
+    assert code == 2 and "link lost" in err
+    assert "LINK LOST" in out and "tick 7" in out
+
+
+def test_gains_set_sends_the_exact_frame(monkeypatch, capsys):
+    host, dev = pipe_pair()
+    seen = []
+
+    def device():
+        dec = FrameDecoder()
+        while True:
+            try:
+                data = dev.read(4096, 0.02)
+            except Exception:
+                return
+            for f in dec.feed(data):
+                seen.append(f.raw)
+                cmd = m.decode_command(f)
+                reply = (m.encode_gain_reply(cmd.key, m.Gain(1.5, 0.25, 0)) if isinstance(cmd, m.GainQuery)
+                         else m.encode_ack(f.type))
+                dev.write(reply)
+
+    threading.Thread(target=device, daemon=True).start()
+    monkeypatch.setattr(link_cmd, "_open_client", lambda link, baud: UartClient(host))
+    code, out, err = run(capsys, "gains", "set", "POS", "Roll", "+", "1.5", "0.25", "0", "--link", "uart:x")
+    assert code == 0, err
+    assert seen[0].startswith(b"$GAIN,POS,ROLL,P,1.5,0.25,0*")
+    assert out.strip() == "POS.ROLL.P: K=1.5 Ti=0.25 s Td=0 s"
