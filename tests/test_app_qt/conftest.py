@@ -1,0 +1,28 @@
+"""Fixtures of the Qt tests: isolated settings, sessions on the fake client."""
+
+import pytest
+from fake_client import FakeClient
+
+from app.core.session import Session
+
+
+@pytest.fixture(autouse=True)
+def _fresh_settings(tmp_path, monkeypatch):
+    # never read or write the developer's own settings
+    monkeypatch.setenv("KARDAN_CONFIG_DIR", str(tmp_path / "config"))
+
+
+@pytest.fixture
+def fake_session():
+    """A connected Session on a FakeClient that emits telemetry only when told (``emit_ticks``)."""
+    clients = []
+
+    def opener():
+        clients.append(FakeClient(rate_hz=0))
+        return clients[-1]
+    session = Session("fake", opener=opener, telemetry_hz=100)
+    session.connect()
+    assert session.wait_idle()
+    session.fake = clients[0]
+    yield session
+    session.close()

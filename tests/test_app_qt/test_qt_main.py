@@ -1,0 +1,176 @@
+"""Main window: composed panels, STOP, messages, settings; end to end on the simulated gimbal."""
+
+import math
+import os
+
+import pytest
+from fake_client import FakeClient
+from PySide6.QtCore import Qt
+
+from app.core.gains import GainState
+from app.core.session import Session
+from app.core.settings import Settings
+from app.qt.main_window import MainWindow
+from protocol.types import TERMS, Gain, GainKey
+
+pytestmark = pytest.mark.gui
+KEY = GainKey("POS", "PITCH", "P")
+
+
+@pytest.fixture
+def window(qtbot, fake_session):
+    w = MainWindow(fake_session, Settings(), redraw_ms=0)
+    qtbot.addWidget(w)
+    w.show()
+    return fake_session, w
+
+
+def test_status_bar_shows_firmware_and_errors(qtbot, window):
+    session, w = window
+    session.read_all_gains()  # any event after the window exists; device_info came before
+    session._emit("device_info", session.device_info)
+    qtbot.waitUntil(lambda: "fake-fw-0.1" in w.firmware_label.text(), timeout=3000)
+    assert "protocol v1" in w.firmware_label.text()
+    session.fake.hang = True
+    session.set_mode("JPOS")
+    qtbot.waitUntil(lambda: any("no reply" in m for m in w.messages), timeout=3000)
+    assert "no reply" in w.statusBar().currentMessage()
+
+
+def test_stop_button_and_escape(qtbot, window):
+    session, w = window
+    session.set_mode("RATE")
+    session.wait_idle()
+    w.stop_button.click()
+    qtbot.waitUntil(lambda: session.fake.mode == "IDLE", timeout=3000)
+    session.set_mode("JPOS")
+    session.wait_idle()
+    w.gains_panel.table.setFocus()
+    qtbot.keyClick(w.gains_panel.table, Qt.Key.Key_Escape)
+    qtbot.waitUntil(lambda: session.fake.mode == "IDLE", timeout=3000)
+    assert [c for c in session.fake.commands if c[0] == "STOP"] == [("STOP",), ("STOP",)]
+
+
+def test_settings_persist_across_windows(qtbot, fake_session):
+    w = MainWindow(fake_session, Settings(), redraw_ms=0)
+    qtbot.addWidget(w)
+    w.plot_panel.set_window_s(42)
+    w.plot_panel.set_signal_visible("motor", False)
+    w.save_settings()
+    assert os.path.exists(Settings().path)
+    w2 = MainWindow(fake_session, Settings(), redraw_ms=0)
+    qtbot.addWidget(w2)
+    assert w2.plot_panel.window_s == 42.0 and "motor" in w2.plot_panel.hidden
+    assert Settings().get("last_link") == "fake"
+
+
+def test_broken_settings_file_is_kept_aside(qtbot, fake_session):
+    s = Settings()
+    s.path.parent.mkdir(parents=True, exist_ok=True)
+    s.path.write_text("window_s = [unclosed")
+    w = MainWindow(fake_session, Settings(), redraw_ms=0)
+    qtbot.addWidget(w)
+    assert any("unusable" in m for m in w.messages)
+    assert s.path.with_name("gui.toml.bad").read_text() == "window_s = [unclosed"
+
+
+def test_lost_link_is_shown_and_reconnects(qtbot):
+    clients = []
+
+    def opener():
+        clients.append(FakeClient(rate_hz=0))
+        return clients[-1]
+    session = Session("fake", opener=opener, backoff_s=(0.01,))
+    w = MainWindow(session, None, redraw_ms=0)
+    qtbot.addWidget(w)
+    session.connect()
+    qtbot.waitUntil(lambda: session.state == "connected", timeout=3000)
+    clients[0].kill()
+    qtbot.waitUntil(lambda: len(clients) == 2 and "connected" in w.connection_bar.state_label.text(),
+                    timeout=3000)
+    assert any("link lost" in m for m in w.messages)
+    w.close()
+
+
+# -- end to end on the simulated gimbal ----------------------------------------------------
+@pytest.fixture
+def sim_window(qtbot):
+    pytest.importorskip("app.core.links")
+    session = Session("sim", telemetry_hz=100, speed=4.0)
+    w = MainWindow(session, Settings(), redraw_ms=50)
+    qtbot.addWidget(w)
+    w.show()
+    session.connect()
+    qtbot.waitUntil(lambda: session.state == "connected", timeout=30_000)
+    qtbot.waitUntil(lambda: w.gains_panel.cell_state(KEY) is GainState.CONFIRMED, timeout=10_000)
+    yield session, w
+    w.close()
+
+
+def device(session):
+    return session.client.transport.device
+
+
+@pytest.mark.slow
+def test_sim_end_to_end(qtbot, sim_window):
+    session, w = sim_window
+    gp = w.gains_panel
+    # plots fill from the simulated gimbal's telemetry
+    qtbot.waitUntil(lambda: len(session.store.telemetry) > 50 and w.plot_panel.frames > 2, timeout=10_000)
+    old_k = session.gains.entry(KEY).confirmed.K
+    # edit a gain: the device confirms it, the cell shows it
+    gp.table.item(gp._row[KEY], TERMS.index("K")).setText(f"{old_k + 5:g}")
+    qtbot.waitUntil(lambda: gp.cell_state(KEY) is GainState.CONFIRMED
+                    and session.gains.entry(KEY).confirmed.K == old_k + 5, timeout=10_000)
+    assert gp.cell_text(KEY, "K").startswith(f"{old_k + 5:g}")
+    assert session.client.get_gain(KEY).K == old_k + 5  # really on the device
+    # a value out of range is rejected, the old value stays
+    gp.table.item(gp._row[KEY], TERMS.index("K")).setText("5000")
+    qtbot.waitUntil(lambda: gp.cell_state(KEY) is GainState.REJECTED, timeout=10_000)
+    assert gp.cell_text(KEY, "K").startswith(f"{old_k + 5:g}")
+    assert session.client.get_gain(KEY).K == old_k + 5
+    # move the pitch joint, then STOP
+    sp = w.setpoint_panel
+    sp.mode_box.setCurrentText("JPOS")
+    sp.set_values_display((0.0, 0.0, 15.0))
+    sp.send_button.click()
+    qtbot.waitUntil(lambda: abs(session.store.snapshot().channel("theta_rad.PITCH")[1][-1]
+                                - math.radians(15.0)) < math.radians(2.0), timeout=15_000)
+    w.stop_button.click()
+    qtbot.waitUntil(lambda: session.last_status is not None and session.last_status.mode == "IDLE"
+                    and not session.last_status.motors_on, timeout=10_000)
+    assert sp.mode == "IDLE"
+
+
+@pytest.mark.slow
+def test_sim_panel_reaches_the_device(qtbot, sim_window):
+    session, w = sim_window
+    panel = w.sim_panel
+    assert panel is not None and "Simulator" in w.docks
+    dev = device(session)
+    panel.mass_spin.setValue(0.5)
+    qtbot.waitUntil(lambda: dev.sim.params.payload is not None
+                    and dev.sim.params.payload["mass_kg"] == 0.5, timeout=5000)
+    panel.noise_spin.setValue(0.0)
+    qtbot.waitUntil(lambda: dev.sim.noise_scale == 0.0, timeout=5000)
+    panel.speed_spin.setValue(2.0)
+    qtbot.waitUntil(lambda: session.client.transport.runner.speed == 2.0, timeout=5000)
+    panel.amp_spins["ROLL"].setValue(5.0)
+    qtbot.waitUntil(lambda: dev.base_moving(), timeout=5000)
+    panel.stop_base()
+    qtbot.waitUntil(lambda: not dev.base_moving(), timeout=5000)
+    assert not any("error" in m.lower() for m in w.messages), w.messages
+    # the pose view follows the joints
+    assert w.pose_view is not None
+
+
+def test_rejection_reason_is_one_line(qtbot):
+    # the model reason is free text from the device or the client; it must stay one line
+    s = Session("x", opener=lambda: FakeClient(rate_hz=0))
+    try:
+        s.connect()
+        s.set_gain(KEY, Gain(-1.0, 0.0))
+        s.wait_idle()
+        assert "\n" not in s.gains.entry(KEY).reason
+    finally:
+        s.close()
