@@ -50,6 +50,7 @@ _BODY_DELETE = bytes(c for c in range(0x20, 0x7F) if c not in b"$*")
 _TYPE_DELETE = b"ABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789?"
 
 DropListener = Callable[[str, bytes], None]
+_new_frame = tuple.__new__  # builds a Frame without NamedTuple's keyword handling (2x faster)
 
 
 class FrameDecoder:
@@ -141,6 +142,15 @@ class FrameDecoder:
         self.bytes_in += len(data)
         if self.accept_bare_cr:
             data = data.replace(b"\r", b"\n")  # "\r\n" then ends a frame and an empty line
+        if b"\n" not in data:  # fast path for small reads: nothing completes
+            tail = self._pending + data
+            if tail.count(b"$") != 1 or tail[0] != 36:
+                tail = self._segments(tail)
+            if len(tail) >= MAX_FRAME_BYTES:
+                self._drop("too_long", tail)
+                tail = b""
+            self._pending = tail
+            return []
         lines = (self._pending + data).split(b"\n")
         out: list[Frame] = []
         tail = lines.pop()
@@ -202,4 +212,4 @@ class FrameDecoder:
                 self._types[type_b] = type_
         fields = tuple(body[comma + 1 :].decode("ascii").split(",")) if comma >= 0 else ()
         self.frames += 1
-        out.append(Frame(type_, fields, line + b"\n"))
+        out.append(_new_frame(Frame, (type_, fields, line + b"\n")))
