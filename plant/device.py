@@ -137,6 +137,10 @@ class SimulatedGimbal:
             self._base_amp[axis] = amplitude_rad
 
     def base_moving(self) -> bool:
+        """True while the platform moves (after amp 0 it runs on to its next zero crossing)."""
+        active = getattr(self.sim, "base_motion_active", None)
+        if active is not None:
+            return bool(active())
         return any(a > 0.0 for a in self._base_amp.values())
 
     # -- UART byte port -----------------------------------------------------------------------

@@ -9,16 +9,15 @@ Encoders
     two samples is taken the short way), so the filtered angle stays continuous across
     +/-pi; telemetry wraps it again.
 
-    Velocity gate (the seed's "if the angular distance ... is large enough", (3.6)): the
-    difference is taken against the last *accepted* sample, not always the previous one.
-    A new raw velocity ``(n_k - n_anchor) / (m Ts)`` is accepted once the displacement is at
-    least ``GATE_COUNTS`` = 2 counts (12.3 mrad), or after ``GATE_WINDOW`` = 8 samples
-    (80 ms) whatever it is (then 0 or 1 count: 0 or 0.077 rad/s); in between the last raw
-    velocity is held.  One count per sample is 0.614 rad/s, so without a window a slow
-    joint reads as bursts of 0.614 rad/s, and a one-count flicker at rest as +/-0.614 rad/s
-    spikes.  The window resolves 0.077 rad/s and rejects the flicker (2 counts needed).
+    Velocity gate (the seed's "if the angular distance ... is large enough", (3.6)):
+    ``omega_raw = (n_k - n_k-1) * 2 pi / 1024 * Fs`` when the step is at least
+    ``GATE_COUNTS`` = 1 count, else 0: the gate is one quantum (0.614 rad/s per sample), so
+    the raw velocity is 0 exactly while the count stands still.  Wider gates were tried
+    and rejected (docs/firmware.md): a 2-count gate with an 8-sample window, and
+    rejecting one-count reversals as dither, both suppress the +/-0.614 rad/s flicker at
+    rest but add lag or hide reversals, and made the 100 Hz yaw loop limit-cycle.
     The EMAs (3.7) ``theta = theta/2 + theta_raw/2`` and (3.8) ``omega = 3/4 omega + 1/4
-    omega_raw`` follow.
+    omega_raw`` follow (weights from ``params.sensors``).
 
 IMU
     Gyro words are sign + 15 bits at +/-2000 deg/s (1.065e-3 rad/s per LSB), ordered
@@ -39,8 +38,7 @@ import math
 from plant import iq24
 
 TWO_PI = 2.0 * math.pi
-GATE_COUNTS = 2
-GATE_WINDOW = 8
+GATE_COUNTS = 1
 K_TILT = 1.0
 K_YAW = 0.5
 ACCEL_TRUST = 0.15
@@ -101,32 +99,32 @@ def jinv_apply(roll: float, pitch: float, p_yaw: float, p_roll: float, p_pitch: 
 
 # -- encoders ----------------------------------------------------------------------------------
 class EncoderChannel:
-    """One joint's encoder processing: unwrap, gated backward difference, the two EMAs.
+    """One joint's encoder processing: unwrap, gated backward difference (3.6), the EMAs.
 
-    In ``fixed_point`` mode the angle, velocity and both EMAs are computed in IQ24 with
-    integer shifts as on the target (``theta``/``omega`` are then IQ24 ints, and the float
-    views ``theta_rad``/``omega_rad_s`` are their exact values).
+    In ``fixed_point`` mode angle, velocity and both EMAs are IQ24 integers as on the
+    target (``theta``/``omega`` are then ints; ``theta_rad``/``omega_rad_s`` are their values).
     """
 
     __slots__ = (
-        "counts", "step_rad", "offset_rad", "fs_hz", "fixed", "_n_prev", "_unw", "_anchor", "_age",
-        "_w_raw", "theta", "omega", "_step_iq", "_offset_iq",
+        "counts", "step_rad", "offset_rad", "fs_hz", "fixed", "w_theta", "w_omega", "_n_prev", "_unw",
+        "theta", "omega", "_step_iq", "_offset_iq", "_w_theta_iq", "_w_omega_iq",
     )
 
     def __init__(self, counts: int = 1024, offset_rad: float = math.pi, fs_hz: float = 100.0,
-                 fixed_point: bool = False) -> None:
+                 fixed_point: bool = False, ema_theta: float = 0.5, ema_omega: float = 0.25) -> None:
         self.counts = counts
         self.step_rad = TWO_PI / counts
         self.offset_rad = offset_rad
         self.fs_hz = fs_hz
         self.fixed = fixed_point
+        self.w_theta = ema_theta
+        self.w_omega = ema_omega
         self._step_iq = iq24.to_iq(self.step_rad)
         self._offset_iq = iq24.to_iq(offset_rad)
+        self._w_theta_iq = iq24.to_iq(ema_theta)
+        self._w_omega_iq = iq24.to_iq(ema_omega)
         self._n_prev: int | None = None
         self._unw = 0        # unwrapped counts
-        self._anchor = 0     # counts at the last accepted velocity sample
-        self._age = 0        # samples since then
-        self._w_raw = 0
         self.theta = 0
         self.omega = 0
 
@@ -139,12 +137,11 @@ class EncoderChannel:
         return self.omega * iq24.LSB if self.fixed else self.omega
 
     def update(self, n: int) -> None:
-        """Process one 10-bit reading ``n`` (0..counts-1)."""
+        """Process one reading ``n`` (0..counts-1)."""
         if self._n_prev is None:  # first sample: start the filters at the reading
-            self._n_prev = n
-            self._unw = self._anchor = n
+            self._n_prev = self._unw = n
             self.theta = self._theta_of(n)
-            self.omega = self._w_raw = 0 if self.fixed else 0.0
+            self.omega = 0 if self.fixed else 0.0
             return
         dn = n - self._n_prev
         half = self.counts >> 1
@@ -155,22 +152,17 @@ class EncoderChannel:
         self._n_prev = n
         unw = self._unw + dn
         self._unw = unw
-        self._age += 1
-        d = unw - self._anchor
-        if d >= GATE_COUNTS or d <= -GATE_COUNTS or self._age >= GATE_WINDOW:
-            if self.fixed:
-                self._w_raw = iq24.sat(d * self._step_iq * int(self.fs_hz) // self._age)
-            else:
-                self._w_raw = d * self.step_rad * self.fs_hz / self._age
-            self._anchor = unw
-            self._age = 0
+        d = dn if (dn >= GATE_COUNTS or dn <= -GATE_COUNTS) else 0  # the (3.6) gate
         if self.fixed:
-            # (3.7), (3.8) as shifts: arithmetic >> rounds toward -inf like the C code.
-            self.theta = iq24.sat((self.theta + self._theta_of(unw)) >> 1)
-            self.omega = iq24.sat((3 * self.omega + self._w_raw) >> 2)
+            w_raw = iq24.sat(d * self._step_iq * int(self.fs_hz))
+            th = self.theta
+            self.theta = iq24.sat(th + ((self._w_theta_iq * (self._theta_of(unw) - th)) >> 24))
+            om = self.omega
+            self.omega = iq24.sat(om + ((self._w_omega_iq * (w_raw - om)) >> 24))
         else:
-            self.theta = 0.5 * self.theta + 0.5 * (unw * self.step_rad - self.offset_rad)
-            self.omega = 0.75 * self.omega + 0.25 * self._w_raw
+            w_raw = d * self.step_rad * self.fs_hz
+            self.theta += self.w_theta * (unw * self.step_rad - self.offset_rad - self.theta)
+            self.omega += self.w_omega * (w_raw - self.omega)
 
     def _theta_of(self, unw: int):
         if self.fixed:

@@ -181,8 +181,8 @@ class Firmware:
     sim
         The simulator back end for ``$SIM`` (``set_base_motion(axis, amp, hz)`` and
         ``base_moving() -> bool``), or None on "hardware" (``NAK,SIM,UNSUPPORTED``).
-    gyro_lsb_rad_s, vbat_v, encoder_counts, encoder_offset_rad
-        Sensor and supply constants (see :meth:`from_params`).
+    gyro_lsb_rad_s, vbat_v, encoder_counts, encoder_offset_rad, ema_theta, ema_omega
+        Sensor, filter and supply constants (see :meth:`from_params`).
     tick0
         Initial value of the 32-bit tick counter (tests of the wrap).
     """
@@ -190,6 +190,7 @@ class Firmware:
     def __init__(self, *, fixed_point: bool = False, nv_store: NvStore | None = None, sim: Any = None,
                  gyro_lsb_rad_s: float = math.radians(2000.0) / 32768, vbat_v: float = 17.0,
                  encoder_counts: int = 1024, encoder_offset_rad: float = math.pi,
+                 ema_theta: float = 0.5, ema_omega: float = 0.25,
                  limits_rad: dict[str, tuple[float, float]] | None = None, tick0: int = 0,
                  firmware_id: str = FIRMWARE_ID) -> None:
         self.fixed_point = fixed_point
@@ -200,7 +201,8 @@ class Firmware:
         limits = limits_rad or DEFAULT_JOINT_LIMITS_RAD
         self.limits_rad = [tuple(limits[a]) for a in AXES]
         self.tick_count = tick0 & U32
-        self.enc = [EncoderChannel(encoder_counts, encoder_offset_rad, FS_HZ, fixed_point) for _ in AXES]
+        self.enc = [EncoderChannel(encoder_counts, encoder_offset_rad, FS_HZ, fixed_point, ema_theta, ema_omega)
+                    for _ in AXES]
         self.imu = AttitudeEstimator(gyro_lsb_rad_s, TS_S)
         self.mode = "IDLE"
         self.trate_hz = DEFAULT_TRATE_HZ
@@ -238,6 +240,8 @@ class Firmware:
         kw.setdefault("vbat_v", params.V_batt)
         kw.setdefault("encoder_counts", 1 << s.encoder_bits)
         kw.setdefault("encoder_offset_rad", s.encoder_offset_rad)
+        kw.setdefault("ema_theta", s.ema_theta)
+        kw.setdefault("ema_omega", s.ema_omega)
         return cls(**kw)
 
     # ------------------------------------------------------------------ state getters

@@ -57,9 +57,8 @@ class SimTransport:
         """True when the device advances only on ``write``/``advance_ticks``."""
         return self.runner is None
 
-    @property
-    def tx_total(self) -> int:
-        """Bytes the device has transmitted since power-up (all of them reach ``read``)."""
+    def produced_bytes(self) -> int:
+        """Bytes ever made readable on this link (the UartClient lock-step handshake)."""
         return self.device.bytes_sent
 
     def write(self, data: bytes) -> None:

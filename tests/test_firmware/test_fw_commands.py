@@ -1,0 +1,268 @@
+"""The firmware's UART command layer and Python API on a real SimulatedGimbal (lock-step)."""
+
+import math
+
+import pytest
+
+from plant.device import SimulatedGimbal
+from plant.firmware import (
+    CAL_TICKS,
+    EXPIRY_TICKS,
+    Firmware,
+    NvStore,
+    factory_gains,
+    format_reply_number,
+    nearest_trate,
+)
+from protocol.errors import CommandRejected
+from protocol.types import Gain, GainKey
+from protocol.uart.codec import encode_frame, encode_frame_unchecked
+from protocol.uart.framing import FrameDecoder
+
+
+@pytest.fixture()
+def dev():
+    return SimulatedGimbal(seed=3)
+
+
+def ask(dev, type_, *fields, ticks=1):
+    """Send one command, run ``ticks`` ticks, return the reply frames (telemetry filtered out)."""
+    dev.uart_write(encode_frame_unchecked(",".join((type_, *fields))))  # unchecked: over-long fields too
+    dev.advance_ticks(ticks)
+    frames = FrameDecoder().feed(dev.uart_read())
+    return [(f.type, f.fields) for f in frames if f.type not in ("T", "R", "S")]
+
+
+def test_ping_and_readbacks(dev):
+    assert ask(dev, "PING") == [("PONG", ("1", "kardan-sim-1.0"))]
+    (reply,) = ask(dev, "GAIN?", "VEL", "ROLL", "N")
+    assert reply[0] == "GAIN" and reply[1][:3] == ("VEL", "ROLL", "N")
+    assert [float(x) for x in reply[1][3:]] == [0.4, 0.05, 0.0]
+    assert ask(dev, "LIM?", "PITCH") == [("LIM", ("PITCH", "-1.600000", "1.000000"))]
+
+
+@pytest.mark.parametrize("value", [0.123456, 1000.0, 0.000001, 12.5, 99.999999, 0.05])
+def test_reply_numbers_read_back_identical_with_six_significant_digits(value):
+    text = format_reply_number(value)
+    assert "e" not in text.lower() and len(text) <= 24
+    assert float(text) == value
+    assert len(text.replace("-", "").replace(".", "").lstrip("0")) >= 6
+
+
+@pytest.mark.parametrize("hz,used", [(0, 0), (1, 1), (3, 2), (7, 5), (8, 10), (15, 10), (30, 25), (60, 50),
+                                     (75, 50), (76, 100), (100, 100)])
+def test_trate_rounds_to_the_nearest_divisor_ties_to_lower(hz, used):
+    assert nearest_trate(hz) == used
+
+
+@pytest.mark.parametrize("frame,code", [
+    (("FOO",), "UNKNOWN"),
+    (("MODE", "FLY"), "FIELDS"),
+    (("MODE",), "FIELDS"),
+    (("SP", "IDLE", "0", "0", "0"), "FIELDS"),
+    (("SP", "JPOS", "1e-3", "0", "0"), "FIELDS"),
+    (("SP", "JPOS", "0", "0"), "FIELDS"),
+    (("SP", "DUTY", "1001", "0", "0"), "RANGE"),
+    (("GAIN", "VEL", "ROLL", "X", "1", "0", "0"), "FIELDS"),
+    (("GAIN", "VEL", "ROLL", "P", "1001", "0", "0"), "RANGE"),
+    (("GAIN", "VEL", "ROLL", "P", "1", "101", "0"), "RANGE"),
+    (("GAIN", "VEL", "ROLL", "P", "1", "0", "10.5"), "RANGE"),
+    (("GAIN?", "VEL", "yaw", "P"), "FIELDS"),
+    (("LIM?", "TILT"), "FIELDS"),
+    (("TRATE", "50.0"), "FIELDS"),
+    (("TRATE", "101"), "RANGE"),
+    (("TRATE", "-1"), "RANGE"),
+    (("SIM", "SHAKE", "PITCH", "0.1", "1"), "FIELDS"),
+    (("SIM", "BASE", "PITCH", "1.5", "1"), "RANGE"),
+    (("SIM", "BASE", "PITCH", "0.1", "11"), "RANGE"),
+    (("SIM", "BASE", "PITCH", "0.1", "0"), "RANGE"),
+    (("PING", "x" * 25), "FIELDS"),
+    (("STOP", "now"), "FIELDS"),
+])
+def test_nak_codes(dev, frame, code):
+    assert ask(dev, *frame) == [("NAK", (frame[0], code))]
+
+
+def test_a_naked_command_changes_nothing(dev):
+    fw = dev.firmware
+    key = GainKey("VEL", "YAW", "P")
+    before = fw.get_gain(key)
+    assert ask(dev, "GAIN", "VEL", "YAW", "P", "2000", "0.1", "0") == [("NAK", ("GAIN", "RANGE"))]
+    assert fw.get_gain(key) == before
+    assert ask(dev, "SP", "DUTY", "500", "0", "2000") == [("NAK", ("SP", "RANGE"))]
+    assert fw.mode == "IDLE"
+
+
+def test_python_api_raises_where_the_uart_naks(dev):
+    fw = dev.firmware
+    with pytest.raises(CommandRejected) as exc:
+        fw.set_gain(GainKey("POS", "YAW", "P"), Gain(-1.0, 0.0))
+    assert exc.value.code == "RANGE"
+    with pytest.raises(CommandRejected) as exc:
+        fw.set_setpoint("IDLE", (0, 0, 0))
+    assert exc.value.code == "FIELDS"
+    with pytest.raises(CommandRejected) as exc:
+        fw.set_telemetry_rate(3.5)
+    assert exc.value.code == "FIELDS"
+    assert Firmware().handle("SIM", ("BASE", "PITCH", "0.1", "1")) == ("NAK", ("SIM", "UNSUPPORTED"))
+    with pytest.raises(CommandRejected) as exc:
+        Firmware().sim_base("PITCH", 0.1, 1.0)
+    assert exc.value.code == "UNSUPPORTED"
+
+
+def test_att_setpoint_outside_the_joint_limits_is_range(dev):
+    dev.advance_ticks(5)
+    assert ask(dev, "SP", "ATT", "0", "1.2", "0") == [("NAK", ("SP", "RANGE"))]  # roll limit 0.9
+    assert dev.firmware.mode == "IDLE"
+    assert ask(dev, "SP", "ATT", "0.2", "0.1", "-0.3") == [("ACK", ("SP",))]
+
+
+def test_cal_busy_rules_and_deferred_ack(dev):
+    assert ask(dev, "CAL") == []  # no reply yet: ACK comes when done
+    assert dev.firmware.calibrating
+    assert ask(dev, "GAIN?", "VEL", "YAW", "P") == [("NAK", ("GAIN?", "BUSY"))]
+    assert ask(dev, "MODE", "JPOS") == [("NAK", ("MODE", "BUSY"))]
+    assert ask(dev, "PING") == [("PONG", ("1", "kardan-sim-1.0"))]
+    assert ask(dev, "STOP") == [("ACK", ("STOP",))]
+    replies = ask(dev, "PING", ticks=CAL_TICKS)
+    assert replies == [("PONG", ("1", "kardan-sim-1.0")), ("ACK", ("CAL",))]
+    assert not dev.firmware.calibrating
+    bias = dev.firmware.gyro_bias_rad_s
+    assert any(abs(b) > 1e-4 for b in bias)  # the simulated gyros have Table 2.2 biases
+
+
+def test_cal_needs_idle_and_a_still_base(dev):
+    assert ask(dev, "MODE", "JPOS") == [("ACK", ("MODE",))]
+    assert ask(dev, "CAL") == [("NAK", ("CAL", "MODE"))]
+    assert ask(dev, "STOP") == [("ACK", ("STOP",))]
+    assert ask(dev, "SIM", "BASE", "ROLL", "0.1", "1") == [("ACK", ("SIM",))]
+    assert ask(dev, "CAL") == [("NAK", ("CAL", "MODE"))]
+
+
+def test_mode_switch_starts_from_the_present_state(dev):
+    fw = dev.firmware
+    fw.set_setpoint("JPOS", (0.3, 0.0, 0.0))
+    dev.advance_ticks(150)
+    fw.set_mode("JVEL")
+    theta = fw.joint_angles_rad
+    assert fw.theta_ref_rad == pytest.approx(list(theta))
+    assert all(p.I == 0.0 for p in fw._vel)  # no integrator carried over
+    fw.set_mode("JVEL")  # the present mode again: nothing changes
+    dev.advance_ticks(50)
+    assert fw.joint_angles_rad[0] == pytest.approx(theta[0], abs=0.02)  # holds, no jump
+
+
+def test_setpoint_expiry_jvel_and_duty(dev):
+    fw = dev.firmware
+    fw.set_setpoint("JVEL", (0.5, 0.0, 0.0))
+    dev.advance_ticks(EXPIRY_TICKS - 1)
+    assert fw._rate_active and fw.omega_ref_rad_s[0] == pytest.approx(0.5)
+    dev.advance_ticks(1)
+    assert not fw._rate_active  # expired exactly 0.5 s after the setpoint: hold
+    hold = fw.theta_ref_rad[0]
+    dev.advance_ticks(100)
+    assert fw.theta_ref_rad[0] == hold
+    assert fw.joint_angles_rad[0] == pytest.approx(hold, abs=0.03)
+    fw.set_setpoint("DUTY", (300, 0, 0))
+    dev.advance_ticks(EXPIRY_TICKS - 1)
+    assert fw.motor_permille == [300, 0, 0]
+    dev.advance_ticks(1)
+    assert fw.motor_permille == [0, 0, 0]
+    assert fw.mode == "DUTY" and fw.motors_on
+
+
+def test_stop_zeroes_the_motors_in_the_next_sample(dev):
+    fw = dev.firmware
+    fw.set_setpoint("DUTY", (800, -600, 400))
+    dev.advance_ticks(3)
+    assert fw.motor_permille == [800, -600, 400]
+    dev.uart_write(encode_frame("STOP"))
+    dev.advance_ticks(1)
+    assert fw.motor_permille == [0, 0, 0]
+    assert list(dev.sim.duty_permille) == [0, 0, 0]
+    assert fw.mode == "IDLE"
+
+
+def test_status_once_a_second_also_at_trate_0_and_counters_wrap():
+    dev = SimulatedGimbal(seed=1, tick0=2**32 - 150)
+    dev.uart_write(encode_frame("TRATE", ("0",)))
+    dev.uart_write(b"$PING*11\r\n$GARBAGE\r\n")  # bad checksum, then no checksum
+    dev.advance_ticks(300)
+    frames = FrameDecoder().feed(dev.uart_read())
+    types = [f.type for f in frames]
+    assert "T" not in types and "R" not in types
+    status = [f.fields for f in frames if f.type == "S"]
+    assert [s[0] for s in status] == ["4294967200", "0", "100"]  # tick wraps at 2**32
+    assert status[-1][4] == "2"  # rx_bad counts both dropped frames
+
+
+def test_telemetry_at_trate_and_tx_drop_at_low_baud():
+    dev = SimulatedGimbal(seed=1)
+    dev.advance_ticks(100)
+    frames = FrameDecoder().feed(dev.uart_read())
+    assert sum(f.type == "T" for f in frames) == 50 and sum(f.type == "R" for f in frames) == 50
+    t = next(f for f in frames if f.type == "T")
+    assert len(t.fields) == 16 and int(t.fields[0]) % 2 == 0
+    slow = SimulatedGimbal(seed=1, baud=115200)
+    slow.uart_write(encode_frame("TRATE", ("100",)))
+    for _ in range(5):  # moving joints: long numbers, ~150-byte $T/$R pairs
+        slow.uart_write(encode_frame("SP", ("DUTY", "-900", "900", "-900")))
+        slow.advance_ticks(40)
+    slow.uart_write(encode_frame("PING"))
+    slow.advance_ticks(20)
+    frames = FrameDecoder().feed(slow.uart_read())
+    assert slow.firmware.tx_drop >= 10          # 100 Hz does not fit 11.5 kB/s
+    assert ("PONG" in [f.type for f in frames])  # replies are never dropped
+    assert sum(len(f.raw) for f in frames) <= 115200 / 10 * 2.2 + 1  # never above the baud budget
+
+
+def test_gains_save_load_defaults_with_a_file_backed_store(tmp_path):
+    path = tmp_path / "nv.json"
+    fw = Firmware(nv_store=NvStore(path))
+    key = GainKey("VEL", "PITCH", "P")
+    fw.set_gain(key, Gain(0.1, 0.02, 0.0))
+    fw.load_gains()  # nothing stored yet: factory (clarification 12)
+    assert fw.get_gain(key) == factory_gains()[key]
+    fw.set_gain(key, Gain(0.1, 0.02, 0.0))
+    fw.save_gains()
+    fw.default_gains()
+    assert fw.get_gain(key) == factory_gains()[key]
+    fw.load_gains()
+    assert fw.get_gain(key) == Gain(0.1, 0.02, 0.0)
+    # power-up reads the store
+    assert Firmware(nv_store=NvStore(path)).get_gain(key) == Gain(0.1, 0.02, 0.0)
+    path.write_text("{not json")
+    assert Firmware(nv_store=NvStore(path)).get_gain(key) == factory_gains()[key]
+
+
+def test_factory_gains_are_table_3_1_hardware_with_pos_40():
+    g = factory_gains()
+    assert g[GainKey("VEL", "YAW", "N")] == Gain(1.5, 0.05, 0.0)
+    assert g[GainKey("VEL", "ROLL", "N")] == Gain(0.4, 0.05, 0.0)
+    assert g[GainKey("VEL", "PITCH", "P")] == Gain(0.08, 0.01, 0.0)
+    assert all(g[GainKey("POS", a, d)] == Gain(40.0, 0.0, 0.0) for a in ("YAW", "ROLL", "PITCH") for d in "PN")
+
+
+def test_same_seed_same_bytes():
+    outs = []
+    for _ in range(2):
+        dev = SimulatedGimbal(seed=5)
+        dev.uart_write(encode_frame("SP", ("JPOS", "0.5", "0.2", "-0.3")))
+        dev.advance_ticks(120)
+        outs.append(dev.uart_read())
+    assert outs[0] == outs[1] and len(outs[0]) > 5000
+
+
+def test_fixed_point_firmware_runs_the_loop_and_quantises():
+    fl, fx = SimulatedGimbal(seed=2), SimulatedGimbal(seed=2, fixed_point=True)
+    assert fx.firmware.firmware_id.endswith("-iq24")
+    for d in (fl, fx):
+        d.firmware.set_setpoint("JPOS", (0.4, 0.3, 0.0))
+        d.advance_ticks(200)
+    assert fx.firmware.joint_angles_rad[0] == pytest.approx(0.4, abs=0.03)
+    assert fx.firmware.joint_angles_rad[1] == pytest.approx(0.3, abs=0.03)
+    # the encoder angle in IQ24 is an exact multiple of 2^-24
+    assert all(float(th * 2**24).is_integer() for th in fx.firmware.joint_angles_rad)
+    assert fl.firmware.motor_permille != fx.firmware.motor_permille or \
+        fl.firmware.joint_angles_rad != fx.firmware.joint_angles_rad
+    assert math.isfinite(fx.firmware.omega_ref_rad_s[0])
