@@ -1,0 +1,110 @@
+"""Parameter files: the shared schema, validation errors that name the key, payloads."""
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant.params import ParamsError, load_params, params_from_dict
+
+ROOT = Path(__file__).resolve().parents[2]
+SHARED = ROOT.parent / "shared" / "seed" / "proposed-params.toml"
+
+
+def _doc():
+    return tomllib.loads((ROOT / "assets" / "gimbal.toml").read_text())
+
+
+def _keys(doc, prefix=""):
+    out = set()
+    for k, v in doc.items():
+        out.add(prefix + k)
+        if isinstance(v, dict):
+            out |= _keys(v, prefix + k + ".")
+    return out
+
+
+def test_default_file_has_the_shared_schema_and_values():
+    ours = _doc()
+    if SHARED.exists():
+        assert ours == tomllib.loads(SHARED.read_text())
+    faithful = tomllib.loads((ROOT / "assets" / "gimbal-seed-faithful.toml").read_text())
+    assert _keys(faithful) == _keys(ours)
+    assert faithful["armature"] == {"yaw": 0.0, "roll": 0.0, "pitch": 0.0}
+
+
+def test_presets_load():
+    assert load_params().armature_kg_m2[0] == pytest.approx(0.036125)
+    assert load_params("seed-faithful").armature_kg_m2 == (0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    "mutate, key, reason",
+    [
+        (lambda d: d["body2"].pop("mass"), "body2.mass", "missing key"),
+        (lambda d: d["body1"].__setitem__("mass", -1.0), "body1.mass", "out of range"),
+        (lambda d: d["friction"]["roll"].__setitem__("mu_neg", "fast"), "friction.roll.mu_neg", "must be a number"),
+        (lambda d: d["geometry"].__setitem__("l3", 0.1), "geometry.l3", "unknown key"),
+        (lambda d: d["body3"].__setitem__("inertia", [[1, 0, 0], [0, 1, 0], [0, 0, 5]]), "body3.inertia",
+         "triangle"),
+        (lambda d: d["body3"].__setitem__("inertia", [[1, 0.5, 0], [0, 1, 0], [0, 0, 1]]), "body3.inertia",
+         "symmetric"),
+        (lambda d: d["control"]["vel_pi_real"].pop("yaw_neg"), "control.vel_pi_real.yaw_neg", "missing key"),
+        (lambda d: d["motor"]["pitch"].__setitem__("gear_ratio", 0), "motor.pitch.gear_ratio", "out of range"),
+        (lambda d: d["sensors"].__setitem__("encoder_bits", 10.5), "sensors.encoder_bits", "integer"),
+        (lambda d: d.pop("supply"), "supply", "missing table"),
+    ],
+)
+def test_bad_values_name_the_key(mutate, key, reason):
+    doc = _doc()
+    mutate(doc)
+    with pytest.raises(ParamsError) as info:
+        params_from_dict(doc, "bad.toml")
+    msg = str(info.value)
+    assert msg.startswith("bad.toml: ") and key in msg and reason in msg and "\n" not in msg
+
+
+def test_missing_and_broken_files(tmp_path):
+    with pytest.raises(ParamsError, match="file not found"):
+        load_params(tmp_path / "nope.toml")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[geometry\nl1 = 1\n")
+    with pytest.raises(ParamsError, match="not valid TOML"):
+        load_params(broken)
+
+
+def test_cli_reports_bad_file_in_one_line(tmp_path):
+    doc = (ROOT / "assets" / "gimbal.toml").read_text().replace("mass = 0.24", "mass = -0.24")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(doc)
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", "plant", "step", "--axis", "pitch", "--volts", "8.5", "--duration", "0.1",
+         "--params", str(bad)],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "body2.mass" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_payload_parallel_axis():
+    p = load_params()
+    loaded = p.with_payload(0.3, com_m=(0.0, 0.0, 0.02), box_m=(0.1, 0.06, 0.05))
+    b3, b3p = p.bodies[2], loaded.bodies[2]
+    assert b3p.mass_kg == pytest.approx(b3.mass_kg + 0.3)
+    c = (b3.mass_kg * b3.com + 0.3 * np.array([0, 0, 0.02])) / b3p.mass_kg
+    assert np.allclose(b3p.com, c)
+    # the inertia about the frame-3 origin is the sum of both bodies' inertias about it
+    def about_origin(m, com, i_cm):
+        return i_cm + m * (com @ com * np.eye(3) - np.outer(com, com))
+    box = 0.3 / 12 * np.diag([0.06**2 + 0.05**2, 0.1**2 + 0.05**2, 0.1**2 + 0.06**2])
+    expected = about_origin(b3.mass_kg, b3.com, b3.inertia) + about_origin(0.3, np.array([0, 0, 0.02]), box)
+    assert np.allclose(about_origin(b3p.mass_kg, b3p.com, b3p.inertia), expected)
+    # replacing the payload does not stack payloads; removing it restores the body
+    again = loaded.with_payload(0.1)
+    assert again.bodies[2].mass_kg == pytest.approx(b3.mass_kg + 0.1)
+    assert loaded.with_payload(0.0).bodies[2] == b3
+    with pytest.raises(ParamsError, match="payload.mass"):
+        p.with_payload(-1)
