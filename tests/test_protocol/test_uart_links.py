@@ -1,6 +1,7 @@
 """Transports: pyserial URLs (loop, socket, pty) and the in-process pipe; vanished ports."""
 
 import os
+import select
 import socket
 import threading
 import time
@@ -98,3 +99,42 @@ def test_pipe_pair_both_ways_and_close():
         a.read(10, 0.01)
     with pytest.raises(LinkLost):
         a.write(b"y")
+
+
+def test_client_over_a_real_pty():
+    """The whole host path over a pseudo-terminal: a tiny device answers on the master side."""
+    from protocol.uart import FrameDecoder
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    stop = threading.Event()
+
+    def device():
+        dec = FrameDecoder()
+        tick = 0
+        while not stop.is_set():
+            if not select.select([master], [], [], 0.01)[0]:
+                tick += 2
+                os.write(master, m.encode_telemetry_t(tick, (0.5, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0),
+                                                      (0, 0, 0)))
+                continue
+            for f in dec.feed(os.read(master, 4096)):
+                reply = m.encode_pong("pty-dev") if f.type == "PING" else m.encode_nak(f.type, "RANGE")
+                os.write(master, reply)
+
+    thread = threading.Thread(target=device, daemon=True)
+    thread.start()
+    client = UartClient(open_serial_transport(os.ttyname(slave), 115200))
+    try:
+        assert client.ping().firmware_id == "pty-dev"
+        with pytest.raises(Exception, match="RANGE"):
+            client.set_mode("JPOS")
+        assert client.wait_ticks(4, timeout_s=2) >= 4
+        assert client.stats()["rx_bad"] == 0
+    finally:
+        stop.set()
+        thread.join()
+        client.close()
+        os.close(master)
+        os.close(slave)
