@@ -77,6 +77,11 @@ class LockStep:
 
 
 @pytest.fixture
+def udp_port() -> int:
+    return free_udp_port()
+
+
+@pytest.fixture
 def lockstep():
     ls = LockStep()
     ls.device.advance_ticks(20)  # let the estimator settle a little
