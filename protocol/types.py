@@ -7,7 +7,7 @@ Units are in the names (``_rad``, ``_rad_s``, ``_permille``).  Vectors are alway
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 AXES: tuple[str, ...] = ("YAW", "ROLL", "PITCH")
 LOOPS: tuple[str, ...] = ("POS", "VEL")
@@ -27,7 +27,7 @@ DEFAULT_JOINT_LIMITS_RAD: dict[str, tuple[float, float]] = {
 }
 
 
-class NakCode(str, Enum):
+class NakCode(StrEnum):
     """Reasons a device rejects a command (uart-v1.md NAK codes)."""
 
     UNKNOWN = "UNKNOWN"

@@ -20,8 +20,14 @@ if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "bootstrap: installing Debian packages: ${missing[*]}" >&2
     export DEBIAN_FRONTEND=noninteractive
-    apt-get update -qq >/dev/null
-    apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+    apt-get update -qq >/dev/null || echo "bootstrap: apt-get update failed; trying the install anyway" >&2
+    if ! apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null; then
+      # one unknown name must not cost the others: retry one by one
+      for p in "${missing[@]}"; do
+        apt-get install -y -qq --no-install-recommends "$p" >/dev/null 2>&1 \
+          || echo "bootstrap: could not install $p (GUI tests may be skipped)" >&2
+      done
+    fi
   else
     echo "bootstrap: missing Debian packages (install them as root): ${missing[*]}" >&2
   fi
