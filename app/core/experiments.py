@@ -644,31 +644,34 @@ class TestEngine:
 
 
 # -- replayed sessions ------------------------------------------------------------------------
-def analyse_series_with_marks(series: Series, events: list[dict]) -> list[TestResult]:
-    """Re-measure every test recorded in ``events`` (``test_start`` marks) on ``series``."""
-    results = []
-    ends = {}
+def analyse_series_with_marks(series: Series, events: list[dict]) -> list[tuple[dict, TestResult]]:
+    """Re-measure every test recorded in ``events`` on ``series``.
+
+    Pairs each ``test_start`` mark with the next ``test_end`` of the same name; a test the
+    session ended in (a crash) has no end and is skipped.  Returns ``(live, result)``
+    pairs: the JSON metrics stored at the end mark and the result measured again.
+    """
+    out: list[tuple[dict, TestResult]] = []
+    open_start: dict | None = None
     for ev in events:
-        if ev.get("type") == "test_end":
-            ends.setdefault(ev.get("name"), []).append(ev)
-    for ev in events:
-        if ev.get("type") != "test_start":
+        kind = ev.get("type")
+        if kind == "test_start":
+            open_start = ev
             continue
-        spec = TestSpec.from_dict(ev["spec"])
-        if "tick_step" in ev:
-            results.append(analyse_step(series, spec, int(ev["tick_step"]), float(ev["start_value"])))
+        if kind != "test_end" or open_start is None:
+            continue
+        start, open_start = open_start, None
+        spec = TestSpec.from_dict(start["spec"])
+        if "tick_step" in start:
+            result = analyse_step(series, spec, int(start["tick_step"]), float(start["start_value"]))
         else:
-            name = spec.name if spec.kind == "stabilise" else f"{spec.name} {ev['freq_hz']:g} Hz"
-            end = next((e for e in ends.get(name, []) if e.get("tick_to", -1) >= ev["tick_from"]), None)
-            if end is None:
-                continue  # the session ended (or was killed) inside this test
-            one = TestSpec(kind="stabilise", axis=spec.axis, amplitude_rad=spec.amplitude_rad,
-                           freq_hz=float(ev["freq_hz"]), duration_s=spec.duration_s, pre_s=spec.pre_s,
-                           settle_s=spec.settle_s, name=name,
-                           limits=spec.limits if spec.kind == "stabilise" else {})
-            results.append(analyse_stabilise(series, one, int(ev["tick_from"]), int(end["tick_to"]),
-                                             float(ev["freq_hz"])))
-    return results
+            freq = float(start["freq_hz"])
+            one = TestSpec(kind="stabilise", axis=spec.axis, amplitude_rad=spec.amplitude_rad, freq_hz=freq,
+                           duration_s=spec.duration_s, pre_s=spec.pre_s, settle_s=spec.settle_s,
+                           name=ev.get("name", spec.name), limits=spec.limits if spec.kind == "stabilise" else {})
+            result = analyse_stabilise(series, one, int(start["tick_from"]), int(ev["tick_to"]), freq)
+        out.append((ev.get("metrics", {}), result))
+    return out
 
 
 # -- reports ---------------------------------------------------------------------------------

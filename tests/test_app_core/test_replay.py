@@ -1,0 +1,153 @@
+"""Replay: the same decoder as live, exact re-measurement of recorded tests, pacing controls."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from app.core import experiments as ex
+from app.core import recording as rec
+from app.core import replay as rp
+from protocol.errors import Unsupported
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A short recorded run on the lock-step simulator, with what the live client saw."""
+    from app.core.links import open_client
+
+    folder = tmp_path_factory.mktemp("sessions")
+    client = open_client("sim", seed=3)
+    live = ex._Collector()
+    client.add_listener(live)
+    recorder = rec.start_recording(client, link="sim", log_dir=folder)
+    specs = [ex.TestSpec("step", axis="roll", loop="pos", amplitude_rad=0.5, duration_s=1.5, pre_s=0.5),
+             ex.TestSpec("step", axis="yaw", loop="vel", amplitude_rad=-0.6, duration_s=1.0, pre_s=0.5),
+             ex.TestSpec("stabilise", axis="pitch", amplitude_rad=0.1, freq_hz=3.0, duration_s=1.0, pre_s=0.5,
+                         settle_s=0.5)]
+    try:
+        results = ex.TestEngine(client, recorder=recorder).run_all(specs)
+    finally:
+        recorder.close()
+        client.close()
+    return recorder.path, results, live
+
+
+def test_replay_reproduces_live_metrics_exactly(recorded):
+    path, results, _ = recorded
+    pairs = rp.analyse_session(path)
+    assert len(pairs) == len(results) == 3
+    for (stored, again), live in zip(pairs, results, strict=True):
+        assert again.spec.name == live.spec.name
+        assert again.metrics == live.metrics  # bit for bit, NaN aside
+        assert stored == live.as_json()
+
+
+def test_vectorised_decode_measures_the_same(recorded):
+    path, results, _ = recorded
+    session = rec.open_session(path)
+    series = ex.Series.from_telemetry(rec.decode_telemetry(session))
+    again = [r for _live, r in ex.analyse_series_with_marks(series, session.events())]
+    for a, live in zip(again, results, strict=True):
+        assert a.metrics == live.metrics
+
+
+def test_replay_client_delivers_what_the_live_client_saw(recorded):
+    path, _, live = recorded
+    client = rp.open_replay_client(path, speed=None, paused=True)
+    got = ex._Collector()
+    client.add_listener(got)
+    try:
+        with pytest.raises(Unsupported):
+            client.set_setpoint("JPOS", (0, 0, 0))
+        with pytest.raises(Unsupported):
+            client.get_gain(None)
+        assert all(v for v in client.capabilities().values())
+        client.play()
+        assert client.transport.wait_drained(30)
+    finally:
+        client.close()
+    # the live client also saw samples from before recording started: compare the overlap
+    first = got.telemetry[0].tick
+    live_t = [s for s in live.telemetry if s.tick >= first]
+    assert [s.tick for s in got.telemetry] == [s.tick for s in live_t]
+    assert got.telemetry == live_t
+    assert got.references == [r for r in live.references if r.tick >= first]
+
+
+def test_summary_counts(recorded):
+    path, results, _ = recorded
+    s = rp.summarise(path)
+    assert s["frames"]["rx.T"] == s["frames"]["rx.R"] > 100
+    assert s["frames"]["tx.GAIN?"] == 12 and s["frames"]["rx.GAIN"] == 12
+    assert s["bad_frames"] == 0 and s["gain_changes"] == 0 and s["clean_end"]
+    assert s["tests"] == [r.spec.name for r in results]
+    assert s["duration_s"] == pytest.approx(s["frames"]["rx.T"] / 100, abs=0.05)
+
+
+def test_gain_changes_are_counted(tmp_path):
+    r = rec.SessionRecorder(tmp_path / "g.kdlog", meta={"protocol": "uart"})
+    r.write_event("gain_set", gains={"VEL.YAW.P": {"K": 1.5, "Ti_s": 0.05, "Td_s": 0.0}})
+    r.write_event("gain", key="VEL.YAW.P", K=1.5, Ti_s=0.05, Td_s=0.0)  # read back, unchanged
+    r.write_event("gain", key="VEL.YAW.P", K=1.2, Ti_s=0.05, Td_s=0.0)
+    r.close()
+    assert rp.summarise(r.path)["gain_changes"] == 1
+
+
+def test_pacing_pause_seek_and_speed(tmp_path):
+    path = rec.write_synthetic_session(tmp_path / "p.kdlog", 200)  # 2 s of device time
+    client = rp.open_replay_client(path, speed=10.0, paused=True)
+    got = ex._Collector()
+    events = []
+    client.add_listener(got)
+    client.add_listener(lambda e, p: events.append(e) if e.startswith("replay_") else None)
+    try:
+        t0 = time.monotonic()
+        client.play()
+        assert client.transport.wait_drained(10)
+        wall = time.monotonic() - t0
+        # 1.99 s of device time at 10x: about 0.2 s, never faster than the pace
+        assert 0.18 <= wall < 2.0
+        assert len(got.telemetry) == 200 and "replay_end" in events
+        client.pause()
+        client.seek(1.0)
+        assert "replay_seek" in events
+        n = len(got.telemetry)
+        client.transport.read(4096, 0.05)  # paused: nothing comes (a direct read, no reader race)
+        assert len(got.telemetry) == n
+        assert client.position_s == pytest.approx(1.0)
+        with pytest.raises(ValueError, match="outside"):
+            client.set_speed(20)
+    finally:
+        client.close()
+
+
+def test_seek_replays_from_there(tmp_path):
+    path = rec.write_synthetic_session(tmp_path / "s.kdlog", 300)
+    client = rp.open_replay_client(path, speed=None, paused=True)
+    got = ex._Collector()
+    client.add_listener(got)
+    try:
+        client.seek(2.0)
+        client.play()
+        assert client.transport.wait_drained(10)
+    finally:
+        client.close()
+    ticks = [s.tick for s in got.telemetry]
+    assert ticks[0] == 200 and ticks[-1] == 299
+
+
+def test_mavlink_sessions_are_refused(tmp_path):
+    r = rec.SessionRecorder(tmp_path / "m.kdlog", meta={"protocol": "mavlink"})
+    r.close()
+    with pytest.raises(ValueError, match="mavlink sessions is not supported"):
+        rp.open_replay_client(r.path)
+
+
+def test_series_quantisation_makes_decoders_agree():
+    a = ex.Series([1], [[0.8460000000000001, 0, 0]], [[0] * 3], [[0] * 3], [[0] * 3], [[math.nan] * 3],
+                  [[0] * 3])
+    assert a.theta[0, 0] == 0.846 and np.isnan(a.theta_ref).all()
