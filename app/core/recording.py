@@ -257,8 +257,8 @@ def start_recording(
     meta
         Extra metadata, e.g. ``{"param_file": "..."}``.
     read_gains
-        Read the 12 gain sets from the device and store them as the ``gain_set`` event
-        (the gains at start).  A failure is recorded, not raised.
+        Ping the device (``device`` event) and read the 12 gain sets into the ``gain_set``
+        event (the gains at start).  A failure is recorded, not raised.
 
     Returns
     -------
@@ -273,6 +273,8 @@ def start_recording(
     rec.attach(client)
     if read_gains:
         try:
+            info = client.ping()  # the recorded PONG tells a replay what device this was
+            rec.write_event("device", protocol_version=info.protocol_version, firmware_id=info.firmware_id)
             gains = client.get_all_gains()
             rec.write_event(
                 "gain_set",

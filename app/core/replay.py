@@ -275,7 +275,21 @@ class ReplayClient(GimbalClient):
         raise Unsupported(command, "replay: a recording cannot take commands")
 
     def ping(self):
-        self._unsupported("PING")
+        """The device as recorded (its first ``$PONG``), so a window can show what it was.
+
+        Not a command: nothing is sent.  Without a recorded ``PONG`` the firmware id is
+        ``"replay"``.
+        """
+        from protocol.types import DeviceInfo
+
+        for _t, _kind, payload in self.session.frames((KIND_RX,)):
+            if payload.startswith(b"$PONG,"):
+                fields = payload.rstrip(b"\r\n").rpartition(b"*")[0].split(b",")
+                try:
+                    return DeviceInfo(int(fields[1]), fields[2].decode("ascii", "replace"))
+                except (IndexError, ValueError):
+                    break
+        return DeviceInfo(1, "replay")
 
     def set_mode(self, mode: str) -> None:
         self._unsupported("MODE")
