@@ -178,13 +178,14 @@ class SimulatedGimbal:
         fw = self.firmware
         sim = self.sim
         steps = self.steps_per_tick
+        txq = self._txq
+        inbox = self._inbox
         for _ in range(n):
             with self.lock:
-                for hook in self._before:
-                    hook(self)
+                if self._before:
+                    for hook in self._before:
+                        hook(self)
                 sim.step(steps)
-                txq = self._txq
-                inbox = self._inbox
                 while inbox:
                     frame = inbox.popleft()
                     reply = fw.handle(frame.type, frame.fields)
@@ -197,29 +198,38 @@ class SimulatedGimbal:
                     for reply in fw.outbox:
                         txq += encode_frame(*reply)
                     fw.outbox.clear()
-                cap = self.tx_buffer_bytes
                 pair = fw.telemetry_pair()
                 if pair is not None:
-                    if len(txq) + len(pair) <= cap:
+                    if len(txq) + len(pair) <= self.tx_buffer_bytes:
                         txq += pair
                     else:
                         fw.tx_drop += 2
-                status = fw.status_frame()
-                if status is not None:
-                    if len(txq) + len(status) <= cap:
+                if fw.tick_count % 100 == 0:
+                    status = fw.status_frame()
+                    if len(txq) + len(status) <= self.tx_buffer_bytes:
                         txq += status
                     else:
                         fw.tx_drop += 1
                 if txq:
-                    credit = self._credit + self._budget
-                    k = min(len(txq), int(credit))
-                    if k:
-                        self._out += txq[:k]
-                        del txq[:k]
-                        self.bytes_sent += k
-                        self.output_ready.notify_all()
-                    # an idle UART cannot bank time: credit never exceeds one tick's worth
-                    self._credit = min(credit - k, self._budget) if txq else 0.0
-                for hook in self._after:
-                    hook(self)
+                    self._drain(txq)
+                if self._after:
+                    for hook in self._after:
+                        hook(self)
         return fw.tick_count
+
+    def _drain(self, txq: bytearray) -> None:
+        """The UART sends up to this tick's byte budget from the transmit buffer."""
+        credit = self._credit + self._budget
+        if credit >= len(txq):  # the usual case at 921600 baud: all of it goes out
+            k = len(txq)
+            self._out += txq
+            txq.clear()
+            self._credit = 0.0  # an idle UART cannot bank time
+        else:
+            k = int(credit)
+            self._out += txq[:k]
+            del txq[:k]
+            self._credit = credit - k
+        if k:
+            self.bytes_sent += k
+            self.output_ready.notify_all()

@@ -84,9 +84,12 @@ def ik_zxy(r: tuple[float, ...]) -> tuple[float, float, float]:
     return math.atan2(-r[1], r[4]), math.asin(s2), math.atan2(-r[6], r[8])
 
 
-def joint_target_from_attitude(theta, alpha, alpha_des) -> tuple[float, float, float]:
-    """Seed 2.2.2 with the exact error 3Re = gR3(alpha)^T gR3(alpha_des): IK(0R3(theta) 3Re)."""
-    r_err = matmul(transpose(rot_zxy(*alpha)), rot_zxy(*alpha_des))
+def joint_target_from_attitude(theta, alpha, alpha_des, r_des=None) -> tuple[float, float, float]:
+    """Seed 2.2.2 with the exact error 3Re = gR3(alpha)^T gR3(alpha_des): IK(0R3(theta) 3Re).
+
+    ``r_des`` may pass gR3(alpha_des) pre-computed (it changes only with the setpoint).
+    """
+    r_err = matmul(transpose(rot_zxy(*alpha)), r_des if r_des is not None else rot_zxy(*alpha_des))
     return ik_zxy(matmul(rot_zxy(*theta), r_err))
 
 
@@ -195,6 +198,7 @@ class AttitudeEstimator:
         self.rate_rad_s = [0.0, 0.0, 0.0]
         self.alpha_rad = [0.0, 0.0, 0.0]
         self._started = False
+        self._euler_rate = [0.0, 0.0, 0.0]
         self._cal_left = 0
         self._cal_n = 0
         self._cal_sum = [0, 0, 0]
@@ -249,10 +253,12 @@ class AttitudeEstimator:
             a[0] = wrap(mag_yaw_rad)
             return done
         ts = self.ts_s
-        # midpoint rule on alpha_dot = J^-1(alpha) Phi
-        d1, d2, d3 = jinv_apply(a[1], a[2], p_yaw, p_roll, p_pitch)
+        # midpoint rule on alpha_dot = J^-1(alpha) Phi; the midpoint is predicted with the last
+        # sample's Euler rates, so one J^-1 evaluation a tick suffices
         h = 0.5 * ts
-        d1, d2, d3 = jinv_apply(a[1] + h * d2, a[2] + h * d3, p_yaw, p_roll, p_pitch)
+        q = self._euler_rate
+        d1, d2, d3 = jinv_apply(a[1] + h * q[1], a[2] + h * q[2], p_yaw, p_roll, p_pitch)
+        q[0], q[1], q[2] = d1, d2, d3
         yaw, roll, pitch = a[0] + ts * d1, a[1] + ts * d2, a[2] + ts * d3
         if tilt is not None:
             kt = self.k_tilt * ts

@@ -36,7 +36,14 @@ from typing import Any
 
 from plant import iq24
 from plant.controller import Pid, PidIQ24
-from plant.estimator import AttitudeEstimator, EncoderChannel, jinv_apply, joint_target_from_attitude, wrap
+from plant.estimator import (
+    AttitudeEstimator,
+    EncoderChannel,
+    jinv_apply,
+    joint_target_from_attitude,
+    rot_zxy,
+    wrap,
+)
 from protocol.errors import CommandRejected
 from protocol.types import (
     AXES,
@@ -213,6 +220,7 @@ class Firmware:
         self.omega_ref_rad_s = [0.0, 0.0, 0.0]
         self._omega_sp = [0.0, 0.0, 0.0]       # JVEL rad/s, RATE Phi_d rad/s
         self._alpha_d = [0.0, 0.0, 0.0]
+        self._r_d = rot_zxy(0.0, 0.0, 0.0)       # gR3(alpha_d), cached per setpoint
         self._duty_sp = [0, 0, 0]
         self._rate_active = False              # JVEL/RATE: a live setpoint (else: hold)
         self._sp_tick = 0
@@ -315,12 +323,16 @@ class Firmware:
         return (self.tick_count - self._sp_tick) & U32
 
     def _closed_loop(self, mode: str) -> tuple[int, int, int]:
-        th = [ch.theta_rad for ch in self.enc]
-        om = [ch.omega_rad_s for ch in self.enc]
+        e0, e1, e2 = self.enc
+        th = [e0.theta_rad, e1.theta_rad, e2.theta_rad]
+        om = [e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s]
         th_r = self.theta_ref_rad
-        if mode in ("JVEL", "RATE") and self._rate_active and self.tick_age() >= EXPIRY_TICKS:
+        lim = self.limits_rad
+        rated = mode == "JVEL" or mode == "RATE"
+        if rated and self._rate_active and (self.tick_count - self._sp_tick) & U32 >= EXPIRY_TICKS:
             self._hold(th)  # clarification 9: zero rate, hold the present position
-        if mode == "JPOS" or (mode in ("JVEL", "RATE") and not self._rate_active):
+            th_r = self.theta_ref_rad
+        if mode == "JPOS" or (rated and not self._rate_active):
             ff = (0.0, 0.0, 0.0)
             pos_on = True
         elif mode == "JVEL":
@@ -331,11 +343,17 @@ class Firmware:
             sp = self._omega_sp
             w1, w2, w3 = jinv_apply(th[1], th[2], sp[0] - p[0], sp[1] - p[1], sp[2] - p[2])
             m = MAX_JOINT_RATE_RAD_S
-            ff = [max(-m, min(m, w + o)) for w, o in zip((w1, w2, w3), om, strict=True)]
+            ff = [w1 + om[0], w2 + om[1], w3 + om[2]]
+            for i in range(3):
+                if ff[i] > m:
+                    ff[i] = m
+                elif ff[i] < -m:
+                    ff[i] = -m
             pos_on = False
         else:  # ATT
-            t = joint_target_from_attitude(th, self.imu.alpha_rad, self._alpha_d)
-            th_r = [min(hi, max(lo, v)) for v, (lo, hi) in zip(t, self.limits_rad, strict=True)]
+            t = joint_target_from_attitude(th, self.imu.alpha_rad, self._alpha_d, self._r_d)
+            th_r = [min(lim[0][1], max(lim[0][0], t[0])), min(lim[1][1], max(lim[1][0], t[1])),
+                    min(lim[2][1], max(lim[2][0], t[2]))]
             self.theta_ref_rad = th_r
             p = self.imu.rate_rad_s
             w1, w2, w3 = jinv_apply(th[1], th[2], p[0], p[1], p[2])
@@ -343,8 +361,7 @@ class Firmware:
             pos_on = True
         if not pos_on:
             # $R shows theta_r = the integral of the rate reference, within the limits
-            th_r = [min(hi, max(lo, r + TS_S * w)) for r, w, (lo, hi) in zip(th_r, ff, self.limits_rad,
-                                                                               strict=True)]
+            th_r = [min(lim[i][1], max(lim[i][0], th_r[i] + TS_S * ff[i])) for i in range(3)]
             self.theta_ref_rad = th_r
         if self.fixed_point:
             return self._cascade_iq(th_r, ff, pos_on)
@@ -420,6 +437,7 @@ class Firmware:
         self._omega_sp = [0.0, 0.0, 0.0]
         self._rate_active = False
         self._alpha_d = list(self.imu.alpha_rad)
+        self._r_d = rot_zxy(*self._alpha_d)
         self._duty_sp = [0, 0, 0]
         self._sp_tick = self.tick_count
         self.mode = mode
@@ -474,6 +492,7 @@ class Firmware:
             self._rate_active = True
         elif mode == "ATT":
             self._alpha_d = v
+            self._r_d = rot_zxy(*v)
         else:
             self._duty_sp = [round(x) for x in v]
 
@@ -684,28 +703,31 @@ class Firmware:
 
     def encode_pair(self) -> bytes:
         """``$T`` and ``$R`` frames of the present state (angles wrapped, rates saturated)."""
-        tk = self.tick_count
-        th = self.joint_angles_rad
-        om = self.joint_rates_rad_s
+        e0, e1, e2 = self.enc
         g = self.imu.rate_rad_s
-        a = self.imu.alpha_rad
-        d = self.motor_permille
+        al = self.imu.alpha_rad
         tr = self.theta_ref_rad
         wr = self.omega_ref_rad_s
-        s = RATE_SAT
-        pi, tau = math.pi, 2.0 * math.pi
-
-        def ang(x: float) -> int:
-            return round(((x + pi) % tau - pi) * 1e4)
-
-        def rate(x: float) -> int:
-            n = round(x * 1e4)
-            return s if n > s else -s if n < -s else n
-
-        t = (f"T,{tk},{ang(th[0])},{ang(th[1])},{ang(th[2])},{rate(om[0])},{rate(om[1])},{rate(om[2])},"
-             f"{rate(g[0])},{rate(g[1])},{rate(g[2])},{ang(a[0])},{ang(a[1])},{ang(a[2])},{d[0]},{d[1]},{d[2]}")
-        r = f"R,{tk},{ang(tr[0])},{ang(tr[1])},{ang(tr[2])},{rate(wr[0])},{rate(wr[1])},{rate(wr[2])}"
-        return encode_frame_unchecked(t) + encode_frame_unchecked(r)
+        pi, tau, sat = math.pi, 2.0 * math.pi, RATE_SAT
+        if self.fixed_point:
+            th = (e0.theta_rad, e1.theta_rad, e2.theta_rad)
+            om = (e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s)
+        else:  # plain attributes: no property calls on the hot path
+            th = (e0.theta, e1.theta, e2.theta)
+            om = (e0.omega, e1.omega, e2.omega)
+        A = [round(((x + pi) % tau - pi) * 1e4) for x in (*th, *al, *tr)]
+        R = [round(x * 1e4) for x in (*om, *g, *wr)]
+        for i in range(9):
+            if R[i] > sat:
+                R[i] = sat
+            elif R[i] < -sat:
+                R[i] = -sat
+        d = self.motor_permille
+        tk = self.tick_count
+        return encode_frame_unchecked(
+            f"T,{tk},{A[0]},{A[1]},{A[2]},{R[0]},{R[1]},{R[2]},{R[3]},{R[4]},{R[5]},{A[3]},{A[4]},{A[5]},"
+            f"{d[0]},{d[1]},{d[2]}") + encode_frame_unchecked(
+            f"R,{tk},{A[6]},{A[7]},{A[8]},{R[6]},{R[7]},{R[8]}")
 
     def status_frame(self) -> bytes | None:
         """``$S`` once a second (tick a multiple of 100), whatever ``$TRATE`` is."""
