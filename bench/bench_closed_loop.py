@@ -1,6 +1,7 @@
 """Closed-loop real-time factor of the simulated gimbal, single core.
 
-Run: ``.venv/bin/python bench/bench_closed_loop.py [--seconds 20]``
+Run: ``.venv/bin/python bench/bench_closed_loop.py [--seconds 20]`` (or ``--chatter`` for the
+ERRATA section 4 table of docs/firmware.md).
 
 Every case simulates the same device seconds and prints its real-time factor
 (device seconds per wall second) next to the reference measured in the same run: the
@@ -25,11 +26,83 @@ def _best_of(fn, repeats: int) -> float:
     return best
 
 
+SEED_SINES = (("PITCH", 5.0), ("ROLL", 2.0), ("YAW", 1.215))  # seed Figs 3.9-3.11, 10 deg
+
+
+def chatter(seconds: float = 3.0) -> None:
+    """ERRATA section 4 at 100 Hz: both presets x both gain columns, the seed's base sines.
+
+    ATT hold at alpha_d = 0 after ``$CAL``; a 10 deg base sine about one axis; over the last
+    2 s: the peak camera attitude error about that axis, and on that axis's motor the
+    fraction of samples where the duty flips sign and where it is saturated (+/-1000).
+    """
+    import numpy as np
+
+    from plant.device import SimulatedGimbal
+    from plant.firmware import factory_gains, seed_simulation_gains
+    from plant.params import load_params
+
+    presets = (("default (armature)", "assets/gimbal.toml"),
+               ("seed-faithful (armature 0)", "assets/gimbal-seed-faithful.toml"))
+    columns = (("hardware", factory_gains), ("simulation", seed_simulation_gains))
+    ticks = int(seconds * 100)
+    print(f"{'preset':28s} {'gains':10s} {'axis':6s} {'Hz':>6s} {'err deg':>8s} {'flip %':>7s} {'sat %':>6s}")
+    for pname, path in presets:
+        params = load_params(path)
+        for gname, gains in columns:
+            for axis, hz in SEED_SINES:
+                dev = SimulatedGimbal(params, seed=1)
+                fw = dev.firmware
+                for key, gain in gains().items():
+                    fw.set_gain(key, gain)
+                fw.calibrate()
+                dev.advance_ticks(101)
+                fw.set_setpoint("ATT", (0.0, 0.0, 0.0))
+                dev.advance_ticks(100)
+                fw.sim_base(axis, math.radians(10.0), hz)
+                k = ("YAW", "ROLL", "PITCH").index(axis)
+                err, duty = [], []
+                for _ in range(ticks):
+                    dev.advance_ticks(1)
+                    err.append(dev.sim.camera_attitude_rad()[k])
+                    duty.append(fw.motor_permille[k])
+                err = np.degrees(np.abs(err[-200:])).max()
+                d = np.array(duty[-200:])
+                flips = np.mean(np.sign(d[1:]) * np.sign(d[:-1]) < 0) * 100
+                sat = np.mean(np.abs(d) >= 1000) * 100
+                print(f"{pname:28s} {gname:10s} {axis:6s} {hz:6.3f} {err:8.2f} {flips:7.1f} {sat:6.1f}")
+    print("\nJPOS step of pi/4 from 0, factory (hardware) gains; over the last 1 s of 3 s:")
+    print(f"{'preset':28s} {'axis':6s} {'peak':>7s} {'mean':>7s} {'p-p':>7s} {'flip %':>7s} {'sat %':>6s}")
+    for pname, path in presets:
+        params = load_params(path)
+        for k, axis in enumerate(("YAW", "ROLL", "PITCH")):
+            dev = SimulatedGimbal(params, seed=1)
+            target = [0.0, 0.0, 0.0]
+            target[k] = math.pi / 4
+            dev.firmware.set_setpoint("JPOS", target)
+            th, duty = [], []
+            for _ in range(300):
+                dev.advance_ticks(1)
+                th.append(dev.sim.theta_rad[k])
+                duty.append(dev.firmware.motor_permille[k])
+            th, d = np.array(th), np.array(duty[-100:])
+            flips = np.mean(np.sign(d[1:]) * np.sign(d[:-1]) < 0) * 100
+            sat = np.mean(np.abs(d) >= 1000) * 100
+            tail = th[-100:]
+            print(f"{pname:28s} {axis:6s} {th.max():7.3f} {tail.mean():7.3f} {np.ptp(tail):7.3f} {flips:7.1f}"
+                  f" {sat:6.1f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="device seconds per case (default 20)")
     ap.add_argument("--repeats", type=int, default=3, help="best of N (default 3)")
+    ap.add_argument("--chatter", action="store_true",
+                    help="instead: ERRATA section 4 chatter table (presets x gain columns at 100 Hz)")
     args = ap.parse_args(argv)
+    if args.chatter:
+        chatter()
+        return 0
     ticks = int(args.seconds * 100)
 
     from app.core.links import open_client
@@ -83,9 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     cases.append(("lock-step sim link incl. UartClient decode", run_client))
     print(f"closed-loop bench: {args.seconds:g} device s per case, best of {args.repeats}")
     ref = None
+    cases[0][1]()  # warm-up (JIT-compiled kernels, caches)
     try:
         for name, fn in cases:
-            fn() if ref is None else None  # warm-up of the reference (JIT, caches)
             wall = _best_of(fn, args.repeats)
             rtf = args.seconds / wall
             ref = ref or rtf
