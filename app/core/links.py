@@ -122,8 +122,13 @@ def make_sim_device(*, baud: int = 921600, seed: int = 0, params_path: str | Pat
 
 
 def open_client(link: str, *, baud: int = 921600, seed: int = 0, params_path: str | Path | None = None,
-                speed: float | None = None, **kw):
+                speed: float | None = None, record: bool = True, log_dir: str | Path | None = None, **kw):
     """Open a ``GimbalClient`` on a link string (see the module docstring).
+
+    ``record`` (default True) records the session (``app.core.recording.start_recording``)
+    into ``log_dir`` (default ``$KARDAN_DATA_DIR/sessions`` or the user data dir); the
+    recorder is ``client.recorder`` and is closed with the client.  ``replay:`` is never
+    recorded.
 
     ``sim`` also takes ``fixed_point``, ``nv_path`` and ``noise_scale``; ``mavlink:`` and
     ``replay:`` pass ``kw`` on to their own factories.
@@ -136,6 +141,35 @@ def open_client(link: str, *, baud: int = 921600, seed: int = 0, params_path: st
         The port or connection cannot be opened.
     """
     link = str(link).strip()
+    client = _open_client(link, baud=baud, seed=seed, params_path=params_path, speed=speed, **kw)
+    if record and not link.lower().startswith("replay:"):
+        _record(client, link, log_dir, {"param_file": str(params_path) if params_path else None,
+                                        "seed": seed if link == "sim" else None})
+    return client
+
+
+def _record(client, link: str, log_dir, meta: dict) -> None:
+    """Attach a session recorder as ``client.recorder``, closed after the client."""
+    from app.core.recording import start_recording
+
+    try:
+        recorder = start_recording(client, link=link, log_dir=log_dir, meta=meta)
+    except BaseException:
+        client.close()
+        raise
+    client.recorder = recorder
+    close = client.close
+
+    def close_and_stop_recording() -> None:
+        try:
+            close()
+        finally:
+            recorder.close()
+
+    client.close = close_and_stop_recording
+
+
+def _open_client(link: str, *, baud: int, seed: int, params_path, speed, **kw):
     scheme, sep, rest = link.partition(":")
     scheme = scheme.lower()
     if scheme == "sim" and not rest:

@@ -221,7 +221,7 @@ def seed_run():
     _meta, specs = ex.load_test_file(ex.Path(__file__).resolve().parents[2] / "assets/tests/seed.toml")
 
     def run():
-        client = open_client("sim", seed=0)
+        client = open_client("sim", seed=0, record=False)
         try:
             return ex.TestEngine(client).run_all(specs)
         finally:

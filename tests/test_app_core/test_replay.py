@@ -20,7 +20,7 @@ def recorded(tmp_path_factory):
     from app.core.links import open_client
 
     folder = tmp_path_factory.mktemp("sessions")
-    client = open_client("sim", seed=3)
+    client = open_client("sim", seed=3, record=False)
     live = ex._Collector()
     client.add_listener(live)
     recorder = rec.start_recording(client, link="sim", log_dir=folder)
