@@ -230,6 +230,8 @@ def _execute(args, specs, *, title: str | None, file_meta: dict | None = None) -
     plots: list[str] = []
     if not args.no_plot:
         for i, r in enumerate(results, 1):
+            if r.spec.kind == "hold":
+                continue
             png = Path(f"{stem}.{i:02d}-{_slug(r.spec.name)}.png")
             plot_result(r, png)
             plots.append(str(png))

@@ -724,7 +724,8 @@ def plot_result(result: TestResult, path: str | Path) -> Path:
             ax.set_xlabel("time in measuring window [s]")
         ax.set_ylabel(f"{spec.axis} [{unit}]")
         ax.grid(True)
-        ax.legend(loc="lower right")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="lower right")
         ax.set_title(spec.name)
         ax.text(1.01, 1.0, _metrics_text(result), transform=ax.transAxes, va="top", fontsize=8, family="monospace")
         fig.subplots_adjust(right=0.68)

@@ -1,0 +1,145 @@
+"""``kardan test`` / ``export`` / ``replay`` end to end on the lock-step simulator."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from app.core import recording as rec
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(autouse=True)
+def _data_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("KARDAN_DATA_DIR", str(tmp_path / "data"))
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_step_json_is_one_object_and_writes_session_metrics_and_plot(capsys, tmp_path):
+    code, out, err = run(capsys, "test", "step", "--axis", "roll", "--loop", "pos", "--amplitude", "30",
+                         "--duration", "1.5", "--json", "--log-dir", str(tmp_path))
+    assert code == 0, err
+    doc = json.loads(out)  # exactly one JSON document on stdout
+    assert doc["amplitude_deg"] == pytest.approx(30.0)
+    for key in ("rise_time_s", "overshoot_pct", "settling_time_s", "steady_state_error_deg", "iae_deg_s"):
+        assert key in doc
+    assert 0 < doc["rise_time_s"] < 1.0 and doc["passed"] is True
+    session, metrics, plot = Path(doc["session"]), Path(doc["metrics_file"]), Path(doc["plots"][0])
+    assert session.parent == tmp_path and session.suffix == ".kdlog"
+    assert json.loads(metrics.read_text())["rise_time_s"] == doc["rise_time_s"]
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert str(session) in err and "metrics:" in err  # paths go to stderr with --json
+    assert rec.open_session(session).end_clean
+
+
+def test_a_failed_limit_exits_1(capsys, tmp_path):
+    code, out, err = run(capsys, "test", "step", "--axis", "yaw", "--loop", "vel", "--amplitude", "-30",
+                         "--duration", "1", "--max", "rise_time_s=0.0001", "--log-dir", str(tmp_path))
+    assert code == 1
+    assert "FAIL" in out and "rise_time_s" in out and "limit failed" in out
+
+
+def test_stabilise_and_sweep(capsys, tmp_path):
+    code, out, _ = run(capsys, "test", "stabilise", "--axis", "yaw", "--freq", "1", "--amplitude", "5",
+                       "--duration", "1", "--json", "--min", "attenuation_db=3", "--log-dir", str(tmp_path))
+    doc = json.loads(out)
+    assert code == 0 and doc["attenuation_db"] > 3 and doc["base_amplitude_deg"] > 3
+    assert {"residual_peak_deg", "residual_rms_deg", "phase_deg"} <= set(doc)
+    code, out, _ = run(capsys, "test", "sweep", "--axis", "roll", "--freqs", "0.5,1.5", "--amplitude", "5",
+                       "--duration", "1", "--json", "--log-dir", str(tmp_path))
+    doc = json.loads(out)
+    assert code == 0 and [r["freq_hz"] for r in doc["rows"]] == [0.5, 1.5]
+    assert all("magnitude_db" in r and "phase_deg" in r for r in doc["rows"])
+    assert Path(doc["plots"][0]).stat().st_size > 1000  # the Bode plot
+
+
+def test_run_file(capsys, tmp_path):
+    f = tmp_path / "mini.toml"
+    f.write_text(
+        '[meta]\nname = "mini"\n'
+        '[[test]]\nkind = "step"\nloop = "att"\naxis = "pitch"\namplitude_deg = 20\nduration_s = 1.0\npre_s = 0.5\n'
+        'limits = { rise_time_s = { max = 0.5 } }\n'
+        '[[test]]\nkind = "hold"\nduration_s = 0.2\n'
+    )
+    code, out, err = run(capsys, "test", "run", str(f), "--json", "--log-dir", str(tmp_path))
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["name"] == "mini" and [t["kind"] for t in doc["tests"]] == ["step", "hold"]
+    assert doc["tests"][0]["passed"] and doc["passed"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "text"),
+    [
+        (("test", "sweep", "--axis", "roll", "--freqs", "1,x"), "--freqs"),
+        (("test", "stabilise", "--axis", "roll", "--freq", "20"), "0..10 Hz"),
+        (("test", "step", "--axis", "roll", "--amplitude", "nan"), "finite"),
+        (("test", "step", "--axis", "roll", "--max", "rise_time_s"), "KEY=NUMBER"),
+        (("test", "run", "/no/such.toml"), "cannot read"),
+        (("test", "step", "--axis", "roll", "--link", "bogus"), "unknown link"),
+        (("export", "/no/such.kdlog", "--to", "csv"), "no such session"),
+        (("replay", "/no/such.kdlog", "--headless"), "no such session"),
+    ],
+)
+def test_errors_are_one_line_exit_2(capsys, argv, text):
+    code, out, err = run(capsys, *argv)
+    assert code == 2
+    assert err.startswith("kardan: error:") and text in err and err.count("\n") == 1
+
+
+def test_export_and_replay_commands(capsys, tmp_path):
+    code, out, _ = run(capsys, "test", "step", "--axis", "pitch", "--amplitude", "10", "--duration", "1",
+                       "--json", "--log-dir", str(tmp_path))
+    session = json.loads(out)["session"]
+    code, out, _ = run(capsys, "export", session, "--to", "csv", "-o", str(tmp_path / "o.csv"))
+    assert code == 0 and out.splitlines()[0] == str(tmp_path / "o.csv")
+    assert (tmp_path / "o.csv").read_text().startswith("t_s,tick,t_rx_s,theta_yaw_rad")
+    code, out, _ = run(capsys, "replay", session, "--headless", "--json", "--analyse")
+    doc = json.loads(out)
+    assert code == 0 and doc["frames"]["rx.T"] > 100 and doc["bad_frames"] == 0
+    assert doc["analysis"][0]["reproduced"] is True
+
+
+def test_sigkill_during_a_recorded_test_keeps_all_but_the_last_half_second(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(REPO), "KARDAN_DATA_DIR": str(tmp_path / "data")}
+    # a long sweep: about 60 s of device time, several seconds of wall time
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "test", "sweep", "--axis", "pitch", "--freqs", "1,2,3,4,5,6,7,8,9,10",
+         "--duration", "3", "--log-dir", str(tmp_path)],
+        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        files = []
+        while time.monotonic() < deadline and not files:
+            files = list(tmp_path.glob("*.kdlog"))
+            time.sleep(0.05)
+        assert files, "the test never started recording"
+        # let it record for a while (the file grows as chunks are flushed)
+        while time.monotonic() < deadline and files[0].stat().st_size < 200_000:
+            time.sleep(0.05)
+        assert proc.poll() is None, "the sweep ended before it could be killed"
+    finally:
+        kill_t = time.monotonic()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    s = rec.open_session(files[0])
+    assert not s.end_clean and len(s) > 1000
+    # time.monotonic is the system-wide CLOCK_MONOTONIC: the child's record times compare
+    assert kill_t - s.t_s[-1] <= 0.5 + 0.1  # flushed within 0.25-0.5 s; 0.1 s slack for scheduling
+    tel = rec.decode_telemetry(s)
+    assert len(tel) > 500 and tel.bad_frames == 0
