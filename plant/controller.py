@@ -27,7 +27,37 @@ def coefficients(gain: Gain, ts_s: float) -> tuple[float, float, float]:
     return gain.K + ki + kd, ki, kd
 
 
-class Pid:
+class _PidState:
+    """Gain sets and state common to the float and the IQ24 block."""
+
+    __slots__ = ("ts_s", "limited", "coef_p", "coef_n", "I", "a")
+    _zero: float | int = 0.0
+
+    def __init__(self, ts_s: float, limited: bool, gain_p: Gain, gain_n: Gain) -> None:
+        self.ts_s = ts_s
+        self.limited = limited
+        self.coef_p = self._coefficients(gain_p)
+        self.coef_n = self._coefficients(gain_n)
+        self.I = self._zero
+        self.a = self._zero
+
+    def _coefficients(self, gain: Gain):
+        return coefficients(gain, self.ts_s)
+
+    def set_gain(self, positive: bool, gain: Gain) -> None:
+        """Replace one direction's gains; the integral state is kept (live tuning)."""
+        if positive:
+            self.coef_p = self._coefficients(gain)
+        else:
+            self.coef_n = self._coefficients(gain)
+
+    def reset(self) -> None:
+        """Forget the integral and the pre-computed term (mode switch)."""
+        self.I = self._zero
+        self.a = self._zero
+
+
+class Pid(_PidState):
     """Algorithm 3.1 in floating point; ``limited`` saturates the output to +/-1.
 
     Parameters
@@ -37,29 +67,11 @@ class Pid:
     limited
         True for the velocity loop (output is a duty in [-1, 1], with anti-windup);
         False for the position loop (unlimited output, always integrates).
+    gain_p, gain_n
+        The ``P`` and ``N`` gain sets.
     """
 
-    __slots__ = ("ts_s", "limited", "coef_p", "coef_n", "I", "a")
-
-    def __init__(self, ts_s: float, limited: bool, gain_p: Gain, gain_n: Gain) -> None:
-        self.ts_s = ts_s
-        self.limited = limited
-        self.coef_p = coefficients(gain_p, ts_s)
-        self.coef_n = coefficients(gain_n, ts_s)
-        self.I = 0.0
-        self.a = 0.0
-
-    def set_gain(self, positive: bool, gain: Gain) -> None:
-        """Replace one direction's gains; the integral state is kept (live tuning)."""
-        if positive:
-            self.coef_p = coefficients(gain, self.ts_s)
-        else:
-            self.coef_n = coefficients(gain, self.ts_s)
-
-    def reset(self) -> None:
-        """Forget the integral and the pre-computed term (mode switch)."""
-        self.I = 0.0
-        self.a = 0.0
+    __slots__ = ()
 
     def step(self, e: float, positive: bool) -> float:
         """One sample with error ``e`` and gain set ``P`` if ``positive`` else ``N``."""
@@ -86,7 +98,7 @@ def coefficients_iq(gain: Gain, ts_s: float) -> tuple[int, int, int]:
     return iq24.to_iq(b), iq24.to_iq(ki), iq24.to_iq(kd)
 
 
-class PidIQ24:
+class PidIQ24(_PidState):
     """Algorithm 3.1 in IQ24 fixed point: inputs, state and output are int32 IQ24 values.
 
     Every product and sum saturates (``plant.iq24``), so large errors clip at +/-128
@@ -94,27 +106,11 @@ class PidIQ24:
     0.08 * 0.01 / 0.01) is what the hardware sees.
     """
 
-    __slots__ = ("ts_s", "limited", "coef_p", "coef_n", "I", "a")
+    __slots__ = ()
+    _zero = 0
 
-    def __init__(self, ts_s: float, limited: bool, gain_p: Gain, gain_n: Gain) -> None:
-        self.ts_s = ts_s
-        self.limited = limited
-        self.coef_p = coefficients_iq(gain_p, ts_s)
-        self.coef_n = coefficients_iq(gain_n, ts_s)
-        self.I = 0
-        self.a = 0
-
-    def set_gain(self, positive: bool, gain: Gain) -> None:
-        """Replace one direction's gains; the integral state is kept."""
-        if positive:
-            self.coef_p = coefficients_iq(gain, self.ts_s)
-        else:
-            self.coef_n = coefficients_iq(gain, self.ts_s)
-
-    def reset(self) -> None:
-        """Forget the integral and the pre-computed term."""
-        self.I = 0
-        self.a = 0
+    def _coefficients(self, gain: Gain):
+        return coefficients_iq(gain, self.ts_s)
 
     def step(self, e: int, positive: bool) -> int:
         """One sample with IQ24 error ``e``; returns the IQ24 output."""
