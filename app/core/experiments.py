@@ -511,7 +511,7 @@ class TestEngine:
         tick = self.client.last_tick or 0
         left = int(n)
         while left > 0:
-            step = min(left, KEEPALIVE_TICKS if keepalive else 20)
+            step = min(left, KEEPALIVE_TICKS if keepalive else 50)
             tick = self.client.wait_ticks(step)
             left -= step
             self._done_ticks += step

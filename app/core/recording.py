@@ -389,8 +389,7 @@ def open_session(path: str | os.PathLike) -> Session:
             raise SessionFormatError(f"{path}: session format version {data[6]} is not supported (1)")
         raise SessionFormatError(f"{path}: not a Kardan session file")
     buf = np.frombuffer(data, np.uint8)
-    tables: list[np.ndarray] = []
-    data_starts: list[int] = []
+    tables: list[tuple[int, int, int]] = []  # (body start, records, body bytes) of good chunks
     pos = len(MAGIC)
     end = len(data)
     torn = 0
@@ -422,22 +421,28 @@ def open_session(path: str | os.PathLike) -> Session:
                 break
             pos = nxt
             continue
-        table = np.frombuffer(data, RECORD_DTYPE, count=n, offset=body_start)
-        if int(table["length"].sum(dtype=np.int64)) + n * RECORD_DTYPE.itemsize != body_len:
-            bad += 1
-            pos = body_start + body_len
-            continue
-        tables.append(table)
-        data_starts.append(body_start + n * RECORD_DTYPE.itemsize)
+        tables.append((body_start, n, body_len))
         pos = body_start + body_len
     if torn:
         warnings.append(f"torn tail: {torn} bytes after the last complete chunk were ignored")
-    if bad:
-        warnings.append(f"{bad} corrupt chunk(s) skipped")
     if tables:
-        allt = np.concatenate(tables)
-        counts = np.array([t.size for t in tables])
+        # One join of the tables' bytes and one frombuffer: per-chunk structured arrays
+        # and np.concatenate cost ~10 us a chunk in dtype promotion.
+        isz = RECORD_DTYPE.itemsize
+        mv = memoryview(data)
+        allt = np.frombuffer(b"".join(mv[a : a + k * isz] for a, k, _ in tables), RECORD_DTYPE)
+        counts = np.array([k for _, k, _ in tables], np.int64)
+        body_lens = np.array([b for _, _, b in tables], np.int64)
         length = allt["length"].astype(np.int64)
+        chunk_id = np.repeat(np.arange(counts.size), counts)
+        sums = np.bincount(chunk_id, weights=length, minlength=counts.size).astype(np.int64)
+        consistent = sums + counts * isz == body_lens
+        if not consistent.all():  # a CRC-valid chunk whose table disagrees: a writer bug, skip it
+            bad += int((~consistent).sum())
+            keep = np.repeat(consistent, counts)
+            tables = [t for t, ok in zip(tables, consistent.tolist(), strict=True) if ok]
+            allt, length, counts = allt[keep], length[keep], counts[consistent]
+        data_starts = [a + k * isz for a, k, _ in tables]
         # offset = chunk data start + running sum of the lengths before it in that chunk
         csum = np.cumsum(length) - length
         chunk_first = np.repeat(np.cumsum(counts) - counts, counts)
@@ -448,6 +453,8 @@ def open_session(path: str | os.PathLike) -> Session:
         t_s = np.zeros(0)
         kind = np.zeros(0, np.uint8)
         length = offset = np.zeros(0, np.int64)
+    if bad:
+        warnings.append(f"{bad} corrupt chunk(s) skipped")
     session = Session(path, buf, t_s, kind, length, offset, {}, torn, bad, warnings)
     metas = np.nonzero(kind == KIND_META)[0]
     if metas.size:
