@@ -29,48 +29,62 @@ def _best_of(fn, repeats: int) -> float:
 SEED_SINES = (("PITCH", 5.0), ("ROLL", 2.0), ("YAW", 1.215))  # seed Figs 3.9-3.11, 10 deg
 
 
-def chatter(seconds: float = 3.0) -> None:
-    """ERRATA section 4 at 100 Hz: both presets x both gain columns, the seed's base sines.
+def _stabilise(params, gains, gyro_ema: float, axis: str, hz: float, ticks: int):
+    """ATT hold under a 10 deg base sine; returns (peak error deg, flip %, saturated %)."""
+    import numpy as np
 
-    ATT hold at alpha_d = 0 after ``$CAL``; a 10 deg base sine about one axis; over the last
-    2 s: the peak camera attitude error about that axis, and on that axis's motor the
-    fraction of samples where the duty flips sign and where it is saturated (+/-1000).
+    from plant.device import SimulatedGimbal
+
+    dev = SimulatedGimbal(params, seed=1)
+    fw = dev.firmware
+    fw.gyro_ema = gyro_ema
+    for key, gain in gains.items():
+        fw.set_gain(key, gain)
+    fw.calibrate()
+    dev.advance_ticks(101)
+    fw.set_setpoint("ATT", (0.0, 0.0, 0.0))
+    dev.advance_ticks(100)
+    fw.sim_base(axis, math.radians(10.0), hz)
+    k = ("YAW", "ROLL", "PITCH").index(axis)
+    err, duty = [], []
+    for _ in range(ticks):
+        dev.advance_ticks(1)
+        err.append(dev.sim.camera_attitude_rad()[k])
+        duty.append(fw.motor_permille[k])
+    d = np.array(duty[-200:])
+    return (np.degrees(np.abs(err[-200:])).max(), np.mean(np.sign(d[1:]) * np.sign(d[:-1]) < 0) * 100,
+            np.mean(np.abs(d) >= 1000) * 100)
+
+
+def chatter(seconds: float = 3.0) -> None:
+    """ERRATA section 4 at 100 Hz: both presets x both gain columns x raw/filtered gyro.
+
+    ATT hold at alpha_d = 0 after ``$CAL``; a 10 deg base sine about one axis at the seed's
+    frequency; over the last 2 s: the peak camera attitude error about that axis, and on
+    that axis's motor the share of samples where the duty flips sign and where it is
+    saturated (+/-1000).  "raw" feeds the gyro to the velocity loop as (3.4) does; "filtered"
+    is the firmware default (``GYRO_EMA``).
     """
     import numpy as np
 
     from plant.device import SimulatedGimbal
-    from plant.firmware import factory_gains, seed_simulation_gains
+    from plant.firmware import GYRO_EMA, factory_gains, seed_simulation_gains
     from plant.params import load_params
 
     presets = (("default (armature)", "assets/gimbal.toml"),
                ("seed-faithful (armature 0)", "assets/gimbal-seed-faithful.toml"))
-    columns = (("hardware", factory_gains), ("simulation", seed_simulation_gains))
+    columns = (("hardware", factory_gains()), ("simulation", seed_simulation_gains()))
     ticks = int(seconds * 100)
-    print(f"{'preset':28s} {'gains':10s} {'axis':6s} {'Hz':>6s} {'err deg':>8s} {'flip %':>7s} {'sat %':>6s}")
+    print(f"{'preset':28s} {'gains':10s} {'gyro':8s} {'axis':6s} {'Hz':>6s} {'err deg':>8s} {'flip %':>7s}"
+          f" {'sat %':>6s}")
     for pname, path in presets:
         params = load_params(path)
         for gname, gains in columns:
-            for axis, hz in SEED_SINES:
-                dev = SimulatedGimbal(params, seed=1)
-                fw = dev.firmware
-                for key, gain in gains().items():
-                    fw.set_gain(key, gain)
-                fw.calibrate()
-                dev.advance_ticks(101)
-                fw.set_setpoint("ATT", (0.0, 0.0, 0.0))
-                dev.advance_ticks(100)
-                fw.sim_base(axis, math.radians(10.0), hz)
-                k = ("YAW", "ROLL", "PITCH").index(axis)
-                err, duty = [], []
-                for _ in range(ticks):
-                    dev.advance_ticks(1)
-                    err.append(dev.sim.camera_attitude_rad()[k])
-                    duty.append(fw.motor_permille[k])
-                err = np.degrees(np.abs(err[-200:])).max()
-                d = np.array(duty[-200:])
-                flips = np.mean(np.sign(d[1:]) * np.sign(d[:-1]) < 0) * 100
-                sat = np.mean(np.abs(d) >= 1000) * 100
-                print(f"{pname:28s} {gname:10s} {axis:6s} {hz:6.3f} {err:8.2f} {flips:7.1f} {sat:6.1f}")
+            for gyro, gyro_ema in (("raw", 1.0), ("filtered", GYRO_EMA)):
+                for axis, hz in SEED_SINES:
+                    err, flips, sat = _stabilise(params, gains, gyro_ema, axis, hz, ticks)
+                    print(f"{pname:28s} {gname:10s} {gyro:8s} {axis:6s} {hz:6.3f} {err:8.2f} {flips:7.1f}"
+                          f" {sat:6.1f}", flush=True)
     print("\nJPOS step of pi/4 from 0, factory (hardware) gains; over the last 1 s of 3 s:")
     print(f"{'preset':28s} {'axis':6s} {'peak':>7s} {'mean':>7s} {'p-p':>7s} {'flip %':>7s} {'sat %':>6s}")
     for pname, path in presets:

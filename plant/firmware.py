@@ -72,6 +72,8 @@ MAX_JOINT_RATE_RAD_S = 10.0
 #: approach it no faster than LIMIT_GAIN * (distance left), like a P loop on the limit.
 LIMIT_GAIN_1_S = 40.0
 CAL_TICKS = 100
+#: weight of the new sample in the EMA of the gyro rates the ATT/RATE velocity loop uses
+GYRO_EMA = 0.5
 DEFAULT_TRATE_HZ = 50
 TRATE_DIVISORS = (1, 2, 4, 5, 10, 20, 25, 50, 100)
 MAX_FIELD_CHARS = 24
@@ -190,6 +192,12 @@ class Firmware:
         ``base_moving() -> bool``), or None on "hardware" (``NAK,SIM,UNSUPPORTED``).
     gyro_lsb_rad_s, vbat_v, encoder_counts, encoder_offset_rad, ema_theta, ema_omega
         Sensor, filter and supply constants (see :meth:`from_params`).
+    gyro_ema
+        Weight of the new sample in the EMA of the gyro rates that the ATT and RATE
+        velocity error uses (``GYRO_EMA`` = 0.5; 1.0 is the raw gyro of (3.4)).  The raw
+        gyro closes the yaw velocity loop with no filter at all, and its gain at the
+        Nyquist frequency (K Gp (1 + Ts/Ti) about 1.04) limit-cycles: duty sign flips on
+        every sample in ATT hold.  The one-sample EMA, like (3.7), keeps it stable.
     tick0
         Initial value of the 32-bit tick counter (tests of the wrap).
     """
@@ -197,10 +205,12 @@ class Firmware:
     def __init__(self, *, fixed_point: bool = False, nv_store: NvStore | None = None, sim: Any = None,
                  gyro_lsb_rad_s: float = math.radians(2000.0) / 32768, vbat_v: float = 17.0,
                  encoder_counts: int = 1024, encoder_offset_rad: float = math.pi,
-                 ema_theta: float = 0.5, ema_omega: float = 0.25,
+                 ema_theta: float = 0.5, ema_omega: float = 0.25, gyro_ema: float = GYRO_EMA,
                  limits_rad: dict[str, tuple[float, float]] | None = None, tick0: int = 0,
                  firmware_id: str = FIRMWARE_ID) -> None:
         self.fixed_point = fixed_point
+        #: EMA weight of the gyro rates in the ATT/RATE velocity error (1.0 = raw, as (3.4))
+        self.gyro_ema = gyro_ema
         self.nv = nv_store if nv_store is not None else NvStore()
         self.sim = sim
         self.vbat_mv = int(round(vbat_v * 1000))
@@ -219,6 +229,7 @@ class Firmware:
         self.theta_ref_rad = [0.0, 0.0, 0.0]
         self.omega_ref_rad_s = [0.0, 0.0, 0.0]
         self._omega_sp = [0.0, 0.0, 0.0]       # JVEL rad/s, RATE Phi_d rad/s
+        self._phi_f = [0.0, 0.0, 0.0]          # filtered gyro for the ATT/RATE velocity error
         self._alpha_d = [0.0, 0.0, 0.0]
         self._r_d = rot_zxy(0.0, 0.0, 0.0)       # gR3(alpha_d), cached per setpoint
         self._duty_sp = [0, 0, 0]
@@ -303,6 +314,11 @@ class Firmware:
             callbacks, self._cal_callbacks = self._cal_callbacks, []
             for cb in callbacks:
                 cb()
+        # the camera rate the velocity loop sees in ATT/RATE: (3.8)-style EMA of the gyro
+        g, f, w = self.imu.rate_rad_s, self._phi_f, self.gyro_ema
+        f[0] += w * (g[0] - f[0])
+        f[1] += w * (g[1] - f[1])
+        f[2] += w * (g[2] - f[2])
         mode = self.mode
         if mode == "IDLE":
             th = self.joint_angles_rad
@@ -339,7 +355,7 @@ class Firmware:
             ff = self._omega_sp
             pos_on = False
         elif mode == "RATE":
-            p = self.imu.rate_rad_s
+            p = self._phi_f
             sp = self._omega_sp
             w1, w2, w3 = jinv_apply(th[1], th[2], sp[0] - p[0], sp[1] - p[1], sp[2] - p[2])
             m = MAX_JOINT_RATE_RAD_S
@@ -355,7 +371,7 @@ class Firmware:
             th_r = [min(lim[0][1], max(lim[0][0], t[0])), min(lim[1][1], max(lim[1][0], t[1])),
                     min(lim[2][1], max(lim[2][0], t[2]))]
             self.theta_ref_rad = th_r
-            p = self.imu.rate_rad_s
+            p = self._phi_f
             w1, w2, w3 = jinv_apply(th[1], th[2], p[0], p[1], p[2])
             ff = (om[0] - w1, om[1] - w2, om[2] - w3)
             pos_on = True
