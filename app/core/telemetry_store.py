@@ -29,8 +29,16 @@ REFERENCE_CHANNELS: tuple[str, ...] = tuple(
 )
 
 
+BLOCK = 16          # rows per block of the min/max summary
+RAW_BIN_LIMIT = 32  # decimate from raw rows up to this many rows per bin, from blocks above
+
+
 class RingBuffer:
     """Fixed-capacity rows of ``(t_s, value[0..n_cols-1])``, oldest overwritten first.
+
+    Besides the rows it keeps a min/max per block of :data:`BLOCK` rows, updated on
+    append, so :meth:`decimated` over an hour of data reads 1/16 of it: the plot of a long
+    window costs about what a short one does.
 
     Parameters
     ----------
@@ -45,31 +53,46 @@ class RingBuffer:
             raise ValueError("capacity must be at least 2")
         self.capacity = int(capacity)
         self.n_cols = int(n_cols)
-        self._t = np.zeros(self.capacity)
-        self._v = np.zeros((self.n_cols, self.capacity))
-        self._head = 0      # next row to write
-        self._count = 0
+        # storage: whole blocks, one spare so the oldest kept block is always complete
+        self._size = (-(-self.capacity // BLOCK) + 1) * BLOCK
+        self._n_blocks = self._size // BLOCK
+        self._t = np.zeros(self._size)
+        self._v = np.zeros((self.n_cols, self._size))
+        self._bmin = np.zeros((self.n_cols, self._n_blocks))
+        self._bmax = np.zeros((self.n_cols, self._n_blocks))
+        self._total = 0     # rows written since the last clear; row i lives at i % _size
         self._lock = threading.Lock()
+
+    @property
+    def _count(self) -> int:
+        return min(self._total, self.capacity)
 
     def __len__(self) -> int:
         return self._count
 
     def clear(self) -> None:
         with self._lock:
-            self._head = 0
-            self._count = 0
+            self._total = 0
 
     def append(self, t_s: float, values) -> None:
         """Append one row; a time earlier than the newest one starts the buffer afresh."""
+        row = np.asarray(values, dtype=float)
         with self._lock:
-            if self._count and t_s < self._t[(self._head - 1) % self.capacity]:
+            i = self._total
+            if i and t_s < self._t[(i - 1) % self._size]:
                 # device restarted (tick counter back to 0): old rows would fold the time axis
-                self._head = 0
-                self._count = 0
-            self._t[self._head] = t_s
-            self._v[:, self._head] = values
-            self._head = (self._head + 1) % self.capacity
-            self._count = min(self._count + 1, self.capacity)
+                i = 0
+            k = i % self._size
+            self._t[k] = t_s
+            self._v[:, k] = row
+            b = (i // BLOCK) % self._n_blocks
+            if i % BLOCK == 0:
+                self._bmin[:, b] = row
+                self._bmax[:, b] = row
+            else:
+                np.minimum(self._bmin[:, b], row, out=self._bmin[:, b])
+                np.maximum(self._bmax[:, b], row, out=self._bmax[:, b])
+            self._total = i + 1
 
     def extend(self, t_s: np.ndarray, values: np.ndarray) -> None:
         """Append many rows at once (``values`` shaped ``(n_cols, n)``); for benches and replays."""
@@ -77,17 +100,57 @@ class RingBuffer:
         values = np.asarray(values, dtype=float).reshape(self.n_cols, -1)
         if t_s.size > self.capacity:
             t_s, values = t_s[-self.capacity:], values[:, -self.capacity:]
+        if t_s.size == 0:
+            return
         with self._lock:
-            n = t_s.size
-            idx = (self._head + np.arange(n)) % self.capacity
+            i0 = self._total
+            idx = (i0 + np.arange(t_s.size)) % self._size
             self._t[idx] = t_s
             self._v[:, idx] = values
-            self._head = (self._head + n) % self.capacity
-            self._count = min(self._count + n, self.capacity)
+            self._total = i0 + t_s.size
+            self._rebuild_blocks(i0 // BLOCK, (self._total - 1) // BLOCK + 1)
+
+    def _rebuild_blocks(self, j0: int, j1: int) -> None:
+        """Recompute the summaries of blocks j0..j1-1 from the rows (lock held)."""
+        first = max(j0 * BLOCK, self._total - self._size)
+        rows = np.arange(first, self._total)
+        data = self._v[:, rows % self._size]
+        starts = np.arange(j0, j1) * BLOCK - first
+        starts[0] = 0
+        cols = np.arange(j0, j1) % self._n_blocks
+        self._bmin[:, cols] = np.minimum.reduceat(data, starts, axis=1)
+        self._bmax[:, cols] = np.maximum.reduceat(data, starts, axis=1)
 
     def last_t(self) -> float | None:
         with self._lock:
-            return float(self._t[(self._head - 1) % self.capacity]) if self._count else None
+            return float(self._t[(self._total - 1) % self._size]) if self._total else None
+
+    def _search(self, t_s: float | None, side: str, default: int) -> int:
+        """Absolute row index of ``t_s`` in time order (lock held), without concatenating."""
+        if t_s is None:
+            return default
+        oldest = self._total - self._count
+        a = oldest % self._size
+        n_first = min(self._count, self._size - a)  # rows from a to the end of the array
+        first = self._t[a:a + n_first]
+        if n_first and (n_first == self._count or t_s <= first[-1]):
+            return oldest + int(np.searchsorted(first, t_s, side))
+        rest = self._t[:self._count - n_first]
+        return oldest + n_first + int(np.searchsorted(rest, t_s, side))
+
+    def _range(self, t_start_s, t_end_s) -> tuple[int, int]:
+        lo = self._search(t_start_s, "left", self._total - self._count)
+        hi = self._search(t_end_s, "right", self._total)
+        return lo, max(lo, hi)
+
+    def _rows(self, lo: int, hi: int):
+        a, b = lo % self._size, (hi - 1) % self._size + 1 if hi > lo else lo % self._size
+        if hi - lo <= 0:
+            return np.zeros(0), np.zeros((self.n_cols, 0))
+        if a < b:
+            return self._t[a:b].copy(), self._v[:, a:b].copy()
+        idx = np.arange(lo, hi) % self._size
+        return self._t[idx], self._v[:, idx]
 
     def window(self, t_start_s: float | None = None, t_end_s: float | None = None):
         """Copies of the rows with ``t_start_s <= t <= t_end_s``, oldest first.
@@ -98,19 +161,53 @@ class RingBuffer:
         values : ndarray, shape (n_cols, n)
         """
         with self._lock:
-            n = self._count
-            start = (self._head - n) % self.capacity
-            if start + n <= self.capacity:
-                t = self._t[start:start + n]
-                lo = 0 if t_start_s is None else int(np.searchsorted(t, t_start_s, "left"))
-                hi = n if t_end_s is None else int(np.searchsorted(t, t_end_s, "right"))
-                return t[lo:hi].copy(), self._v[:, start + lo:start + hi].copy()
-            # wrapped: search both halves without concatenating the whole buffer
-            t = np.concatenate((self._t[start:], self._t[:self._head]))
-            lo = 0 if t_start_s is None else int(np.searchsorted(t, t_start_s, "left"))
-            hi = n if t_end_s is None else int(np.searchsorted(t, t_end_s, "right"))
-            idx = (start + np.arange(lo, hi)) % self.capacity
-            return t[lo:hi].copy(), self._v[:, idx]
+            return self._rows(*self._range(t_start_s, t_end_s))
+
+    def decimated(self, t_start_s: float | None, t_end_s: float | None, n_bins: int):
+        """Like :func:`minmax_decimate` of :meth:`window`, but reading block summaries
+        when the window holds more than ``RAW_BIN_LIMIT`` rows per bin."""
+        with self._lock:
+            lo, hi = self._range(t_start_s, t_end_s)
+            if hi - lo <= RAW_BIN_LIMIT * n_bins:
+                t, v = self._rows(lo, hi)
+                use_raw = True
+            else:
+                use_raw = False
+                jb0, jb1 = -(-lo // BLOCK), hi // BLOCK   # whole blocks inside [lo, hi)
+                cols = np.arange(jb0, jb1) % self._n_blocks
+                bmin, bmax = self._bmin[:, cols], self._bmax[:, cols]
+                t_first = self._t[(np.arange(jb0, jb1) * BLOCK) % self._size]
+                t_last = self._t[(np.arange(jb0, jb1) * BLOCK + BLOCK - 1) % self._size]
+                head = self._rows(lo, jb0 * BLOCK)
+                tail = self._rows(jb1 * BLOCK, hi)
+        if use_raw:
+            return minmax_decimate(t, v, n_bins)
+        n_blk = bmin.shape[1]
+        per = n_blk // n_bins
+        used = per * n_bins
+        skip = n_blk - used  # the oldest leftover blocks join the head
+        v_min = bmin[:, skip:].reshape(self.n_cols, n_bins, per).min(axis=2)
+        v_max = bmax[:, skip:].reshape(self.n_cols, n_bins, per).max(axis=2)
+        t_out = np.empty(2 * n_bins)
+        t_out[0::2] = t_first[skip:].reshape(n_bins, per)[:, 0]
+        t_out[1::2] = t_last[skip:].reshape(n_bins, per)[:, -1]
+        v_out = np.empty((self.n_cols, 2 * n_bins))
+        _interleave(v_out, v_min, v_max)
+        pieces_t, pieces_v = [], []
+        head_t, head_v = head
+        if skip:
+            head_v = np.concatenate((head_v, bmin[:, :skip], bmax[:, :skip]), axis=1)
+            head_t = np.concatenate((head_t, t_first[:skip], t_last[:skip]))
+        for pt, pv in ((head_t, head_v), (t_out, v_out), tail):
+            if pt.size == 0:
+                continue
+            if pv is v_out:
+                pieces_t.append(pt)
+                pieces_v.append(pv)
+            else:  # a short run: one min/max pair
+                pieces_t.append(np.array([pt.min(), pt.max()]))
+                pieces_v.append(np.stack((pv.min(axis=1), pv.max(axis=1)), axis=1))
+        return np.concatenate(pieces_t), np.concatenate(pieces_v, axis=1)
 
 
 @dataclass
@@ -167,10 +264,23 @@ class TelemetryStore:
         """Newest telemetry time (s of device time), or None when empty."""
         return self.telemetry.last_t()
 
+    def decimated(self, t_start_s: float, t_end_s: float, n_bins: int):
+        """Min/max-decimated window of both streams: ``(t, telemetry, t_ref, reference)``."""
+        t, v = self.telemetry.decimated(t_start_s, t_end_s, n_bins)
+        tr, vr = self.reference.decimated(t_start_s, t_end_s, n_bins)
+        return t, v, tr, vr
+
     def snapshot(self, t_start_s: float | None = None, t_end_s: float | None = None) -> Snapshot:
         t, v = self.telemetry.window(t_start_s, t_end_s)
         tr, vr = self.reference.window(t_start_s, t_end_s)
         return Snapshot(t, v, tr, vr)
+
+
+def _interleave(out: np.ndarray, v_min: np.ndarray, v_max: np.ndarray) -> None:
+    """Bin i as (min, max) for even i, (max, min) for odd i: the joining segment between
+    bins then stays short, which halves the pixels a dense (noisy) curve paints."""
+    out[:, 0::4], out[:, 1::4] = v_min[:, 0::2], v_max[:, 0::2]
+    out[:, 2::4], out[:, 3::4] = v_max[:, 1::2], v_min[:, 1::2]
 
 
 def minmax_decimate(t_s: np.ndarray, values: np.ndarray, n_bins: int):
@@ -204,8 +314,7 @@ def minmax_decimate(t_s: np.ndarray, values: np.ndarray, n_bins: int):
     v_min = v_main.min(axis=2)
     v_max = v_main.max(axis=2)
     v_out = np.empty((values.shape[0], 2 * n_bins))
-    v_out[:, 0::2] = v_min
-    v_out[:, 1::2] = v_max
+    _interleave(v_out, v_min, v_max)
     t_out = np.empty(2 * n_bins)
     t_out[0::2] = t_main[:, 0]
     t_out[1::2] = t_main[:, -1]

@@ -2,7 +2,8 @@
 
 Environment (for scripted screenshots and smoke tests):
 
-* ``KARDAN_SCREENSHOT=path.png`` grab the window into ``path.png`` just before quitting;
+* ``KARDAN_SCREENSHOT=path.png`` grab the window into ``path.png`` once 3 s of telemetry
+  have been plotted (or at quit time, whichever comes first);
 * ``KARDAN_QUIT_AFTER_S=seconds`` quit by itself after that many seconds.
 """
 
@@ -35,10 +36,28 @@ def run(link: str = "sim", baud: int = 921600, speed: float = 1.0, telemetry_hz:
 
     screenshot = os.environ.get("KARDAN_SCREENSHOT")
     quit_after = os.environ.get("KARDAN_QUIT_AFTER_S")
+    shot = {"done": False}
+
+    def grab() -> None:
+        if screenshot and not shot["done"]:
+            shot["done"] = True
+            tmp = screenshot + ".tmp.png"
+            window.grab().save(tmp)
+            os.replace(tmp, screenshot)  # appears whole, for a script polling for it
+
+    if screenshot:
+        poll = QTimer(window)
+
+        def check() -> None:
+            t = session.store.telemetry.window()[0]
+            if t.size and t[-1] - t[0] >= 3.0 and window.plot_panel.frames > 10:
+                poll.stop()
+                grab()
+        poll.timeout.connect(check)
+        poll.start(200)
     if quit_after:
         def finish() -> None:
-            if screenshot:
-                window.grab().save(screenshot)
+            grab()
             window.close()
             app.quit()
 

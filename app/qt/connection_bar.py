@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from PySide6.QtCore import QTimer
-from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QPushButton, QToolButton, QWidget
+from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QPushButton, QToolButton, QVBoxLayout, QWidget
 
 from app.core.session import now_s
 
@@ -31,8 +31,15 @@ class ConnectionBar(QWidget):
         self.session = session
         self._last = (now_s(), session.stats.rx_frames)
         self.rx_rate_hz = 0.0
-        layout = QHBoxLayout(self)
-        layout.setContentsMargins(4, 2, 4, 2)
+        layout = QHBoxLayout()
+        layout.setContentsMargins(0, 0, 0, 0)
+        counters = QHBoxLayout()
+        counters.setContentsMargins(0, 0, 0, 0)
+        rows = QVBoxLayout(self)
+        rows.setContentsMargins(4, 2, 4, 2)
+        rows.setSpacing(2)
+        rows.addLayout(layout)
+        rows.addLayout(counters)
         self.link_box = QComboBox()
         self.link_box.setEditable(True)
         self.link_box.setMinimumContentsLength(18)
@@ -62,9 +69,13 @@ class ConnectionBar(QWidget):
         self.rx_label = QLabel()
         self.budget_label = QLabel()
         for w in (QLabel("Link"), self.link_box, ports, self.baud_box, self.connect_button, self.state_label,
-                  QLabel("Telemetry"), self.trate_box, self.rx_label, self.budget_label):
+                  QLabel("Telemetry"), self.trate_box):
             layout.addWidget(w)
         layout.addStretch(1)
+        counters.addWidget(self.rx_label)
+        counters.addWidget(QLabel("·"))
+        counters.addWidget(self.budget_label)
+        counters.addStretch(1)
         bridge.event_received.connect(self._on_event)
         self._timer = QTimer(self)
         self._timer.timeout.connect(self.update_stats)

@@ -79,7 +79,8 @@ class GainsPanel(QWidget):
         self.table.setHorizontalHeaderLabels([TERM_HEADERS[t] for t in TERMS] + ["state"])
         self.table.setVerticalHeaderLabels([key_label(k) for k in self.keys])
         self.table.horizontalHeader().setSectionResizeMode(QHeaderView.ResizeMode.Stretch)
-        self.table.verticalHeader().setDefaultSectionSize(22)
+        self.table.verticalHeader().setDefaultSectionSize(20)
+        self.table.setMinimumHeight(20 * len(self.keys) + 28)  # all 12 rows without scrolling
         self.table.setEditTriggers(QAbstractItemView.EditTrigger.DoubleClicked
                                    | QAbstractItemView.EditTrigger.EditKeyPressed
                                    | QAbstractItemView.EditTrigger.AnyKeyPressed)

@@ -130,9 +130,9 @@ class MainWindow(QMainWindow):
         if "3D view" in self.docks:
             self.docks["3D view"].raise_()
         order = [d for d in ("Setpoints", "Gains", "3D view") if d in self.docks]
-        sizes = {"Setpoints": 250, "Gains": 400, "3D view": 220}
+        sizes = {"Setpoints": 200, "Gains": 400, "3D view": 200}
         self.resizeDocks([self.docks[d] for d in order], [sizes[d] for d in order], Qt.Orientation.Vertical)
-        self.resizeDocks([self.docks["Gains"]], [470], Qt.Orientation.Horizontal)
+        self.resizeDocks([self.docks["Gains"]], [480], Qt.Orientation.Horizontal)
 
     # -- actions -----------------------------------------------------------------------
     def stop(self) -> None:
@@ -171,13 +171,21 @@ class MainWindow(QMainWindow):
             if geometry:
                 self.restoreGeometry(QByteArray(base64.b64decode(geometry)))
             else:
-                self.resize(1500, 900)
+                self.resize_to_screen()
             state = s.get("window_state")
             if state:
                 self.restoreState(QByteArray(base64.b64decode(state)))
             self.plot_panel.restore_state(s.get("plots", {}))
         except (ValueError, TypeError) as exc:
             self.show_message(f"some settings were ignored: {exc}", error=True)
+
+    def resize_to_screen(self, width: int = 1500, height: int = 900) -> None:
+        """The default size, shrunk to the screen's free area (a laptop must see STOP)."""
+        screen = self.screen()
+        if screen is not None:
+            free = screen.availableGeometry()
+            width, height = min(width, free.width() - 20), min(height, free.height() - 40)
+        self.resize(width, height)
 
     def save_settings(self) -> None:
         s = self.settings

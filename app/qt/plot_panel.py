@@ -52,20 +52,19 @@ class PlotSignal:
     quantity: str      # channel prefix in the store
     scale: float       # SI -> display units
     color: str
-    dashed: bool = False
 
 
 SIGNALS: tuple[PlotSignal, ...] = (
     PlotSignal("theta", "θ joint", "angle", "telemetry", "theta_rad", DEG, "#4da6ff"),
-    PlotSignal("theta_ref", "θ ref", "angle", "reference", "theta_ref_rad", DEG, "#e0e0e0", True),
+    PlotSignal("theta_ref", "θ ref", "angle", "reference", "theta_ref_rad", DEG, "#c8c8c8"),
     PlotSignal("attitude", "α estimate", "angle", "telemetry", "attitude_rad", DEG, "#ff9933"),
     PlotSignal("omega", "ω joint", "rate", "telemetry", "omega_rad_s", DEG, "#33cc66"),
-    PlotSignal("omega_ref", "ω ref", "rate", "reference", "omega_ref_rad_s", DEG, "#e0e0e0", True),
+    PlotSignal("omega_ref", "ω ref", "rate", "reference", "omega_ref_rad_s", DEG, "#c8c8c8"),
     PlotSignal("gyro", "gyro", "rate", "telemetry", "gyro_rad_s", DEG, "#dd55dd"),
     PlotSignal("motor", "motor", "motor", "telemetry", "motor_permille", 1.0, "#f0d040"),
 )
 
-N_BINS = 900  # about one min/max pair per horizontal pixel of a column at 1280 px wide
+N_BINS = 900  # upper bound on the min/max pairs per curve (bins follow the plot's pixel width)
 
 
 def _rows(stream: str) -> dict[str, int]:
@@ -94,6 +93,7 @@ class PlotPanel(QWidget):
         self.hidden: set[str] = set()
         self.frames = 0
         self._frozen: Snapshot | None = None
+        self._y_ranges: dict[tuple[str, str], tuple[float, float]] = {}
         self._tel_rows = _rows("telemetry")
         self._ref_rows = _rows("reference")
         self._build()
@@ -155,17 +155,20 @@ class PlotPanel(QWidget):
         for row, axis in enumerate(AXES):
             for col, (column, title, unit) in enumerate(COLUMNS):
                 plot = self.graphics.addPlot(row=row, col=col)
-                plot.showGrid(x=True, y=True, alpha=0.25)
+                # x grid lines would make every axis re-tick on each scrolled frame
+                plot.showGrid(x=row == len(AXES) - 1, y=True, alpha=0.25)
                 plot.getAxis("left").setLabel(f"{axis.lower()} {title} [{unit}]")
                 plot.getAxis("left").setWidth(58)
-                plot.getAxis("left").enableAutoSIPrefix(False)  # "(x0.001)" on a deg axis misleads
+                for side in ("left", "bottom"):
+                    # "(x0.001)" on a deg axis misleads, and re-labelling costs every frame
+                    plot.getAxis(side).enableAutoSIPrefix(False)
                 plot.setMenuEnabled(False)
                 plot.hideButtons()
                 if row == 0:
                     plot.setTitle({"angle": "Angles", "rate": "Rates", "motor": "Motor command"}[column],
                                   size="9pt")
                 if row < len(AXES) - 1:
-                    plot.getAxis("bottom").setStyle(showValues=False)
+                    plot.hideAxis("bottom")
                 else:
                     plot.setLabel("bottom", "device time [s]")
                 if master is None:
@@ -173,12 +176,13 @@ class PlotPanel(QWidget):
                 else:
                     plot.setXLink(master)
                 plot.setMouseEnabled(x=False, y=True)
+                plot.disableAutoRange()  # Y is scaled by _autoscale from the decimated data
                 legend = plot.addLegend(offset=(4, 4), labelTextSize="7pt") if row == 0 else None
                 for sig in SIGNALS:
                     if sig.column != column:
                         continue
-                    pen = pg.mkPen(sig.color, width=1,
-                                   style=Qt.PenStyle.DashLine if sig.dashed else Qt.PenStyle.SolidLine)
+                    # solid pens only: a dashed pen on dense min/max data costs 40 % of a frame
+                    pen = pg.mkPen(sig.color, width=1)
                     curve = plot.plot(pen=pen, name=sig.label if legend is not None else None,
                                       skipFiniteCheck=True)
                     self.curves[(sig.name, axis)] = curve
@@ -207,11 +211,7 @@ class PlotPanel(QWidget):
         self.autoscale = bool(on)
         if self.autoscale_box.isChecked() != self.autoscale:
             self.autoscale_box.setChecked(self.autoscale)
-        for plot in self.plots.values():
-            if on:
-                plot.enableAutoRange(axis="y")
-            else:
-                plot.disableAutoRange(axis="y")
+        self._y_ranges.clear()
 
     def set_signal_visible(self, name: str, visible: bool) -> None:
         if visible:
@@ -281,9 +281,15 @@ class PlotPanel(QWidget):
 
     def _draw(self, x_range: tuple[float, float]) -> None:
         lo, hi = x_range
-        snap = self._snapshot(lo, hi)
-        t, tel = minmax_decimate(snap.t_s, snap.telemetry, N_BINS)
-        tr, ref = minmax_decimate(snap.t_ref_s, snap.reference, N_BINS)
+        # one min/max pair per pixel column: more cannot be seen and costs drawing time
+        n_bins = int(min(N_BINS, max(100, self._master.getViewBox().width())))
+        if self._frozen is None:
+            t, tel, tr, ref = self.store.decimated(lo, hi, n_bins)
+        else:
+            snap = self._snapshot(lo, hi)
+            t, tel = minmax_decimate(snap.t_s, snap.telemetry, n_bins)
+            tr, ref = minmax_decimate(snap.t_ref_s, snap.reference, n_bins)
+        bounds: dict[tuple[str, str], list[float]] = {}
         for sig in SIGNALS:
             if sig.name in self.hidden:
                 continue
@@ -291,12 +297,33 @@ class PlotPanel(QWidget):
                               else (self._ref_rows, tr, ref))
             for axis in AXES:
                 y = data[rows[f"{sig.quantity}.{axis}"]]
-                self.curves[(sig.name, axis)].setData(tt, y * sig.scale if sig.scale != 1.0 else y)
+                if sig.scale != 1.0:
+                    y = y * sig.scale
+                self.curves[(sig.name, axis)].setData(tt, y)
+                if y.size:
+                    b = bounds.setdefault((axis, sig.column), [math.inf, -math.inf])
+                    b[0], b[1] = min(b[0], float(y.min())), max(b[1], float(y.max()))
+        if self.autoscale:
+            self._autoscale(bounds)
         vb = self._master.getViewBox()
         vb.setXRange(lo, hi, padding=0.0)
         vb.updateMatrix()  # else the X change and the data change paint twice
         self.frames += 1
         self.redrawn.emit()
+
+    def _autoscale(self, bounds: dict) -> None:
+        """Fit Y to the data, with hysteresis: a range that still fits and is not much too
+        wide is kept, so the left axes are not re-laid out on every frame."""
+        for key, (lo, hi) in bounds.items():
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                continue
+            span = max(hi - lo, 1e-3 * max(1.0, abs(hi)), 1e-6)
+            old = self._y_ranges.get(key)
+            if old is not None and old[0] <= lo and hi <= old[1] and (hi - lo) >= 0.5 * (old[1] - old[0]):
+                continue
+            new = (lo - 0.08 * span, hi + 0.08 * span)
+            self._y_ranges[key] = new
+            self.plots[key].getViewBox().setYRange(*new, padding=0.0)
 
     # -- cursor readout -----------------------------------------------------------------------
     def _cursor_moved(self, line) -> None:

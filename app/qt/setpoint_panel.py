@@ -58,8 +58,10 @@ class HoldPad(QGroupBox):
         self.held: set[tuple[int, int]] = set()
         grid = QGridLayout(self)
         self.buttons = {}
+        grid.setContentsMargins(4, 2, 4, 2)
+        grid.setVerticalSpacing(2)
         for (axis, sign), (r, c, text) in {
-            (2, +1): (0, 1, "▲ pitch+"), (2, -1): (2, 1, "▼ pitch−"),
+            (2, +1): (0, 1, "▲ pitch+"), (2, -1): (1, 1, "▼ pitch−"),
             (0, -1): (1, 0, "◀ yaw−"), (0, +1): (1, 2, "yaw+ ▶"),
             (1, -1): (0, 0, "⟲ roll−"), (1, +1): (0, 2, "roll+ ⟳"),
         }.items():
@@ -74,7 +76,7 @@ class HoldPad(QGroupBox):
         self.speed.setValue(30.0)
         self.speed.setSuffix(" deg/s")
         self.speed.setToolTip("Rate commanded while a pad key is held")
-        grid.addWidget(self.speed, 1, 1)
+        grid.addWidget(self.speed, 0, 3, 2, 1)
 
     def press(self, move: tuple[int, int]) -> None:
         if move not in self.held:
@@ -181,10 +183,11 @@ class SetpointPanel(QWidget):
             self.sliders.append(slider)
             self.unit_labels.append(unit)
         grid.setColumnStretch(2, 1)
+        grid.setVerticalSpacing(2)
         self.zero_button = QPushButton("Zero")
         self.zero_button.setToolTip("Set the three values to 0 (not sent until Send)")
         self.zero_button.clicked.connect(self._zero)
-        grid.addWidget(self.zero_button, 3, 1)
+        top.insertWidget(top.count() - 1, self.zero_button)
 
         self.pad = HoldPad(self._pad_changed)
         layout = QVBoxLayout(self)

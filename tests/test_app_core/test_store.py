@@ -109,3 +109,40 @@ def test_csv_has_units_and_reference_matched_by_tick(tmp_path):
     ref_col = header.index("theta_ref_yaw_rad")
     assert [r[ref_col] for r in rows[1:]] == ["", "0.5", ""]
     assert float(rows[3][header.index("theta_yaw_rad")]) == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("fill", ["append", "extend"])
+@pytest.mark.parametrize("n_rows", [50, 5_000, 123_457])
+def test_block_decimation_matches_raw_peaks_after_wrapping(fill, n_rows):
+    rng = np.random.default_rng(n_rows)
+    ring = RingBuffer(3, capacity=40_000)
+    t = np.arange(n_rows) * 0.01
+    v = rng.normal(size=(3, n_rows))
+    v[1, n_rows // 2] = 9.0   # a spike inside the window
+    v[2, -1] = -9.0           # the newest sample
+    if fill == "append":
+        for i in range(n_rows):
+            ring.append(t[i], v[:, i])
+    else:
+        for a in range(0, n_rows, 7_777):
+            ring.extend(t[a:a + 7_777], v[:, a:a + 7_777])
+    t_lo = t[-1] - 300.0
+    td, vd = ring.decimated(t_lo, t[-1], 200)
+    tw, vw = ring.window(t_lo, t[-1])
+    assert vd.shape[1] <= 2 * 200 + 4
+    assert np.allclose(vd.max(axis=1), vw.max(axis=1)) and np.allclose(vd.min(axis=1), vw.min(axis=1))
+    assert td[0] == pytest.approx(tw[0]) and td[-1] == pytest.approx(tw[-1])
+    assert np.all(np.diff(td) >= -1e-12)
+    assert vd[2].min() == -9.0
+
+
+def test_block_decimation_of_a_sub_window_ignores_rows_outside_it():
+    ring = RingBuffer(1, capacity=100_000)
+    t = np.arange(100_000) * 0.01
+    v = np.zeros((1, 100_000))
+    v[0, 10] = 100.0     # before the window
+    v[0, 99_990] = -100.0  # after it
+    ring.extend(t, v)
+    td, vd = ring.decimated(10.0, 900.0, 100)
+    assert vd.max() == 0.0 and vd.min() == 0.0
+    assert td[0] >= 10.0 - 1e-9 and td[-1] <= 900.0 + 1e-9
