@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         return run
 
     def client_lockstep():
-        c = open_client("sim", seed=1)
+        c = open_client("sim", seed=1, record=False)  # recording is bench_session's business
         c.set_setpoint("ATT", (0.1, 0.05, -0.1))
 
         def run():

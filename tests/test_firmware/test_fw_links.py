@@ -18,7 +18,7 @@ def test_unknown_link_lists_the_known_ones():
 def test_lockstep_sim_is_deterministic_and_exposes_the_device():
     ticks = []
     for _ in range(2):
-        c = open_client("sim", seed=4)
+        c = open_client("sim", seed=4, record=False)
         try:
             assert hasattr(c.transport, "advance_ticks")
             assert isinstance(c.transport.device, SimulatedGimbal)
@@ -45,7 +45,7 @@ def test_write_runs_the_device_until_the_reply_in_lockstep():
 
 
 def test_realtime_sim_link_runs_without_being_asked():
-    c = open_client("sim", speed=20.0)
+    c = open_client("sim", speed=20.0, record=False)
     try:
         assert not hasattr(c.transport, "advance_ticks")
         assert c.ping().protocol_version == 1

@@ -15,7 +15,7 @@ from protocol.types import Gain, GainKey
 
 @pytest.fixture()
 def client():
-    c = open_client("sim", seed=11)
+    c = open_client("sim", seed=11, record=False)
     yield c
     c.close()
 

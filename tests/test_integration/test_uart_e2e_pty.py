@@ -60,7 +60,7 @@ def pty_sim():
 def test_pty_ping_gain_readback_and_nak_range(pty_sim):
     _, path = pty_sim
     assert path.startswith("/dev/pts/")
-    client = open_client(f"uart:{path}")
+    client = open_client(f"uart:{path}", record=False)
     try:
         info = client.ping()
         assert info.protocol_version == 1 and info.firmware_id.startswith("kardan-sim")
@@ -84,7 +84,7 @@ def test_pty_ping_gain_readback_and_nak_range(pty_sim):
         assert [(f.type, f.fields) for f in replies] == [("NAK", ("GAIN", "RANGE"))]
     finally:
         raw.close()
-    client = open_client(f"uart:{path}")
+    client = open_client(f"uart:{path}", record=False)
     try:
         assert client.get_gain(key) == Gain(0.654321, 0.0321, 0.0)
     finally:
@@ -117,7 +117,7 @@ def test_tcp_link_and_clean_exit_on_sigterm():
     proc, url = start_sim("--uart", "tcp:0", "--speed", "2")
     try:
         assert url.startswith("socket://127.0.0.1:")
-        client = open_client(f"uart:{url}")
+        client = open_client(f"uart:{url}", record=False)
         try:
             assert client.ping().protocol_version == 1
             client.set_setpoint("JPOS", (0.2, 0.0, 0.0))
