@@ -26,7 +26,7 @@ def test_lockstep_sim_is_deterministic_and_exposes_the_device():
             c.add_listener(lambda ev, p, s=samples: s.append(p) if ev == "telemetry" else None)
             c.set_setpoint("JPOS", (0.2, -0.1, 0.1))
             t = c.wait_ticks(40)
-            assert c.transport.device.firmware.tick_count == t
+            assert t <= c.transport.device.firmware.tick_count <= t + 1  # 50 Hz: even ticks only
             ticks.append([(s.tick, s.theta_rad, s.motor_permille) for s in samples])
         finally:
             c.close()
