@@ -123,9 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     from plant.device import SimulatedGimbal
     from protocol.uart.codec import encode_frame
 
-    def plant_alone():
+    def plant_alone(base: bool = False):
         dev = SimulatedGimbal(seed=1)
         sim = dev.sim
+        if base:
+            sim.set_base_motion("PITCH", math.radians(10.0), 5.0)
 
         def run():
             for _ in range(ticks):
@@ -161,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cases = [
         ("plant alone (reference)", plant_alone()),
+        ("plant alone + 5 Hz base", plant_alone(base=True)),
         ("closed loop JPOS, $T/$R 50 Hz", device("JPOS")),
         ("closed loop ATT + 5 Hz base, 100 Hz", device("ATT", trate=100, base=True)),
         ("closed loop ATT, IQ24 fixed point", device("ATT", fixed_point=True)),

@@ -265,5 +265,15 @@ class AttitudeEstimator:
             roll += kt * (tilt[0] - roll)
             pitch += kt * wrap(tilt[1] - pitch)
         yaw += self.k_yaw * ts * wrap(mag_yaw_rad - yaw)
-        a[0], a[1], a[2] = wrap(yaw), roll, wrap(pitch)
+        # one step moves less than a turn: a compare-and-shift wraps, cheaper than a modulo
+        pi = math.pi
+        if yaw >= pi:
+            yaw -= TWO_PI
+        elif yaw < -pi:
+            yaw += TWO_PI
+        if pitch >= pi:
+            pitch -= TWO_PI
+        elif pitch < -pi:
+            pitch += TWO_PI
+        a[0], a[1], a[2] = yaw, roll, pitch
         return done

@@ -340,8 +340,12 @@ class Firmware:
 
     def _closed_loop(self, mode: str) -> tuple[int, int, int]:
         e0, e1, e2 = self.enc
-        th = [e0.theta_rad, e1.theta_rad, e2.theta_rad]
-        om = [e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s]
+        if self.fixed_point:
+            th = [e0.theta_rad, e1.theta_rad, e2.theta_rad]
+            om = [e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s]
+        else:  # the float channels hold rad and rad/s: skip the property calls
+            th = [e0.theta, e1.theta, e2.theta]
+            om = [e0.omega, e1.omega, e2.omega]
         th_r = self.theta_ref_rad
         lim = self.limits_rad
         rated = mode == "JVEL" or mode == "RATE"
