@@ -114,12 +114,13 @@ def test_pty_is_raw_before_any_client_configures_it(pty_sim):
 
 
 def test_tcp_link_and_clean_exit_on_sigterm():
-    proc, url = start_sim("--uart", "tcp:0", "--speed", "2")
+    proc, url = start_sim("--uart", "tcp:0", "--speed", "2", "--fixed-point", "--baud", "115200")
     try:
         assert url.startswith("socket://127.0.0.1:")
         client = open_client(f"uart:{url}", record=False)
         try:
-            assert client.ping().protocol_version == 1
+            info = client.ping()
+            assert info.protocol_version == 1 and info.firmware_id.endswith("-iq24")
             client.set_setpoint("JPOS", (0.2, 0.0, 0.0))
         finally:
             client.close()
