@@ -42,7 +42,6 @@ from plant.estimator import (
     jinv_apply,
     joint_target_from_attitude,
     rot_zxy,
-    wrap,
 )
 from protocol.errors import CommandRejected
 from protocol.types import (
@@ -274,6 +273,7 @@ class Firmware:
 
     @property
     def joint_angles_rad(self) -> tuple[float, float, float]:
+        """Filtered encoder angles (unwrapped: continuous across +/-pi)."""
         return tuple(ch.theta_rad for ch in self.enc)
 
     @property
@@ -760,5 +760,5 @@ class Firmware:
 
 __all__ = [
     "CAL_TICKS", "EXPIRY_TICKS", "FIRMWARE_ID", "Firmware", "MAX_JOINT_RATE_RAD_S", "NvStore", "factory_gains",
-    "format_reply_number", "nearest_trate", "seed_simulation_gains", "wrap",
+    "format_reply_number", "nearest_trate", "seed_simulation_gains",
 ]

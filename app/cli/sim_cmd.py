@@ -52,6 +52,8 @@ def register(sub) -> None:
 class _Port:
     """A byte port between the device and one OS-level endpoint, served by one thread."""
 
+    kind = "uart"  # the label of its stdout line
+
     def __init__(self, device) -> None:
         self.device = device
         self._pending = bytearray()
@@ -230,7 +232,12 @@ def open_uart_port(spec: str, device) -> _Port:
 
 
 def attach_links(args, device) -> list:
-    """Every host link of this device: the UART port, and (later) --mavlink CONN."""
+    """Every host link of this device, UART first; more (``--mavlink CONN``) append here.
+
+    Each link has ``kind`` and ``name`` (printed as ``"<kind>: <name>"``, one line each, the
+    UART's first), ``start()`` and ``close()``; all of them share ``device`` (per-tick
+    hooks, ``device.lock``).
+    """
     return [open_uart_port(args.uart, device)]
 
 
@@ -255,7 +262,8 @@ def cmd_sim(args) -> int:
     try:
         for link in links:
             link.start()
-        print(f"uart: {links[0].name}", flush=True)
+        for link in links:
+            print(f"{link.kind}: {link.name}", flush=True)
         print(f"kardan sim: firmware {device.firmware.firmware_id}, {args.baud} baud, seed {args.seed}, "
               f"speed {args.speed:g}x, params {args.params or 'built-in'}; Ctrl-C to stop", flush=True)
         runner.start()
