@@ -675,7 +675,8 @@ def analyse_series_with_marks(series: Series, events: list[dict]) -> list[tuple[
 
 
 # -- reports ---------------------------------------------------------------------------------
-def _metrics_text(result: TestResult) -> str:
+def metrics_text(result: TestResult) -> str:
+    """The metrics as ``key = value`` lines and the verdict (plot margins, panels)."""
     lines = []
     for k, v in result.metrics.items():
         if isinstance(v, list):
@@ -727,7 +728,81 @@ def plot_result(result: TestResult, path: str | Path) -> Path:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="lower right")
         ax.set_title(spec.name)
-        ax.text(1.01, 1.0, _metrics_text(result), transform=ax.transAxes, va="top", fontsize=8, family="monospace")
+        ax.text(1.01, 1.0, metrics_text(result), transform=ax.transAxes, va="top", fontsize=8, family="monospace")
         fig.subplots_adjust(right=0.68)
     fig.savefig(path)
     return path
+
+
+# -- measuring any span (replay window) and loading recorded runs ------------------------------
+def _dominant_freq_hz(t: np.ndarray, y: np.ndarray) -> float:
+    y = y - np.mean(y)
+    spec = np.abs(np.fft.rfft(y * np.hanning(y.size)))
+    f = np.fft.rfftfreq(y.size, d=float(np.median(np.diff(t))) if t.size > 1 else TICK_S)
+    spec[0] = 0.0
+    return float(f[int(np.argmax(spec))])
+
+
+def measure_span(series: Series, t_from_s: float, t_to_s: float, *, kind: str = "step", axis: str = "pitch",
+                 loop: str = "pos", freq_hz: float | None = None) -> TestResult:
+    """Test metrics of any span of recorded telemetry (the replay window's "measure").
+
+    ``t_from_s``/``t_to_s`` are device seconds from the first sample of ``series``.  A
+    ``step`` takes the step at ``t_from_s``: start and target are the reference (``$R``
+    theta_ref for ``pos``, omega_ref for ``vel``) at both ends of the span; for ``att``,
+    which ``$R`` does not carry, the target is the span's final value.  ``stabilise``
+    fits at ``freq_hz``, or at the base motion's dominant frequency when None.
+
+    Raises
+    ------
+    ValueError
+        An empty span, or a step span whose reference does not change.
+    """
+    if len(series) == 0:
+        raise ValueError("no telemetry to measure")
+    k0 = int(series.tick[0])
+    tick_from, tick_to = k0 + _ticks(t_from_s), k0 + _ticks(t_to_s)
+    if tick_to - tick_from < 3:
+        raise ValueError("the span is shorter than 3 samples")
+    w = series.window(tick_from, tick_to)
+    if len(w) < 3:
+        raise ValueError("no telemetry in that span")
+    i = axis_index(axis)
+    if kind == "stabilise":
+        base = M.base_attitude_from_imu(w.att, w.theta)[:, i]
+        f = freq_hz or _dominant_freq_hz((w.tick - tick_from) * TICK_S, base)
+        if not f > 0:
+            raise ValueError("no base motion found in that span")
+        spec = TestSpec("stabilise", axis=axis, amplitude_rad=0.1, freq_hz=min(f, 10.0), name=f"span {axis}")
+        return analyse_stabilise(series, spec, tick_from, tick_to, f)
+    if kind != "step":
+        raise ValueError(f"cannot measure a {kind!r} span; use step or stabilise")
+    ref = {"pos": w.theta_ref, "vel": w.omega_ref}.get(loop)
+    if ref is not None:
+        col = ref[:, i]
+        ok = np.isfinite(col)
+        if ok.sum() < 2:
+            raise ValueError("no $R reference in that span")
+        start, target = float(col[ok][0]), float(col[ok][-1])
+    else:  # att: no reference on the wire; measure towards where it ended
+        sig = w.att[:, i]
+        n = max(1, sig.size // 10)
+        start, target = float(sig[0]), float(np.mean(sig[-n:]))
+    if abs(target - start) < 1e-3:  # 10 telemetry LSBs: anything smaller is noise, not a step
+        raise ValueError("the reference does not change in that span: start it at a step")
+    spec = TestSpec("step", axis=axis, loop=loop, amplitude_rad=target - start,
+                    duration_s=(tick_to - tick_from) * TICK_S, pre_s=0.0, name=f"span {loop} {axis}")
+    return analyse_step(series, spec, tick_from, start)
+
+
+def load_run(session_path: str | Path) -> list[TestResult]:
+    """The tests recorded in a session, measured again from its frames (fast vectorised decode).
+
+    Gives the same numbers as the live run (see :func:`analyse_series_with_marks`) plus the
+    series to plot, e.g. for an A/B overlay of two runs.
+    """
+    from app.core.recording import decode_telemetry, open_session
+
+    session = open_session(session_path)
+    series = Series.from_telemetry(decode_telemetry(session))
+    return [r for _live, r in analyse_series_with_marks(series, session.events())]

@@ -151,3 +151,86 @@ def test_series_quantisation_makes_decoders_agree():
     a = ex.Series([1], [[0.8460000000000001, 0, 0]], [[0] * 3], [[0] * 3], [[0] * 3], [[math.nan] * 3],
                   [[0] * 3])
     assert a.theta[0, 0] == 0.846 and np.isnan(a.theta_ref).all()
+
+
+def test_measure_span_and_load_run(recorded):
+    path, results, _ = recorded
+    # load_run: the same numbers as live, with the series to plot
+    again = ex.load_run(path)
+    assert [r.metrics for r in again] == [r.metrics for r in results]
+    assert again[0].series["y"].size > 100
+    # measure_span over the first step's span: the step is found from the $R reference
+    session = rec.open_session(path)
+    series = ex.Series.from_telemetry(rec.decode_telemetry(session))
+    k0 = int(series.tick[0])
+    live = results[0]
+    t_from = (live.ticks[0] - k0) * 0.01
+    span = ex.measure_span(series, t_from, t_from + 1.5, kind="step", axis="roll", loop="pos")
+    assert span.metrics["amplitude_deg"] == pytest.approx(math.degrees(0.5), abs=0.01)
+    assert span.metrics["rise_time_s"] == pytest.approx(live.metrics["rise_time_s"], abs=0.02)
+    stab = results[2]
+    t0 = (stab.ticks[0] - k0) * 0.01
+    s2 = ex.measure_span(series, t0, t0 + 1.0, kind="stabilise", axis="pitch")  # frequency found by FFT
+    assert s2.metrics["freq_hz"] == pytest.approx(3.0, abs=0.6)
+    s3 = ex.measure_span(series, t0, t0 + 1.0, kind="stabilise", axis="pitch", freq_hz=3.0)
+    assert s3.metrics["attenuation_db"] == pytest.approx(stab.metrics["attenuation_db"], abs=1e-9)
+    with pytest.raises(ValueError, match="does not change"):
+        ex.measure_span(series, t0 + 0.2, t0 + 0.8, kind="step", axis="yaw", loop="pos")
+
+
+@pytest.mark.gui
+def test_replay_panel_controls_and_measures(recorded, qtbot):
+    from app.qt.replay_panel import ReplayPanel
+
+    path, results, _ = recorded
+    client = rp.open_replay_client(path, speed=1.0, paused=True)
+    try:
+        panel = ReplayPanel(client, poll_ms=50)
+        qtbot.addWidget(panel)
+        assert ReplayPanel.applies_to(f"replay:{path}") and not ReplayPanel.applies_to("sim")
+        panel.speed_combo.setCurrentIndex(panel.speed_combo.findData(10.0))
+        assert client.transport.speed == 10.0
+        panel.play_button.setChecked(True)
+        assert not client.transport.paused
+        panel.play_button.setChecked(False)
+        assert client.transport.paused
+        with qtbot.waitSignal(panel.seeked):
+            panel.seek(2.0)
+        assert client.position_s == pytest.approx(2.0)
+        panel.refresh()
+        assert "2.00 /" in panel.time_label.text()
+        k0 = int(rec.decode_telemetry(client.session).columns["tick"][0])
+        panel.from_spin.setValue((results[0].ticks[0] - k0) * 0.01)
+        panel.to_spin.setValue(panel.from_spin.value() + 1.5)
+        panel.kind_combo.setCurrentIndex(0)
+        panel.axis_combo.setCurrentText("roll")
+        panel.measure(wait=True)
+        qtbot.waitUntil(lambda: panel.last_result is not None, timeout=5000)
+        assert "rise_time_s" in panel.result_label.text()
+        assert panel.last_result.metrics["rise_time_s"] == pytest.approx(results[0].metrics["rise_time_s"],
+                                                                          abs=0.02)
+    finally:
+        client.close()
+
+
+@pytest.mark.gui
+def test_runs_panel_lists_runs_and_overlays_a_and_b(tmp_path, qtbot, capsys):
+    from app.cli import main
+    from app.qt.runs_panel import RunsPanel
+
+    for amp in ("20", "30"):  # the same test twice, e.g. before and after a gain change
+        assert main(["test", "step", "--axis", "pitch", "--amplitude", amp, "--duration", "1", "--json",
+                     "--no-plot", "--log-dir", str(tmp_path)]) == 0
+    capsys.readouterr()
+    panel = RunsPanel(log_dir=tmp_path)
+    qtbot.addWidget(panel)
+    assert len(panel.runs) == 2 and panel.list.count() == 2
+    assert panel.table.rowCount() == 1 and panel.table.item(0, 1).text() == "PASS"
+    panel.set_ab("A", 0)
+    panel.set_ab("B", 1)
+    assert panel.test_combo.count() == 2  # +20 deg and +30 deg steps have different names
+    panel.test_combo.setCurrentIndex(0)
+    items = panel.plot.getPlotItem().listDataItems()
+    assert len(items) >= 2  # at least run A's (or B's) response and setpoint
+    rows = {panel.compare.item(i, 0).text() for i in range(panel.compare.rowCount())}
+    assert "rise_time_s" in rows
