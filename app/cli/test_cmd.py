@@ -55,25 +55,23 @@ def register(sub) -> None:
     limits(q)
     q.set_defaults(func=_cmd_step)
 
+    def base_sine(q: argparse.ArgumentParser, func) -> None:
+        q.add_argument("--axis", required=True, type=str.lower, choices=("yaw", "roll", "pitch"))
+        q.add_argument("--amplitude", type=float, default=10.0, help="base amplitude, deg (default 10)")
+        q.add_argument("--duration", type=float, default=3.0,
+                       help="measured span per frequency, s (whole periods; default 3)")
+        q.add_argument("--rad", action="store_true", help="amplitude in rad")
+        common(q)
+        limits(q)
+        q.set_defaults(func=func)
+
     q = tsub.add_parser("stabilise", aliases=["stabilize"], help="camera held level against a base sine")
-    q.add_argument("--axis", required=True, type=str.lower, choices=("yaw", "roll", "pitch"))
     q.add_argument("--freq", type=float, required=True, help="disturbance frequency, Hz")
-    q.add_argument("--amplitude", type=float, default=10.0, help="base amplitude, deg (default 10)")
-    q.add_argument("--duration", type=float, default=3.0, help="measured span, s (whole periods; default 3)")
-    q.add_argument("--rad", action="store_true", help="amplitude in rad")
-    common(q)
-    limits(q)
-    q.set_defaults(func=_cmd_stabilise)
+    base_sine(q, _cmd_stabilise)
 
     q = tsub.add_parser("sweep", help="stabilise over a list of frequencies: table and Bode plot")
-    q.add_argument("--axis", required=True, type=str.lower, choices=("yaw", "roll", "pitch"))
     q.add_argument("--freqs", required=True, help="comma-separated frequencies, Hz, e.g. 0.5,1,2,3,4")
-    q.add_argument("--amplitude", type=float, default=10.0, help="base amplitude, deg (default 10)")
-    q.add_argument("--duration", type=float, default=3.0, help="measured span per frequency, s (default 3)")
-    q.add_argument("--rad", action="store_true", help="amplitude in rad")
-    common(q)
-    limits(q)
-    q.set_defaults(func=_cmd_sweep)
+    base_sine(q, _cmd_sweep)
 
     q = tsub.add_parser("run", help="run a TOML test file (e.g. assets/tests/seed.toml)")
     q.add_argument("file", help="test definition (.toml)")
