@@ -2,7 +2,7 @@
 
 Environment (for scripted screenshots and smoke tests):
 
-* ``KARDAN_SCREENSHOT=path.png`` grab the window into ``path.png`` once 3 s of telemetry
+* ``KARDAN_SCREENSHOT=path.png`` grab the window into ``path.png`` once 8 s of telemetry
   have been plotted (or at quit time, whichever comes first);
 * ``KARDAN_QUIT_AFTER_S=seconds`` quit by itself after that many seconds.
 """
@@ -50,7 +50,7 @@ def run(link: str = "sim", baud: int = 921600, speed: float = 1.0, telemetry_hz:
 
         def check() -> None:
             t = session.store.telemetry.window()[0]
-            if t.size and t[-1] - t[0] >= 3.0 and window.plot_panel.frames > 10:
+            if t.size and t[-1] - t[0] >= 8.0 and window.plot_panel.frames > 10:
                 poll.stop()
                 grab()
         poll.timeout.connect(check)

@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import base64
-import importlib
 import logging
 
 from PySide6.QtCore import QByteArray, Qt
 from PySide6.QtGui import QKeySequence, QShortcut
 from PySide6.QtWidgets import (
     QDockWidget,
+    QFrame,
     QHBoxLayout,
     QLabel,
     QMainWindow,
     QPushButton,
+    QScrollArea,
     QVBoxLayout,
     QWidget,
 )
@@ -89,9 +90,16 @@ class MainWindow(QMainWindow):
             if settings.problem:
                 self.show_message(settings.problem, error=True)
 
-    def _add_dock(self, title: str, widget: QWidget, tab_with: str | None = None) -> QDockWidget:
+    def _add_dock(self, title: str, widget: QWidget, tab_with: str | None = None,
+                  scroll: bool = False) -> QDockWidget:
         dock = QDockWidget(title, self)
         dock.setObjectName(f"dock-{title}")  # saveState needs stable names
+        if scroll:  # a tall panel must not force the window taller than a laptop screen
+            area = QScrollArea()
+            area.setWidgetResizable(True)
+            area.setFrameShape(QFrame.Shape.NoFrame)
+            area.setWidget(widget)
+            widget = area
         dock.setWidget(widget)
         dock.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetMovable
                          | QDockWidget.DockWidgetFeature.DockWidgetFloatable)
@@ -115,18 +123,31 @@ class MainWindow(QMainWindow):
                 from app.qt.sim_panel import SimPanel
 
                 self.sim_panel = SimPanel(self.session, self.bridge)
-                self._add_dock("Simulator", self.sim_panel, tab_with="3D view")
+                self._add_dock("Simulator", self.sim_panel, tab_with="3D view", scroll=True)
             except ImportError as exc:
                 log.info("simulator panel unavailable: %s", exc)
-        for module, cls, title in (("app.qt.replay_panel", "ReplayPanel", "Replay"),
-                                   ("app.qt.runs_panel", "RunsPanel", "Runs")):
-            try:
-                panel_cls = getattr(importlib.import_module(module), cls)
-                panel = panel_cls(self.session)
-            except Exception as exc:  # not written yet, or another constructor: skip, say why
-                log.info("%s panel unavailable: %s", title, exc)
-                continue
-            self._add_dock(title, panel, tab_with="Gains")
+        self.replay_panel = None
+        self.runs_panel = None
+        try:  # the test/replay engineer's panels; the window works without them
+            from app.qt.replay_panel import ReplayPanel
+
+            if ReplayPanel.applies_to(self.session.link):
+                self.replay_panel = ReplayPanel(self.session)
+                # a seek jumps device time: old samples would fold the plots
+                self.replay_panel.seeked.connect(lambda _t: self.session.store.clear())
+                self._add_dock("Replay", self.replay_panel, tab_with="Setpoints", scroll=True)
+        except ImportError as exc:
+            log.info("replay panel unavailable: %s", exc)
+        try:
+            from app.qt.runs_panel import RunsPanel
+
+            self.runs_panel = RunsPanel()
+            self._add_dock("Runs", self.runs_panel, tab_with="Gains", scroll=True)
+        except (ImportError, OSError) as exc:
+            log.info("runs panel unavailable: %s", exc)
+        self.docks["Gains"].raise_()
+        if self.replay_panel is not None:
+            self.docks["Replay"].raise_()
         if "3D view" in self.docks:
             self.docks["3D view"].raise_()
         order = [d for d in ("Setpoints", "Gains", "3D view") if d in self.docks]
@@ -155,7 +176,8 @@ class MainWindow(QMainWindow):
         elif event == "state":
             state, detail = payload
             if state == "connected":
-                self.show_message(f"connected to {self.session.link}")
+                self.show_message(f"connected to {self.session.link}: pick a mode (e.g. JPOS) and move a "
+                                  "slider; STOP or Esc stops the motors")
             elif state in ("lost", "reconnecting"):
                 self.show_message(f"link {state}: {detail}", error=state == "lost")
         elif event == "capabilities":
@@ -179,7 +201,7 @@ class MainWindow(QMainWindow):
         except (ValueError, TypeError) as exc:
             self.show_message(f"some settings were ignored: {exc}", error=True)
 
-    def resize_to_screen(self, width: int = 1500, height: int = 900) -> None:
+    def resize_to_screen(self, width: int = 1500, height: int = 880) -> None:
         """The default size, shrunk to the screen's free area (a laptop must see STOP)."""
         screen = self.screen()
         if screen is not None:

@@ -54,16 +54,18 @@ class PlotSignal:
     color: str
 
 
+# references first, so the measured curves are drawn on top of them
 SIGNALS: tuple[PlotSignal, ...] = (
-    PlotSignal("theta", "θ joint", "angle", "telemetry", "theta_rad", DEG, "#4da6ff"),
     PlotSignal("theta_ref", "θ ref", "angle", "reference", "theta_ref_rad", DEG, "#c8c8c8"),
+    PlotSignal("theta", "θ joint", "angle", "telemetry", "theta_rad", DEG, "#4da6ff"),
     PlotSignal("attitude", "α estimate", "angle", "telemetry", "attitude_rad", DEG, "#ff9933"),
-    PlotSignal("omega", "ω joint", "rate", "telemetry", "omega_rad_s", DEG, "#33cc66"),
     PlotSignal("omega_ref", "ω ref", "rate", "reference", "omega_ref_rad_s", DEG, "#c8c8c8"),
+    PlotSignal("omega", "ω joint", "rate", "telemetry", "omega_rad_s", DEG, "#33cc66"),
     PlotSignal("gyro", "gyro", "rate", "telemetry", "gyro_rad_s", DEG, "#dd55dd"),
     PlotSignal("motor", "motor", "motor", "telemetry", "motor_permille", 1.0, "#f0d040"),
 )
 
+MIN_SPAN = {"angle": 1.0, "rate": 5.0, "motor": 50.0}  # display units: flat signals stay readable
 N_BINS = 900  # upper bound on the min/max pairs per curve (bins follow the plot's pixel width)
 
 
@@ -177,7 +179,8 @@ class PlotPanel(QWidget):
                     plot.setXLink(master)
                 plot.setMouseEnabled(x=False, y=True)
                 plot.disableAutoRange()  # Y is scaled by _autoscale from the decimated data
-                legend = plot.addLegend(offset=(4, 4), labelTextSize="7pt") if row == 0 else None
+                legend = (plot.addLegend(offset=(4, 4), labelTextSize="7pt", brush=(16, 20, 24, 190))
+                          if row == 0 else None)
                 for sig in SIGNALS:
                     if sig.column != column:
                         continue
@@ -317,7 +320,10 @@ class PlotPanel(QWidget):
         for key, (lo, hi) in bounds.items():
             if not (math.isfinite(lo) and math.isfinite(hi)):
                 continue
-            span = max(hi - lo, 1e-3 * max(1.0, abs(hi)), 1e-6)
+            if hi - lo < MIN_SPAN[key[1]]:
+                mid = 0.5 * (lo + hi)
+                lo, hi = mid - 0.5 * MIN_SPAN[key[1]], mid + 0.5 * MIN_SPAN[key[1]]
+            span = hi - lo
             old = self._y_ranges.get(key)
             if old is not None and old[0] <= lo and hi <= old[1] and (hi - lo) >= 0.5 * (old[1] - old[0]):
                 continue

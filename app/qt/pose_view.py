@@ -70,8 +70,12 @@ class PoseView(QWidget):
         self.plot.hideAxis("bottom")
         self.plot.setMouseEnabled(False, False)
         self.plot.setMenuEnabled(False)
-        span = 1.3 * max(params.l1, params.l2, params.h1 + params.h3, params.b2)
-        self.plot.setRange(xRange=(-span, span), yRange=(-span * 0.6, span * 1.0), padding=0)
+        # frame the pose at rest, with room for the links to swing
+        rest = project(np.vstack(pose_points(params, np.zeros(3))))
+        centre = 0.5 * (rest.min(axis=0) + rest.max(axis=0))
+        half = 0.75 * float(np.ptp(rest, axis=0).max()) + 0.02
+        self.plot.setRange(xRange=(centre[0] - half, centre[0] + half),
+                           yRange=(centre[1] - half, centre[1] + half), padding=0)
         names = ("mount", "yaw link", "roll link", "cradle", "camera axis")
         colours = (*BODY_COLOURS, "#ff4060")
         self.ghosts = [self.plot.plot(pen=pg.mkPen("#505860", width=1)) for _ in names]

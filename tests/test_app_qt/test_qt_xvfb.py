@@ -58,13 +58,13 @@ def test_real_app_plots_and_screenshot_is_not_blank(xserver, tmp_path):
     env = dict(os.environ)
     env.pop("QT_QPA_PLATFORM", None)  # a real xcb window, not offscreen
     env.update(DISPLAY=xserver, KARDAN_CONFIG_DIR=str(tmp_path / "config"),
-               KARDAN_SCREENSHOT=str(tmp_path / "window.png"), KARDAN_QUIT_AFTER_S="15")
+               KARDAN_SCREENSHOT=str(tmp_path / "window.png"), KARDAN_QUIT_AFTER_S="18")
     app = subprocess.Popen([sys.executable, "-m", "app"], cwd=ROOT, env=env,
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         shot = tmp_path / "window.png"
         end = time.monotonic() + 60
-        while not shot.exists():  # written once 3 s of telemetry are on the plots
+        while not shot.exists():  # written once 8 s of telemetry are on the plots
             if app.poll() is not None:
                 pytest.fail(f"app exited early ({app.returncode}):\n{app.stdout.read()}")
             assert time.monotonic() < end, "no plotted data within 60 s"
@@ -82,8 +82,9 @@ def test_real_app_plots_and_screenshot_is_not_blank(xserver, tmp_path):
     window = png_pixels(shot)
     assert window.shape[0] > 500 and window.shape[1] > 900
     assert_not_blank(window)
-    # curves were drawn: pixels in the gyro pen's colour (#dd55dd) and the motor pen's (#f0d040)
-    for rgb in ((0xDD, 0x55, 0xDD), (0xF0, 0xD0, 0x40)):
+    # curves were drawn: pixels in the gyro pen's colour (#dd55dd) and the attitude pen's (#ff9933)
+    # (signals off the zero line, where a grid line would blend with the pen)
+    for rgb in ((0xDD, 0x55, 0xDD), (0xFF, 0x99, 0x33)):
         hits = np.all(np.abs(window.astype(int) - rgb) < 12, axis=2).sum()
         assert hits > 100, f"pen colour {rgb} drawn on only {hits} pixels"
     if root.exists():
