@@ -138,3 +138,29 @@ def test_gains_set_sends_the_exact_frame(monkeypatch, capsys):
     assert code == 0, err
     assert seen[0].startswith(b"$GAIN,POS,ROLL,P,1.5,0.25,0*")
     assert out.strip() == "POS.ROLL.P: K=1.5 Ti=0.25 s Td=0 s"
+
+
+def test_monitor_ctrl_c_exits_cleanly():
+    """SIGINT (Ctrl-C) ends the monitor with exit 0 and no traceback."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "monitor", "--refresh", "0.05"], cwd=root, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # A shell may start us with SIGINT ignored; the child must see it like a terminal user's Ctrl-C.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        first = proc.stdout.readline()  # the first table is out: the monitor is running
+        assert first.startswith(b"link sim")
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0
+    assert b"Traceback" not in err and err == b""
