@@ -183,7 +183,8 @@ class RingBuffer:
         if use_raw:
             return minmax_decimate(t, v, n_bins)
         n_blk = bmin.shape[1]
-        per = n_blk // n_bins
+        per = -(-n_blk // n_bins)   # ceil: the leftover is then shorter than one bin
+        n_bins = n_blk // per
         used = per * n_bins
         skip = n_blk - used  # the oldest leftover blocks join the head
         v_min = bmin[:, skip:].reshape(self.n_cols, n_bins, per).min(axis=2)
@@ -305,7 +306,8 @@ def minmax_decimate(t_s: np.ndarray, values: np.ndarray, n_bins: int):
     n = t_s.size
     if n <= 2 * n_bins or n_bins < 1:
         return t_s, values
-    per_bin = n // n_bins
+    per_bin = -(-n // n_bins)  # ceil: the leftover is then shorter than one bin
+    n_bins = n // per_bin
     used = per_bin * n_bins
     # bins end at the newest sample so the curve always reaches "now"; the oldest
     # leftover samples form one short first bin

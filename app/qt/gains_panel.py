@@ -79,6 +79,7 @@ class GainsPanel(QWidget):
         self.table.setHorizontalHeaderLabels([TERM_HEADERS[t] for t in TERMS] + ["state"])
         self.table.setVerticalHeaderLabels([key_label(k) for k in self.keys])
         self.table.horizontalHeader().setSectionResizeMode(QHeaderView.ResizeMode.Stretch)
+        self.table.horizontalHeader().setSectionResizeMode(STATE_COL, QHeaderView.ResizeMode.ResizeToContents)
         self.table.verticalHeader().setDefaultSectionSize(20)
         self.table.setMinimumHeight(20 * len(self.keys) + 28)  # all 12 rows without scrolling
         self.table.setEditTriggers(QAbstractItemView.EditTrigger.DoubleClicked

@@ -146,3 +146,13 @@ def test_block_decimation_of_a_sub_window_ignores_rows_outside_it():
     td, vd = ring.decimated(10.0, 900.0, 100)
     assert vd.max() == 0.0 and vd.min() == 0.0
     assert td[0] >= 10.0 - 1e-9 and td[-1] <= 900.0 + 1e-9
+
+
+@pytest.mark.parametrize("n", [1_000, 1_999, 50_001, 200_000])
+def test_no_output_segment_spans_more_than_a_few_bins(n):
+    # a leftover collapsed into one long min/max pair draws a false straight ramp
+    ring = RingBuffer(1, capacity=n)
+    t = np.arange(n) * 0.01
+    ring.extend(t, np.sin(t)[None, :])
+    td, _ = ring.decimated(None, None, 400)
+    assert np.diff(td).max() <= 2.5 * (t[-1] - t[0]) / 400
