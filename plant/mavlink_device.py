@@ -904,3 +904,56 @@ _MESSAGE_BUILDERS: dict[int, Callable] = {
     MSG_DEVICE_ATT_STATUS: MavlinkGimbalServer._msg_device_attitude,
     MSG_DEBUG_FLOAT_ARRAY: MavlinkGimbalServer._msg_telemetry_array,
 }
+
+
+def serve(device, conn_str: str, *, system_id: int = 1, component_id: int = codec.MAV_COMP_ID_GIMBAL
+          ) -> MavlinkGimbalServer:
+    """Start a server for ``device`` on ``conn_str`` (the one call ``kardan sim --mavlink`` needs).
+
+    Raises
+    ------
+    LinkError
+        The connection string cannot be opened (port in use, no such device).
+    """
+    return MavlinkGimbalServer(device, conn_str, system_id=system_id, component_id=component_id).start()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m plant.mavlink_device CONN``: a simulated gimbal in real time on one MAVLink link."""
+    import argparse
+    import signal
+    import sys
+    import time
+
+    ap = argparse.ArgumentParser(prog="python -m plant.mavlink_device", description=main.__doc__)
+    ap.add_argument("conn", help="pymavlink connection string, e.g. udpin:127.0.0.1:14560 or udpout:127.0.0.1:14550")
+    ap.add_argument("--system-id", type=int, default=1)
+    ap.add_argument("--component-id", type=int, default=codec.MAV_COMP_ID_GIMBAL)
+    ap.add_argument("--speed", type=float, default=1.0, help="device seconds per wall-clock second")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    from plant.device import SimulatedGimbal
+    from plant.realtime import RealtimeRunner
+
+    try:
+        device = SimulatedGimbal(seed=args.seed)
+        server = serve(device, args.conn, system_id=args.system_id, component_id=args.component_id)
+        runner = RealtimeRunner(device, speed=args.speed).start()
+    except (LinkError, OSError, ValueError) as exc:
+        print(f"mavlink_device: error: {exc}", file=sys.stderr)
+        return 2
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    print(f"MAVLink gimbal {args.system_id}/{args.component_id} on {args.conn}", flush=True)
+    try:
+        while not stop and runner.running:
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
+    runner.stop()
+    server.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,95 @@
+"""The simulated gimbal in a subprocess, reached only over UDP loopback.
+
+Runs ``kardan sim --mavlink udpin:127.0.0.1:PORT`` when the sim command offers
+``--mavlink``, else the stand-alone ``python -m plant.mavlink_device`` (same server).
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import time
+
+import pytest
+
+from protocol.errors import CommandRejected
+from protocol.mavlink import codec
+from protocol.mavlink.client import open_mavlink_client
+from protocol.types import Gain, GainKey
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def _sim_argv(conn: str) -> list[str]:
+    try:
+        help_text = subprocess.run([sys.executable, "-m", "app", "sim", "--help"], capture_output=True,
+                                   text=True, timeout=30).stdout
+    except (OSError, subprocess.TimeoutExpired):
+        help_text = ""
+    if "--mavlink" in help_text:
+        return [sys.executable, "-m", "app", "sim", "--mavlink", conn]
+    return [sys.executable, "-m", "plant.mavlink_device", conn]
+
+
+@pytest.fixture(scope="module")
+def sim_process():
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    argv = _sim_argv(f"udpin:127.0.0.1:{port}")
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    yield port, proc, argv
+    proc.terminate()
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=5)
+
+
+def _client(port: int, **kw):
+    return open_mavlink_client(f"udpout:127.0.0.1:{port}", discovery_timeout_s=20.0, **kw)
+
+
+def test_subprocess_gimbal_end_to_end(sim_process):
+    port, proc, argv = sim_process
+    c = _client(port)
+    try:
+        assert proc.poll() is None, proc.stderr.read()
+        assert (c.device_info.system_id, c.device_info.component_id) == (1, 154)
+        # attitude setpoint reached
+        c.set_setpoint("ATT", (math.radians(20), 0.0, math.radians(-30)))
+        c.wait_ticks(200)
+        roll, pitch, yaw = (math.degrees(v) for v in codec.euler321_from_quat(c.attitude_status.q))
+        assert pitch == pytest.approx(-30, abs=2) and yaw == pytest.approx(20, abs=2)
+        # rate setpoint moves
+        yaw0 = codec.euler321_from_quat(c.attitude_status.q)[2]
+        for _ in range(2):
+            c.set_setpoint("RATE", (-0.5, 0.0, 0.0))
+            c.wait_ticks(40)
+        assert codec.euler321_from_quat(c.attitude_status.q)[2] - yaw0 < -0.2
+        # parameter set / read back / rejected set leaves it unchanged
+        key = GainKey("POS", "YAW", "P")
+        c.set_gain(key, Gain(38.5, 0.0, 0.0))
+        assert c.get_gain(key) == Gain(38.5, 0.0, 0.0)
+        with pytest.raises(CommandRejected):
+            c.set_param("POS_YAW_P_TI", -3.0)
+        assert c.get_param("POS_YAW_P_TI") == 0.0
+        # handover to a second ground station
+        other = _client(port, component_id=191)
+        try:
+            assert other.in_control
+            deadline = time.monotonic() + 3
+            while c.in_control and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert c.in_control is False
+            with pytest.raises(CommandRejected):
+                c.set_setpoint("ATT", (0.0, 0.0, 0.0))
+        finally:
+            other.close()
+    finally:
+        c.close()
+    assert proc.poll() is None  # the gimbal survived all of it
