@@ -24,7 +24,8 @@ Ticks
 
 Lock-step handshake (``wait_ticks`` on an in-process simulator)
     If the transport has ``advance_ticks(n)``, ``wait_ticks(n)`` calls it (the device runs
-    n ticks synchronously and queues its output for ``read``), then waits until the
+    n ticks synchronously and queues its output for ``read``; if it returns the device's
+    32-bit tick, that tick updates ``last_tick`` too), then waits until the
     reader has decoded and delivered every byte produced so far.  It knows "every byte"
     from the transport, which must offer one of:
 
@@ -414,8 +415,12 @@ class UartClient(GimbalClient):
         if not self._connected:
             raise LinkLost(self._lost_reason or f"link {self.name} is closed")
         if self._lockstep:
-            self.transport.advance_ticks(n)
+            device_tick = self.transport.advance_ticks(n)
             self._drain(timeout_s)
+            if isinstance(device_tick, int):
+                # The device's own tick also moves time on when telemetry is off (TRATE,0).
+                with self._state:
+                    self._set_tick(device_tick)
             return self._last_tick if self._last_tick is not None else 0
         deadline = time.monotonic() + timeout_s
         with self._state:

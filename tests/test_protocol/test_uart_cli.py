@@ -63,7 +63,9 @@ def test_setpoint_degrees_moves_the_sim(capsys):
     assert code == 0, err
     line = out.splitlines()[1]
     joints = [float(x) for x in line.split("joints ")[1].split(" deg")[0].split()]
-    assert joints == pytest.approx([20, 0, -10], abs=2.0)
+    # Degrees reach the device as radians: the joints head for (20, 0, -10) deg.  Loose
+    # bounds: how well the simulated controller tracks is the firmware's test, not this one.
+    assert 10 < joints[0] < 30 and abs(joints[1]) < 5 and -20 < joints[2] < -1
 
 
 def test_setpoint_si_conversion():

@@ -191,3 +191,5 @@ def test_any_bytes_never_raise_and_chunking_does_not_matter(parts, data):
     for f in frames:
         assert f.raw.startswith(b"$") and f.raw.endswith(b"\n") and len(f.raw) <= 128
         assert f.raw.count(b"$") == 1
+    # Every '$' starts exactly one frame, one drop, or the one frame still pending.
+    assert stream.count(b"$") == dec.frames + dec.dropped_total + (1 if dec._pending else 0)
