@@ -226,6 +226,7 @@ class ReplayClient(GimbalClient):
         self.transport = transport
         self.session = transport.session
         transport.on_event = self._emit
+        self._gains: list | None = None  # (device t_s, key, (K, Ti, Td)) from the recording
         self._inner = UartClient(transport, name="replay")
         self._inner.add_listener(self._emit)
 
@@ -301,13 +302,23 @@ class ReplayClient(GimbalClient):
         self._unsupported("STOP")
 
     def get_gain(self, key):
-        self._unsupported("GAIN?")
+        """The gain as recorded at the playback position (``gain_set`` at start, then every
+        confirmed ``gain`` event); nothing is sent.  Unsupported if the session holds none."""
+        from protocol.types import Gain
+
+        if self._gains is None:
+            self._gains = _gain_timeline(self.session, self.transport)
+        pos = self.transport.position_s
+        value = None
+        for t_dev, k, g in self._gains:
+            if k == str(key) and (t_dev <= pos or value is None):
+                value = g
+        if value is None:
+            self._unsupported("GAIN?")
+        return Gain(*value)
 
     def set_gain(self, key, gain) -> None:
         self._unsupported("GAIN")
-
-    def get_all_gains(self):
-        self._unsupported("GAIN?")
 
     def save_gains(self) -> None:
         self._unsupported("SAVE")
@@ -320,6 +331,23 @@ class ReplayClient(GimbalClient):
 
     def set_telemetry_rate(self, hz: int) -> None:
         self._unsupported("TRATE")
+
+
+def _gain_timeline(session: Session, transport: ReplayTransport) -> list[tuple[float, str, tuple]]:
+    """Recorded gains in time order: the ``gain_set`` read at start, then each ``gain`` event."""
+    out = []
+    events = session.events()
+    rx_t = session.t_s[transport._rx] if transport._rx.size else np.zeros(1)
+    for ev in events:
+        # device time of an event: that of the nearest received frame before it
+        i = max(0, int(np.searchsorted(rx_t, ev["t_s"], side="right")) - 1)
+        t_dev = float(transport.t_dev[i]) if transport.t_dev.size else 0.0
+        if ev.get("type") == "gain_set":
+            for k, g in (ev.get("gains") or {}).items():
+                out.append((t_dev, k, (g["K"], g["Ti_s"], g["Td_s"])))
+        elif ev.get("type") == "gain" and "key" in ev:
+            out.append((t_dev, ev["key"], (ev["K"], ev["Ti_s"], ev["Td_s"])))
+    return out
 
 
 def open_replay_client(path: str | os.PathLike, speed: float | None = 1.0, *, paused: bool = False,

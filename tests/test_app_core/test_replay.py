@@ -12,6 +12,7 @@ from app.core import experiments as ex
 from app.core import recording as rec
 from app.core import replay as rp
 from protocol.errors import Unsupported
+from protocol.types import GainKey
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +64,10 @@ def test_replay_client_delivers_what_the_live_client_saw(recorded):
     try:
         with pytest.raises(Unsupported):
             client.set_setpoint("JPOS", (0, 0, 0))
-        with pytest.raises(Unsupported):
-            client.get_gain(None)
+        # gains are answered from the recording (read at start), nothing is sent
+        gain = client.get_gain(GainKey.parse("VEL.PITCH.P"))
+        assert (gain.K, gain.Ti_s) == (0.08, 0.01)  # factory = seed Table 3.1 hardware column
+        assert client.ping().firmware_id.startswith("kardan-sim")
         assert all(v for v in client.capabilities().values())
         client.play()
         assert client.transport.wait_drained(30)
@@ -138,6 +141,16 @@ def test_seek_replays_from_there(tmp_path):
         client.close()
     ticks = [s.tick for s in got.telemetry]
     assert ticks[0] == 200 and ticks[-1] == 299
+
+
+def test_a_session_without_gains_cannot_answer_gain_reads(tmp_path):
+    client = rp.open_replay_client(rec.write_synthetic_session(tmp_path / "n.kdlog", 10), speed=None)
+    try:
+        with pytest.raises(Unsupported):
+            client.get_gain(GainKey.parse("POS.YAW.P"))
+        assert client.ping().firmware_id == "replay"
+    finally:
+        client.close()
 
 
 def test_mavlink_sessions_are_refused(tmp_path):
