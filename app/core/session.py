@@ -116,11 +116,14 @@ class Session:
         ``$TRATE`` sent after each connect; None leaves the device's rate.
     backoff_s : sequence of float
         Waits between reconnect attempts (the last one repeats).
+    silence_s : float
+        With nothing received for this long (a device sends ``$S`` every second even at
+        ``TRATE,0``) the worker pings; no answer counts as a lost link.
     """
 
     def __init__(self, link: str, *, opener: Callable | None = None, store: TelemetryStore | None = None,
                  gains: GainTable | None = None, telemetry_hz: int | None = None, baud: int = 921600,
-                 backoff_s: Sequence[float] = BACKOFF_S, **open_kwargs) -> None:
+                 backoff_s: Sequence[float] = BACKOFF_S, silence_s: float = 3.0, **open_kwargs) -> None:
         self.link = link
         self.baud = baud
         self._open_kwargs = open_kwargs
@@ -130,6 +133,8 @@ class Session:
         self.gains.add_listener(lambda keys: self._emit("gains", keys))
         self.telemetry_hz = telemetry_hz
         self.backoff_s = tuple(backoff_s) or BACKOFF_S
+        self.silence_s = float(silence_s)
+        self._last_rx_s = time.monotonic()
         self.stats = SessionStats()
         self.state = "disconnected"
         self.device_info: DeviceInfo | None = None
@@ -205,11 +210,33 @@ class Session:
         while True:
             with self._cv:
                 while not self._queue and not self._closing:
-                    self._cv.wait()
+                    if not self._cv.wait(timeout=min(1.0, self.silence_s / 2)):
+                        break  # idle: time to look at the link
                 if self._closing and not self._queue:
                     return
-                task = self._queue.popleft()
-            self._execute(task)
+                task = self._queue.popleft() if self._queue else None
+            if task is None:
+                self._check_silence()
+            else:
+                self._execute(task)
+
+    def _check_silence(self) -> None:
+        """A link that went quiet without an error (device hung, cable cut on a pty)."""
+        client = self.client
+        if client is None or self.state != "connected":
+            return
+        if time.monotonic() - self._last_rx_s < self.silence_s:
+            return
+        try:
+            client.ping()
+            self._last_rx_s = time.monotonic()
+        except (ReplyTimeout, LinkError, OSError) as exc:
+            reason = f"device silent for {self.silence_s:g} s and no reply to PING ({type(exc).__name__})"
+            self._emit("error", f"link lost: {reason}")
+            self._on_link_lost(reason)
+        except Exception as exc:  # e.g. a NAK: something answered, so the link is up
+            log.debug("silence ping: %s", exc)
+            self._last_rx_s = time.monotonic()
 
     def _execute(self, task: _Task) -> None:
         reason = None
@@ -322,6 +349,7 @@ class Session:
                 if self._wake.wait(wait_s):
                     break
                 continue
+            self._last_rx_s = time.monotonic()
             self._set_state("connected", self.device_info.firmware_id if self.device_info else "")
             self._emit("device_info", self.device_info)
             self._emit("capabilities", self.capabilities)
@@ -347,6 +375,7 @@ class Session:
 
     # -- client events (reader thread: keep quick) -----------------------------------------
     def _on_client_event(self, event: str, payload) -> None:
+        self._last_rx_s = time.monotonic()
         stats = self.stats
         if event == "telemetry" or event == "reference":
             stats.rx_frames += 1

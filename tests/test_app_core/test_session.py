@@ -196,3 +196,26 @@ def test_link_budget():
     assert b.capacity_bytes_s == 11520 and not b.fits
     assert link_budget(50, 115200).fits
     assert link_budget(100, 921600).fits and link_budget(100, 921600).load < 0.2
+
+
+def test_silent_device_counts_as_lost_and_is_reconnected(events):
+    clients = []
+
+    def opener():
+        clients.append(FakeClient(rate_hz=0))
+        return clients[-1]
+    s = Session("fake", opener=opener, backoff_s=(0.01,), silence_s=0.2)
+    s.add_listener(lambda e, p: events.append((e, p)))
+    try:
+        s.connect()
+        assert s.wait_idle()
+        clients[0].hang = True  # no telemetry, no replies: the device hung
+        assert wait_for(lambda: len(clients) == 2 and s.state == "connected")
+        assert any(e == "error" and "silent" in p for e, p in events)
+        # a talking device is left alone
+        for _ in range(30):
+            clients[1].emit_ticks(1)
+            time.sleep(0.02)
+        assert len(clients) == 2 and s.state == "connected"
+    finally:
+        s.close()
