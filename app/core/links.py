@@ -143,8 +143,12 @@ def open_client(link: str, *, baud: int = 921600, seed: int = 0, params_path: st
     link = str(link).strip()
     client = _open_client(link, baud=baud, seed=seed, params_path=params_path, speed=speed, **kw)
     if record and not link.lower().startswith("replay:"):
-        _record(client, link, log_dir, {"param_file": str(params_path) if params_path else None,
-                                        "seed": seed if link == "sim" else None})
+        meta = {}
+        if link == "sim":
+            from plant.params import DEFAULT_PARAMS_PATH
+
+            meta = {"param_file": str(params_path or DEFAULT_PARAMS_PATH), "seed": seed}
+        _record(client, link, log_dir, meta)
     return client
 
 

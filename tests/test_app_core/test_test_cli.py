@@ -143,3 +143,22 @@ def test_sigkill_during_a_recorded_test_keeps_all_but_the_last_half_second(tmp_p
     assert kill_t - s.t_s[-1] <= 0.5 + 0.1  # flushed within 0.25-0.5 s; 0.1 s slack for scheduling
     tel = rec.decode_telemetry(s)
     assert len(tel) > 500 and tel.bad_frames == 0
+
+
+def test_progress_bar_only_on_a_terminal():
+    import io
+
+    from app.cli.test_cmd import _Bar
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty, pipe = Tty(), io.StringIO()
+    for stream in (tty, pipe):
+        bar = _Bar(stream)
+        bar(0.5, "pos step pitch")
+        bar(1.0, "done")
+        bar.done()
+    assert "50%" in tty.getvalue() and "100%" in tty.getvalue() and "#" in tty.getvalue()
+    assert pipe.getvalue() == ""
