@@ -35,6 +35,25 @@ def _open_client(link: str, baud: int):
     return open_client(link, baud=baud)
 
 
+def _pipe_safe(func):
+    """Run a command; if stdout's reader went away (``| head``), stop quietly with exit 0."""
+
+    def run(args) -> int:
+        try:
+            return func(args)
+        except BrokenPipeError:
+            import os
+
+            # Python docs' recipe: point stdout at devnull so the exit flush does not fail again.
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            return 0
+
+    run.__name__ = func.__name__
+    run.__doc__ = func.__doc__
+    return run
+
+
 def _link_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--link", default=DEFAULT_LINK,
                         help="sim (default), uart:<pyserial URL or device path>, mavlink:<connection>")
@@ -45,14 +64,14 @@ def register(sub) -> None:
     """Add ``ping``, ``gains``, ``setpoint``, ``stop`` and ``monitor``."""
     p = sub.add_parser("ping", help="check the link and show the device's firmware")
     _link_args(p)
-    p.set_defaults(func=cmd_ping)
+    p.set_defaults(func=_pipe_safe(cmd_ping))
 
     gains = sub.add_parser("gains", help="read, set, save, load or reset the PID gains")
     gsub = gains.add_subparsers(dest="gains_command", metavar="ACTION")
     g = gsub.add_parser("get", help="print all 12 gain sets")
     _link_args(g)
     g.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    g.set_defaults(func=cmd_gains_get)
+    g.set_defaults(func=_pipe_safe(cmd_gains_get))
     g = gsub.add_parser("set", help="set one PID: LOOP AXIS DIR K TI TD (Ti, Td in s; Ti 0 = no integral)")
     _link_args(g)
     g.add_argument("loop", help="pos | vel")
@@ -61,12 +80,12 @@ def register(sub) -> None:
     g.add_argument("K")
     g.add_argument("Ti")
     g.add_argument("Td")
-    g.set_defaults(func=cmd_gains_set)
+    g.set_defaults(func=_pipe_safe(cmd_gains_set))
     for action, text in (("save", "store the gains in the device's non-volatile memory"),
                          ("load", "restore the stored gains"), ("defaults", "restore the factory gains")):
         g = gsub.add_parser(action, help=text)
         _link_args(g)
-        g.set_defaults(func=cmd_gains_flash, action=action)
+        g.set_defaults(func=_pipe_safe(cmd_gains_flash), action=action)
     gains.set_defaults(func=lambda args: _usage(gains))
 
     p = sub.add_parser("setpoint", help="send a setpoint: MODE V1 V2 V3 (yaw, roll, pitch)")
@@ -76,17 +95,17 @@ def register(sub) -> None:
     p.add_argument("--rad", action="store_true", help="values are rad or rad/s instead of degrees")
     p.add_argument("--wait", type=float, default=0.0, metavar="S",
                    help="then follow the gimbal for S seconds of device time and print where it is")
-    p.set_defaults(func=cmd_setpoint)
+    p.set_defaults(func=_pipe_safe(cmd_setpoint))
 
     p = sub.add_parser("stop", help="emergency stop: motors off, mode IDLE")
     _link_args(p)
-    p.set_defaults(func=cmd_stop)
+    p.set_defaults(func=_pipe_safe(cmd_stop))
 
     p = sub.add_parser("monitor", help="live table of telemetry, link rate and error counters")
     _link_args(p)
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--refresh", type=float, default=0.5, metavar="S", help="redraw period (default 0.5 s)")
-    p.set_defaults(func=cmd_monitor)
+    p.set_defaults(func=_pipe_safe(cmd_monitor))
 
 
 def _usage(parser: argparse.ArgumentParser) -> int:
