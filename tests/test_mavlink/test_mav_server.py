@@ -384,3 +384,16 @@ def test_gain_units_round_trip_through_float32():
     for v in (0.08, 0.05, 1.5, 0.007, 40.0, 123.4567):
         assert codec.decimal_f32(codec.f32(v)) == v
     assert Gain(0.08, 0.01).K == codec.decimal_f32(codec.f32(0.08))
+
+
+def test_get_message_interval_and_mavlink1_input(lockstep):
+    from pymavlink.dialects.v10 import ardupilotmega as v1
+
+    msgs = _cmd(lockstep, mav2.MAV_CMD_GET_MESSAGE_INTERVAL, 285)
+    assert _acks(msgs)[0].result == mav2.MAV_RESULT_ACCEPTED
+    assert [(m.message_id, m.interval_us) for m in _of(msgs, "MESSAGE_INTERVAL")] == [(285, 100_000)]
+    old = v1.MAVLink(None, 9, 190)  # a MAVLink 1 ground station still gets its parameters
+    lockstep.transport.sent.clear()
+    lockstep.server.feed(bytes(old.param_request_read_encode(1, 154, b"VEL_PIT_P_K", -1).pack(old)))
+    lockstep.device.advance_ticks(1)
+    assert [codec.param_id_str(m.param_id) for m in _of(lockstep.received(), "PARAM_VALUE")] == ["VEL_PIT_P_K"]
