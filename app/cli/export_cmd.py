@@ -6,6 +6,7 @@ formats hold everything in one file (see ``app/core/export.py``).
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from app.cli import CliError
@@ -23,7 +24,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from app.core.export import export_session
-    from app.core.recording import SessionFormatError
+    from app.core.recording import SessionFormatError, open_session
 
     src = Path(args.session)
     if not src.is_file():
@@ -32,6 +33,8 @@ def run(args) -> int:
     if out.resolve() == src.resolve():
         raise CliError(f"{out}: would overwrite the session itself")
     try:
+        for warning in open_session(src).warnings:  # a torn tail is exported, and said so
+            print(f"kardan: warning: {src}: {warning}", file=sys.stderr)
         files = export_session(src, args.to, out)
     except SessionFormatError as exc:
         raise CliError(str(exc)) from None

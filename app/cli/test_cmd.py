@@ -37,6 +37,8 @@ def register(sub) -> None:
         q.add_argument("--json", action="store_true", help="print the metrics as one JSON object on stdout")
         q.add_argument("--log-dir", default=None, help="folder of the session files (default: the data dir)")
         q.add_argument("--no-plot", action="store_true", help="do not write PNG plots")
+        q.add_argument("--trate", type=int, default=100, metavar="HZ",
+                       help="telemetry rate during the tests (default 100; 50 fits 115200 baud)")
 
     def limits(q: argparse.ArgumentParser) -> None:
         q.add_argument("--max", action="append", default=[], metavar="KEY=VALUE",
@@ -208,10 +210,13 @@ def _slug(text: str) -> str:
 def _execute(args, specs, *, title: str | None, file_meta: dict | None = None) -> int:
     from app.core.experiments import TestEngine, plot_result
 
+    if not 1 <= args.trate <= 100:
+        raise CliError(f"--trate must be 1..100 Hz, got {args.trate}")
+
     client, recorder, own = _open(args)
     bar = _Bar()
     try:
-        engine = TestEngine(client, recorder=recorder, progress=bar)
+        engine = TestEngine(client, recorder=recorder, progress=bar, telemetry_rate_hz=args.trate)
         try:
             results = engine.run_all(specs)
         finally:
