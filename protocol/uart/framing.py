@@ -144,7 +144,7 @@ class FrameDecoder:
             data = data.replace(b"\r", b"\n")  # "\r\n" then ends a frame and an empty line
         if b"\n" not in data:  # fast path for small reads: nothing completes
             tail = self._pending + data
-            if tail.count(b"$") != 1 or tail[0] != 36:
+            if tail.rfind(b"$") != 0:
                 tail = self._segments(tail)
             if len(tail) >= MAX_FRAME_BYTES:
                 self._drop("too_long", tail)
@@ -153,16 +153,48 @@ class FrameDecoder:
             return []
         lines = (self._pending + data).split(b"\n")
         out: list[Frame] = []
+        append = out.append
+        hex_get = _HEX.get
+        types_get = self._types.get
+        from_bytes = int.from_bytes
         tail = lines.pop()
+        ok = 0
         for line in lines:
-            if line.count(b"$") != 1 or line[0] != 36:  # 36 = '$'
+            if line.rfind(b"$") != 0:  # not exactly one '$', at the start
                 line = self._segments(line)
                 if not line:
                     continue
+            # Fast path for a valid frame with a known TYPE, the checks of _line() inlined;
+            # anything else goes to _line(), which classifies the drop.
+            n = len(line)
+            end = n - 1 if line[-1] == 13 else n  # 13 = '\r' (optional)
+            if n < MAX_FRAME_BYTES and end >= 4 and line[end - 3] == 42:  # 42 = '*'
+                body = line[1 : end - 3]
+                x = from_bytes(body, "little")
+                x ^= x >> 512
+                x ^= x >> 256
+                x ^= x >> 128
+                x ^= x >> 64
+                x ^= x >> 32
+                x ^= x >> 16
+                x ^= x >> 8
+                if hex_get(line[end - 2 : end]) == x & 0xFF and not body.translate(None, _BODY_DELETE):
+                    comma = body.find(b",")
+                    if comma < 0:
+                        type_ = types_get(body)
+                        fields = ()
+                    else:
+                        type_ = types_get(body[:comma])
+                        fields = tuple(body[comma + 1 :].decode("ascii").split(","))
+                    if type_ is not None:
+                        ok += 1
+                        append(_new_frame(Frame, (type_, fields, line + b"\n")))
+                        continue
             self._line(line, out)
+        self.frames += ok
         # The unfinished tail: resolve cut segments, keep the last one unless too long.
         if tail:
-            if tail.count(b"$") != 1 or tail[0] != 36:
+            if tail.rfind(b"$") != 0:
                 tail = self._segments(tail)
             if len(tail) >= MAX_FRAME_BYTES:  # even with '\n' next it would be too long
                 self._drop("too_long", tail)
