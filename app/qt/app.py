@@ -28,7 +28,8 @@ def run(link: str = "sim", baud: int = 921600, speed: float = 1.0, telemetry_hz:
     settings = Settings()
     if telemetry_hz is None:
         telemetry_hz = int(settings.get("telemetry_hz", 100 if link == "sim" else 50))
-    open_kwargs = {"speed": speed} if link == "sim" else {}
+    # sim and replay links are paced by the wall clock times this speed
+    open_kwargs = {"speed": speed} if link == "sim" or link.startswith("replay:") else {}
     session = Session(link, baud=baud, telemetry_hz=telemetry_hz, **open_kwargs)
     window = MainWindow(session, settings)
     window.show()

@@ -176,8 +176,9 @@ class MainWindow(QMainWindow):
         elif event == "state":
             state, detail = payload
             if state == "connected":
-                self.show_message(f"connected to {self.session.link}: pick a mode (e.g. JPOS) and move a "
-                                  "slider; STOP or Esc stops the motors")
+                hint = ("" if self.session.link.startswith("replay:") else
+                        ": pick a mode (e.g. JPOS) and move a slider; STOP or Esc stops the motors")
+                self.show_message(f"connected to {self.session.link}{hint}")
             elif state in ("lost", "reconnecting"):
                 self.show_message(f"link {state}: {detail}", error=state == "lost")
         elif event == "capabilities":
