@@ -10,7 +10,7 @@ Nothing here touches a port or keeps state.  Frames look like::
   ``\\n`` alone as well.  The ``\\r`` counts toward the 128-byte frame limit.
 * Host-to-device numbers are decimal text without exponent (:func:`format_number`);
   device-to-host telemetry values are integers in 1e-4 rad, 1e-4 rad/s, permille and mV
-  (:func:`scaled_int`, :data:`ANGLE_LSB_RAD` ...).
+  (:data:`ANGLE_LSB_RAD`, :data:`RATE_LSB_RAD_S`, :data:`VOLTAGE_LSB_V`).
 """
 
 from __future__ import annotations
@@ -182,12 +182,6 @@ def parse_int(text: str) -> int:
     if not _INT_RE.fullmatch(text):
         raise ValueError(f"{text!r} is not an integer")
     return int(text)
-
-
-def scaled_int(value: float, lsb: float, limit: int) -> int:
-    """Round ``value / lsb`` to an integer saturated to ``+/-limit`` (telemetry encoding)."""
-    n = round(value / lsb)
-    return limit if n > limit else -limit if n < -limit else n
 
 
 def wrap_angle_rad(angle_rad: float) -> float:

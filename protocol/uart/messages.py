@@ -58,9 +58,12 @@ from protocol.types import (
     Vec3,
 )
 from protocol.uart.codec import (
+    ANGLE_LSB_RAD,
     DUTY_SAT_PERMILLE,
     MAX_FIELD_CHARS,
+    RATE_LSB_RAD_S,
     RATE_SAT_LSB,
+    VOLTAGE_LSB_V,
     encode_frame,
     encode_frame_unchecked,
     format_number,
@@ -314,6 +317,8 @@ def encode_lim_reply(axis: str, min_rad: float, max_rad: float) -> bytes:
 
 _TWO_PI = 2.0 * math.pi
 _PI = math.pi
+_PER_ANGLE_LSB = 1.0 / ANGLE_LSB_RAD
+_PER_RATE_LSB = 1.0 / RATE_LSB_RAD_S
 
 
 def encode_telemetry_t(
@@ -327,8 +332,9 @@ def encode_telemetry_t(
     """``$T`` from SI values: angles wrapped to +/-pi, rates saturated at +/-99.9999 rad/s,
     motor commands rounded and saturated to +/-1000 (clarification 13: always <= 128 bytes).
     """
-    a = [round(((x + _PI) % _TWO_PI - _PI) * 1e4) for x in (*theta_rad, *attitude_rad)]
-    r = [round(x * 1e4) for x in (*omega_rad_s, *gyro_rad_s)]
+    # Angles wrapped like codec.wrap_angle_rad (inlined: 100 Hz x 200 real time).
+    a = [round(((x + _PI) % _TWO_PI - _PI) * _PER_ANGLE_LSB) for x in (*theta_rad, *attitude_rad)]
+    r = [round(x * _PER_RATE_LSB) for x in (*omega_rad_s, *gyro_rad_s)]
     for i in range(6):
         if r[i] > RATE_SAT_LSB:
             r[i] = RATE_SAT_LSB
@@ -349,8 +355,8 @@ def encode_telemetry_t(
 
 def encode_telemetry_r(tick: int, theta_ref_rad: Sequence[float], omega_ref_rad_s: Sequence[float]) -> bytes:
     """``$R`` from SI values (angles wrapped to +/-pi, rates saturated like ``$T``)."""
-    a = [round(((x + _PI) % _TWO_PI - _PI) * 1e4) for x in theta_ref_rad]
-    r = [max(-RATE_SAT_LSB, min(RATE_SAT_LSB, round(x * 1e4))) for x in omega_ref_rad_s]
+    a = [round(((x + _PI) % _TWO_PI - _PI) * _PER_ANGLE_LSB) for x in theta_ref_rad]
+    r = [max(-RATE_SAT_LSB, min(RATE_SAT_LSB, round(x * _PER_RATE_LSB))) for x in omega_ref_rad_s]
     body = f"R,{tick & 0xFFFFFFFF},{a[0]},{a[1]},{a[2]},{r[0]},{r[1]},{r[2]}"
     return encode_frame_unchecked(body)
 
@@ -360,7 +366,7 @@ def encode_status(tick: int, mode: str, motors_on: bool, vbat_v: float, rx_bad: 
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}")
     body = (
-        f"S,{tick & 0xFFFFFFFF},{mode},{1 if motors_on else 0},{round(vbat_v * 1000.0)},"
+        f"S,{tick & 0xFFFFFFFF},{mode},{1 if motors_on else 0},{round(vbat_v / VOLTAGE_LSB_V)},"
         f"{rx_bad & 0xFFFFFFFF},{tx_drop & 0xFFFFFFFF}"
     )
     return encode_frame_unchecked(body)
@@ -479,12 +485,13 @@ def decode_telemetry_t(fields: Sequence[str]) -> TelemetrySample:
         v = [int(x) for x in fields]
     except ValueError:
         raise ProtocolError("$T field is not an integer") from None
+    a, r = ANGLE_LSB_RAD, RATE_LSB_RAD_S
     return TelemetrySample(
         v[0],
-        (v[1] * 1e-4, v[2] * 1e-4, v[3] * 1e-4),
-        (v[4] * 1e-4, v[5] * 1e-4, v[6] * 1e-4),
-        (v[7] * 1e-4, v[8] * 1e-4, v[9] * 1e-4),
-        (v[10] * 1e-4, v[11] * 1e-4, v[12] * 1e-4),
+        (v[1] * a, v[2] * a, v[3] * a),
+        (v[4] * r, v[5] * r, v[6] * r),
+        (v[7] * r, v[8] * r, v[9] * r),
+        (v[10] * a, v[11] * a, v[12] * a),
         (float(v[13]), float(v[14]), float(v[15])),
     )
 
@@ -497,9 +504,8 @@ def decode_telemetry_r(fields: Sequence[str]) -> ReferenceSample:
         v = [int(x) for x in fields]
     except ValueError:
         raise ProtocolError("$R field is not an integer") from None
-    return ReferenceSample(
-        v[0], (v[1] * 1e-4, v[2] * 1e-4, v[3] * 1e-4), (v[4] * 1e-4, v[5] * 1e-4, v[6] * 1e-4)
-    )
+    a, r = ANGLE_LSB_RAD, RATE_LSB_RAD_S
+    return ReferenceSample(v[0], (v[1] * a, v[2] * a, v[3] * a), (v[4] * r, v[5] * r, v[6] * r))
 
 
 def decode_status(fields: Sequence[str]) -> StatusSample:
@@ -510,7 +516,7 @@ def decode_status(fields: Sequence[str]) -> StatusSample:
     if mode not in MODES or motors not in ("0", "1"):
         raise ProtocolError(f"bad $S mode/motors {mode!r}/{motors!r}")
     try:
-        return StatusSample(int(tick), mode, motors == "1", int(vbat) * 1e-3, int(rx_bad), int(tx_drop))
+        return StatusSample(int(tick), mode, motors == "1", int(vbat) * VOLTAGE_LSB_V, int(rx_bad), int(tx_drop))
     except ValueError:
         raise ProtocolError("$S field is not an integer") from None
 
