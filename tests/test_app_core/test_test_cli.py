@@ -114,35 +114,45 @@ def test_export_and_replay_commands(capsys, tmp_path):
     assert doc["analysis"][0]["reproduced"] is True
 
 
+CHILD = """
+import sys, time
+from app.core.experiments import TestEngine, TestSpec
+from app.core.links import open_client
+client = open_client("sim", log_dir=sys.argv[1])
+def progress(_fraction, _label):
+    print(client.last_tick, time.monotonic(), flush=True)
+engine = TestEngine(client, recorder=client.recorder, progress=progress)
+engine.run(TestSpec("sweep", axis="pitch", amplitude_rad=0.1, freqs_hz=tuple(range(1, 11)), duration_s=30))
+"""
+
+
 def test_sigkill_during_a_recorded_test_keeps_all_but_the_last_half_second(tmp_path):
-    env = {**os.environ, "PYTHONPATH": str(REPO), "KARDAN_DATA_DIR": str(tmp_path / "data")}
-    # a long sweep: about 60 s of device time, several seconds of wall time
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app", "test", "sweep", "--axis", "pitch", "--freqs", "1,2,3,4,5,6,7,8,9,10",
-         "--duration", "3", "--log-dir", str(tmp_path)],
-        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )
+    # A recorded sweep on the sim (about 330 s of device time, several s of wall time) reports each tick it has seen
+    # with the time; it is SIGKILLed mid-test.
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path)], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    seen = []
     try:
-        deadline = time.monotonic() + 60
-        files = []
-        while time.monotonic() < deadline and not files:
-            files = list(tmp_path.glob("*.kdlog"))
-            time.sleep(0.05)
-        assert files, "the test never started recording"
-        # let it record for a while (the file grows as chunks are flushed)
-        while time.monotonic() < deadline and files[0].stat().st_size < 200_000:
-            time.sleep(0.05)
+        for line in proc.stdout:
+            tick, t = line.split()
+            seen.append((int(tick), float(t)))
+            if seen[-1][1] - seen[0][1] > 1.5:  # 1.5 s of recording
+                break
         assert proc.poll() is None, "the sweep ended before it could be killed"
     finally:
         kill_t = time.monotonic()
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    s = rec.open_session(files[0])
-    assert not s.end_clean and len(s) > 1000
-    # time.monotonic is the system-wide CLOCK_MONOTONIC: the child's record times compare
-    assert kill_t - s.t_s[-1] <= 0.5 + 0.1  # flushed within 0.25-0.5 s; 0.1 s slack for scheduling
+    (path,) = tmp_path.glob("*.kdlog")
+    s = rec.open_session(path)
+    assert not s.end_clean
     tel = rec.decode_telemetry(s)
-    assert len(tel) > 500 and tel.bad_frames == 0
+    assert tel.bad_frames == 0
+    # every tick the client had seen more than 0.5 s before the kill is in the file
+    must = max(tick for tick, t in seen if t < kill_t - 0.5)
+    assert int(tel.columns["tick"][-1]) >= must
+    assert len(tel) > 300
 
 
 def test_progress_bar_only_on_a_terminal():
