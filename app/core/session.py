@@ -298,7 +298,7 @@ class Session:
             self._cv.notify()
         self._worker.join(timeout_s)
 
-    def _close_client(self) -> None:
+    def _close_client(self, announce: bool = True) -> None:
         client, self.client = self.client, None
         if client is not None:
             client.remove_listener(self._on_client_event)
@@ -306,7 +306,7 @@ class Session:
                 client.close()
             except Exception as exc:  # closing a dead port may itself fail; nothing to lose
                 log.debug("close failed: %s", exc)
-        if self.state != "disconnected":
+        if announce and self.state != "disconnected":
             self._set_state("disconnected")
 
     def _open_once(self) -> None:
@@ -330,7 +330,7 @@ class Session:
     def _connect(self, reconnect: bool) -> None:
         if self.client is not None and self.state == "connected":
             return
-        self._close_client_quietly()
+        self._close_client(announce=False)
         attempt = 0
         while self._wanted:
             self._set_state("reconnecting" if reconnect else "connecting",
@@ -357,15 +357,6 @@ class Session:
             return
         if self.state != "disconnected":
             self._set_state("disconnected")
-
-    def _close_client_quietly(self) -> None:
-        client, self.client = self.client, None
-        if client is not None:
-            client.remove_listener(self._on_client_event)
-            try:
-                client.close()
-            except Exception:
-                pass
 
     def _on_link_lost(self, reason: str) -> None:
         if self.state in ("lost", "reconnecting") or not self._wanted:

@@ -57,18 +57,10 @@ class SimPanel(QWidget):
         grid.addWidget(QLabel("frequency"), 0, 2)
         self.amp_spins, self.freq_spins = {}, {}
         for row, axis in enumerate(AXES, start=1):
-            amp = QDoubleSpinBox()
-            amp.setRange(0.0, 57.0)
-            amp.setDecimals(1)
-            amp.setSuffix(" deg")
-            amp.setKeyboardTracking(False)
-            freq = QDoubleSpinBox()
-            freq.setRange(0.1, 10.0)
-            freq.setValue(1.0)
-            freq.setSuffix(" Hz")
-            freq.setKeyboardTracking(False)
-            amp.valueChanged.connect(lambda _v, a=axis: self.apply_base(a))
-            freq.valueChanged.connect(lambda _v, a=axis: self.apply_base(a))
+            amp = _spin(0.0, 57.0, 0.0, 1.0, " deg", f"Amplitude of the base's {axis.lower()} sinusoid",
+                        lambda _v, a=axis: self.apply_base(a), decimals=1)
+            freq = _spin(0.1, 10.0, 1.0, 0.1, " Hz", f"Frequency of the base's {axis.lower()} sinusoid",
+                         lambda _v, a=axis: self.apply_base(a))
             grid.addWidget(QLabel(axis.lower()), row, 0)
             grid.addWidget(amp, row, 1)
             grid.addWidget(freq, row, 2)
@@ -77,22 +69,12 @@ class SimPanel(QWidget):
 
         plant = QGroupBox("Plant")
         form = QFormLayout(plant)
-        self.mass_spin = QDoubleSpinBox()
-        self.mass_spin.setRange(0.0, 3.0)
-        self.mass_spin.setDecimals(3)
-        self.mass_spin.setSingleStep(0.05)
-        self.mass_spin.setSuffix(" kg")
-        self.mass_spin.setKeyboardTracking(False)
-        self.mass_spin.setToolTip("Point mass added to the cradle (body 3) at its origin")
-        self.mass_spin.valueChanged.connect(self.apply_payload)
+        self.mass_spin = _spin(0.0, 3.0, 0.0, 0.05, " kg", "Point mass added to the cradle (body 3) at its origin",
+                               self.apply_payload, decimals=3)
         form.addRow("payload mass", self.mass_spin)
-        self.noise_spin = QDoubleSpinBox()
-        self.noise_spin.setRange(0.0, 10.0)
-        self.noise_spin.setValue(1.0)
-        self.noise_spin.setSingleStep(0.5)
-        self.noise_spin.setKeyboardTracking(False)
-        self.noise_spin.setToolTip("Multiplies every sensor noise standard deviation (0: clean sensors)")
-        self.noise_spin.valueChanged.connect(self.apply_noise)
+        self.noise_spin = _spin(0.0, 10.0, 1.0, 0.5, "",
+                                "Multiplies every sensor noise standard deviation (0: clean sensors)",
+                                self.apply_noise)
         form.addRow("noise scale", self.noise_spin)
         self.preset_box = QComboBox()
         for name, path in PRESETS.items():
@@ -101,14 +83,8 @@ class SimPanel(QWidget):
         self.preset_box.setToolTip("Physical parameters of the plant; the firmware keeps its gains")
         self.preset_box.activated.connect(lambda _i: self.apply_preset(self.preset_box.currentData()))
         form.addRow("preset", self.preset_box)
-        self.speed_spin = QDoubleSpinBox()
-        self.speed_spin.setRange(0.1, 10.0)
-        self.speed_spin.setValue(1.0)
-        self.speed_spin.setSingleStep(0.5)
-        self.speed_spin.setSuffix(" ×")
-        self.speed_spin.setKeyboardTracking(False)
-        self.speed_spin.setToolTip("Simulation speed relative to the wall clock")
-        self.speed_spin.valueChanged.connect(self.apply_speed)
+        self.speed_spin = _spin(0.1, 10.0, 1.0, 0.5, " ×", "Simulation speed relative to the wall clock",
+                                self.apply_speed)
         form.addRow("speed", self.speed_spin)
         layout.addWidget(plant)
         self.calm_button = QPushButton("Stop all base motion")
@@ -182,3 +158,18 @@ class SimPanel(QWidget):
                 raise LinkError("this simulator is not paced by the wall clock")
             runner.speed = float(speed)
         self.session.call("speed", run, coalesce="speed")
+
+
+def _spin(lo: float, hi: float, value: float, step: float, suffix: str, tip: str, slot,
+          decimals: int = 2) -> QDoubleSpinBox:
+    """A spin box that reports only finished edits (no keyboard tracking)."""
+    spin = QDoubleSpinBox()
+    spin.setRange(lo, hi)
+    spin.setDecimals(decimals)
+    spin.setValue(value)
+    spin.setSingleStep(step)
+    spin.setSuffix(suffix)
+    spin.setToolTip(tip)
+    spin.setKeyboardTracking(False)
+    spin.valueChanged.connect(slot)
+    return spin

@@ -16,6 +16,7 @@ _spec = importlib.util.spec_from_file_location(
 fake_client = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(fake_client)
 FakeClient = fake_client.FakeClient
+FakeOpener = fake_client.FakeOpener
 
 KEY = GainKey("POS", "PITCH", "P")
 
@@ -35,15 +36,10 @@ def events():
 
 
 def make(events, **kw):
-    clients = []
-
-    def opener():
-        c = FakeClient(rate_hz=0, **kw)
-        clients.append(c)
-        return c
+    opener = FakeOpener(**kw)
     s = Session("fake", opener=opener, telemetry_hz=100, backoff_s=(0.01, 0.02))
     s.add_listener(lambda e, p: events.append((e, p)))
-    return s, clients
+    return s, opener.clients
 
 
 def test_connect_reads_gains_sets_rate_and_feeds_the_store(events):
@@ -138,20 +134,14 @@ def test_link_lost_then_reconnects_with_backoff(events):
 
 
 def test_reconnect_keeps_trying_until_the_device_is_back(events):
-    attempts = []
-
-    def opener():
-        attempts.append(1)
-        if 1 < len(attempts) < 4:
-            raise OSError("port busy")
-        return FakeClient(rate_hz=0)
+    opener = FakeOpener(fail_attempts=(2, 3))
     s = Session("fake", opener=opener, backoff_s=(0.01,))
     s.add_listener(lambda e, p: events.append((e, p)))
     try:
         s.connect()
         assert s.wait_idle()
         s.client.kill()
-        assert wait_for(lambda: s.state == "connected" and len(attempts) == 4)
+        assert wait_for(lambda: s.state == "connected" and opener.attempts == 4)
         assert sum(1 for e, p in events if e == "state" and p[0] == "reconnecting") == 3
     finally:
         s.close()
@@ -199,11 +189,8 @@ def test_link_budget():
 
 
 def test_silent_device_counts_as_lost_and_is_reconnected(events):
-    clients = []
-
-    def opener():
-        clients.append(FakeClient(rate_hz=0))
-        return clients[-1]
+    opener = FakeOpener()
+    clients = opener.clients
     s = Session("fake", opener=opener, backoff_s=(0.01,), silence_s=0.2)
     s.add_listener(lambda e, p: events.append((e, p)))
     try:

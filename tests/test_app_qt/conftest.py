@@ -1,7 +1,7 @@
 """Fixtures of the Qt tests: isolated settings, sessions on the fake client."""
 
 import pytest
-from fake_client import FakeClient
+from fake_client import FakeOpener
 
 from app.core.session import Session
 
@@ -15,14 +15,10 @@ def _fresh_settings(tmp_path, monkeypatch):
 @pytest.fixture
 def fake_session():
     """A connected Session on a FakeClient that emits telemetry only when told (``emit_ticks``)."""
-    clients = []
-
-    def opener():
-        clients.append(FakeClient(rate_hz=0))
-        return clients[-1]
+    opener = FakeOpener()
     session = Session("fake", opener=opener, telemetry_hz=100)
     session.connect()
     assert session.wait_idle()
-    session.fake = clients[0]
+    session.fake = opener.clients[0]
     yield session
     session.close()

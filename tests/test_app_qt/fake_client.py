@@ -180,3 +180,23 @@ class FakeClient(GimbalClient):
     def wait_ticks(self, n: int, timeout_s: float = 10.0) -> int:
         self.emit_ticks(n)
         return self._tick
+
+
+class FakeOpener:
+    """``Session(opener=...)`` that makes a new FakeClient per connect and keeps them.
+
+    ``fail_attempts``: 1-based attempt numbers that raise OSError (a busy port).
+    """
+
+    def __init__(self, fail_attempts=(), **client_kwargs) -> None:
+        self.clients: list[FakeClient] = []
+        self.attempts = 0
+        self.fail_attempts = set(fail_attempts)
+        self.client_kwargs = {"rate_hz": 0, **client_kwargs}
+
+    def __call__(self) -> FakeClient:
+        self.attempts += 1
+        if self.attempts in self.fail_attempts:
+            raise OSError("port busy")
+        self.clients.append(FakeClient(**self.client_kwargs))
+        return self.clients[-1]

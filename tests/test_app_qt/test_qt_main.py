@@ -4,7 +4,7 @@ import math
 import os
 
 import pytest
-from fake_client import FakeClient
+from fake_client import FakeClient, FakeOpener
 from PySide6.QtCore import Qt
 
 from app.core.gains import GainState
@@ -75,11 +75,8 @@ def test_broken_settings_file_is_kept_aside(qtbot, fake_session):
 
 
 def test_lost_link_is_shown_and_reconnects(qtbot):
-    clients = []
-
-    def opener():
-        clients.append(FakeClient(rate_hz=0))
-        return clients[-1]
+    opener = FakeOpener()
+    clients = opener.clients
     session = Session("fake", opener=opener, backoff_s=(0.01,))
     w = MainWindow(session, None, redraw_ms=0)
     qtbot.addWidget(w)
