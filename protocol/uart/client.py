@@ -16,6 +16,9 @@ Request/reply
     ``UNSUPPORTED``).  Without sequence numbers a very late reply to a retried command can
     only be matched to a later command of the same TYPE; replies that match nothing are
     ignored (counted in ``stats()["rx_unmatched"]``).
+    The one exception to one-in-flight is ``$STOP``: an emergency stop is sent at once
+    even while another command (e.g. a 2 s ``$CAL``) waits; ``ACK,STOP`` has its own
+    TYPE, so both replies still match.
 
 Ticks
     Telemetry ticks are unsigned 32-bit and wrap; the client unwraps them
@@ -123,9 +126,10 @@ class UartClient(GimbalClient):
         self._lockstep = hasattr(transport, "advance_ticks")
         self._read_timeout_s = lockstep_read_timeout_s if self._lockstep else read_timeout_s
         self._decoder = FrameDecoder(on_drop=self._on_drop)
-        self._cmd_lock = threading.Lock()
+        # One command in flight, plus STOP, which never waits behind another command.
+        self._slot_locks = {"cmd": threading.Lock(), "stop": threading.Lock()}
         self._state = threading.Condition()  # guards the fields below and wakes waiters
-        self._pending: _Pending | None = None
+        self._pending: dict[str, _Pending | None] = {"cmd": None, "stop": None}
         self._tx_events: collections.deque[tuple[str, bytes, float]] = collections.deque()
         self._last_tick: int | None = None
         self._rx_done_bytes = 0
@@ -230,10 +234,10 @@ class UartClient(GimbalClient):
         self._emit("link_lost", reason)
 
     def _fail_pending(self, exc: BaseException) -> None:
-        pending = self._pending
-        if pending is not None and not pending.done.is_set():
-            pending.error = exc
-            pending.done.set()
+        for pending in self._pending.values():
+            if pending is not None and not pending.done.is_set():
+                pending.error = exc
+                pending.done.set()
 
     def _set_tick(self, raw_tick: int) -> int:
         tick = unwrap_u32(self._last_tick, raw_tick)
@@ -276,19 +280,20 @@ class UartClient(GimbalClient):
 
     def _match_reply(self, message) -> None:
         with self._state:
-            pending = self._pending
-            if pending is None or pending.done.is_set():
-                matched = None
-            elif isinstance(message, msg.Nak) and message.command == pending.type:
-                matched = pending
-                pending.error = (Unsupported(message.command) if message.code == "UNSUPPORTED"
-                                 else CommandRejected(message.command, message.code))
-                self._counts["naks"] += 1
-            elif pending.match(message):
-                matched = pending
-                pending.reply = message
-            else:
-                matched = None
+            matched = None
+            for pending in self._pending.values():
+                if pending is None or pending.done.is_set():
+                    continue
+                if isinstance(message, msg.Nak) and message.command == pending.type:
+                    matched = pending
+                    pending.error = (Unsupported(message.command) if message.code == "UNSUPPORTED"
+                                     else CommandRejected(message.command, message.code))
+                    self._counts["naks"] += 1
+                    break
+                if pending.match(message):
+                    matched = pending
+                    pending.reply = message
+                    break
             if matched is None:
                 self._counts["rx_unmatched"] += 1
                 return
@@ -298,16 +303,16 @@ class UartClient(GimbalClient):
 
     # -- request/reply ----------------------------------------------------------------------
     def _request(self, command: msg.Command, match: Callable[[Any], bool], *, timeout_s: float | None = None,
-                 retries: int | None = None, on_ack: tuple[str, Any] | None = None):
+                 retries: int | None = None, on_ack: tuple[str, Any] | None = None, slot: str = "cmd"):
         raw = command.encode()
         timeout_s = self.timeout_s if timeout_s is None else timeout_s
         retries = self.retries if retries is None else retries
-        with self._cmd_lock:
+        with self._slot_locks[slot]:
             if not self._connected:
                 raise LinkLost(self._lost_reason or f"link {self.name} is closed")
             pending = _Pending(command.TYPE, match, on_ack)
             with self._state:
-                self._pending = pending
+                self._pending[slot] = pending
             try:
                 for attempt in range(retries + 1):
                     if attempt:
@@ -333,7 +338,7 @@ class UartClient(GimbalClient):
                 raise
             finally:
                 with self._state:
-                    self._pending = None
+                    self._pending[slot] = None
             if pending.error is not None:
                 raise pending.error
             return pending.reply
@@ -365,7 +370,8 @@ class UartClient(GimbalClient):
         self._ack(msg.Setpoint(mode, vals))
 
     def stop(self) -> None:
-        self._ack(msg.Stop())
+        """Emergency stop.  Sent at once, even while another command waits for its reply."""
+        self._ack(msg.Stop(), slot="stop")
 
     def get_gain(self, key: GainKey) -> Gain:
         reply = self._request(msg.GainQuery(key), lambda m: isinstance(m, msg.GainReply) and m.key == key)

@@ -201,6 +201,42 @@ def test_cal_waits_longer_and_is_not_retried():
         client.close()
 
 
+def test_stop_is_not_held_behind_a_waiting_command():
+    """An emergency STOP goes out while $CAL still waits for its 2 s reply."""
+    host, dev = pipe_pair()
+    client = UartClient(host, timeout_s=0.05)
+    dec = FrameDecoder()
+    errors = []
+    cal = threading.Thread(target=lambda: _catch(errors, client.calibrate), daemon=True)
+    try:
+        cal.start()
+        frames = []
+        deadline = time.monotonic() + 2
+        while not frames and time.monotonic() < deadline:
+            frames += dec.feed(dev.read(4096, 0.02))
+        assert [f.type for f in frames] == ["CAL"]
+        stopper = threading.Thread(target=lambda: _catch(errors, client.stop), daemon=True)
+        stopper.start()
+        while len(frames) < 2 and time.monotonic() < deadline:
+            frames += dec.feed(dev.read(4096, 0.02))
+        assert [f.type for f in frames] == ["CAL", "STOP"]  # sent while CAL is unanswered
+        dev.write(m.encode_ack("STOP"))
+        stopper.join(1)
+        assert not stopper.is_alive() and cal.is_alive()
+        dev.write(m.encode_ack("CAL"))
+        cal.join(1)
+        assert not cal.is_alive() and errors == []
+    finally:
+        client.close()
+
+
+def _catch(errors, fn):
+    try:
+        fn()
+    except Exception as exc:  # reported to the test thread
+        errors.append(exc)
+
+
 def test_cal_silent_times_out_without_retry():
     client, device = make(silent=True)
     try:
