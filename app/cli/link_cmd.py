@@ -272,12 +272,19 @@ class MonitorState:
             self.lost = payload
 
 
-def render_monitor(state: MonitorState, *, link: str, frame_rate_hz: float, stats: dict) -> str:
-    """The monitor table as text (degrees at this edge)."""
+def render_monitor(state: MonitorState, *, link: str, frame_rate_hz: float, stats: dict,
+                   rx_bytes_s: float | None = None, baud: int = DEFAULT_BAUD) -> str:
+    """The monitor table as text (degrees at this edge).
+
+    ``rx_bytes_s`` is shown against the link budget of ``baud`` (8N1: baud / 10 bytes/s).
+    """
     lines = []
     st = state.status
     t = state.telemetry
     head = f"link {link}  tick {t.tick if t else '-'}  {frame_rate_hz:6.1f} frames/s"
+    if rx_bytes_s is not None:
+        budget = baud / 10.0
+        head += f"  rx {rx_bytes_s / 1000:.1f} of {budget / 1000:.1f} kB/s ({100 * rx_bytes_s / budget:.0f} %)"
     if st is not None:
         head += f"  mode {st.mode}  motors {'on' if st.motors_on else 'off'}  vbat {st.vbat_v:.2f} V"
     lines.append(head)
@@ -314,6 +321,7 @@ def cmd_monitor(args) -> int:
         lockstep = hasattr(getattr(client, "transport", None), "advance_ticks")
         t_start = time.monotonic()
         t_prev, frames_prev = t_start, 0
+        bytes_prev = client.stats().get("rx_bytes", 0) if hasattr(client, "stats") else 0
         try:
             while True:
                 if lockstep:
@@ -326,10 +334,16 @@ def cmd_monitor(args) -> int:
                 else:
                     time.sleep(args.refresh)
                 now = time.monotonic()
-                rate = (state.frames - frames_prev) / max(now - t_prev, 1e-9)
+                dt_s = max(now - t_prev, 1e-9)
+                rate = (state.frames - frames_prev) / dt_s
                 t_prev, frames_prev = now, state.frames
                 stats = client.stats() if hasattr(client, "stats") else {}
-                text = render_monitor(state, link=args.link, frame_rate_hz=rate, stats=stats)
+                rx_bytes_s = None
+                if "rx_bytes" in stats:
+                    rx_bytes_s = (stats["rx_bytes"] - bytes_prev) / dt_s
+                    bytes_prev = stats["rx_bytes"]
+                text = render_monitor(state, link=args.link, frame_rate_hz=rate, stats=stats,
+                                      rx_bytes_s=rx_bytes_s, baud=args.baud)
                 if tty:
                     sys.stdout.write("\x1b[H\x1b[2J" + text + "\n")
                 else:
