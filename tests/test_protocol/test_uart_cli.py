@@ -166,3 +166,21 @@ def test_monitor_ctrl_c_exits_cleanly():
             proc.kill()
     assert proc.returncode == 0
     assert b"Traceback" not in err and err == b""
+
+
+def test_render_monitor_in_degrees_with_budget():
+    from protocol.types import ReferenceSample, StatusSample, TelemetrySample
+
+    state = link_cmd.MonitorState()
+    state("telemetry", TelemetrySample(42, (math.pi / 2, 0.0, -math.pi / 4), (math.pi, 0, 0), (0, 0, 0),
+                                       (0.1, 0.2, 0.3), (500.0, -20.0, 0.0)))
+    state("reference", ReferenceSample(42, (math.pi / 2, 0, 0), (0, 0, 0)))
+    state("status", StatusSample(42, "JPOS", True, 12.5, 3, 4))
+    text = link_cmd.render_monitor(state, link="uart:x", frame_rate_hz=100.0, stats={"rx_bad": 1, "retries": 2},
+                                   rx_bytes_s=46080.0, baud=921600)
+    lines = text.splitlines()
+    assert "tick 42" in lines[0] and "46.1 of 92.2 kB/s (50 %)" in lines[0] and "mode JPOS" in lines[0]
+    assert "host rx_bad 1  retries 2" in lines[1] and "device rx_bad 3 tx_drop 4" in lines[1]
+    yaw = lines[4].split()
+    assert yaw[0] == "YAW" and float(yaw[1]) == 90.0 and float(yaw[3]) == 180.0 and yaw[-1] == "500"
+    assert float(lines[6].split()[1]) == -45.0
