@@ -11,13 +11,17 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 from PySide6.QtCore import QTimer
+from PySide6.QtGui import QIcon
 from PySide6.QtWidgets import QApplication
 
 from app.core.session import Session
 from app.core.settings import Settings
 from app.qt.main_window import MainWindow
+
+ICON = Path(__file__).resolve().parents[2] / "assets" / "icons" / "kardan.svg"
 
 
 def run(link: str = "sim", baud: int = 921600, speed: float = 1.0, telemetry_hz: int | None = None) -> int:
@@ -25,6 +29,7 @@ def run(link: str = "sim", baud: int = 921600, speed: float = 1.0, telemetry_hz:
     app = QApplication.instance() or QApplication(sys.argv[:1])
     app.setApplicationName("Kardan")
     app.setStyle("Fusion")
+    app.setWindowIcon(QIcon(str(ICON)))
     settings = Settings()
     if telemetry_hz is None:
         telemetry_hz = int(settings.get("telemetry_hz", 100 if link == "sim" else 50))

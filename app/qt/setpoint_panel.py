@@ -189,6 +189,10 @@ class SetpointPanel(QWidget):
         self.zero_button.clicked.connect(self._zero)
         top.insertWidget(top.count() - 1, self.zero_button)
 
+        self.cal_button = QPushButton("Calibrate gyro")
+        self.cal_button.setToolTip("$CAL: gyro bias calibration, about 1 s; IDLE only, keep the gimbal still")
+        self.cal_button.clicked.connect(self.calibrate)
+        top.insertWidget(top.count() - 2, self.cal_button)
         self.pad = HoldPad(self._pad_changed)
         layout = QVBoxLayout(self)
         layout.setContentsMargins(2, 2, 2, 2)
@@ -297,6 +301,10 @@ class SetpointPanel(QWidget):
         if not self.pad.held:
             self._resend.stop()
 
+    def calibrate(self) -> None:
+        self.session.call("CAL", lambda c: c.calibrate())
+        self.sent.append(("CAL",))
+
     def stopped(self) -> None:
         """After STOP: forget held keys and show IDLE without sending another MODE."""
         self._resend.stop()
@@ -310,6 +318,9 @@ class SetpointPanel(QWidget):
         self.device_mode.setText(f"device: {mode}, motors {'on' if motors_on else 'off'}")
 
     def apply_capabilities(self, caps: dict) -> None:
+        reason = caps.get("CAL")
+        self.cal_button.setEnabled(reason is None)
+        self.cal_button.setToolTip(reason or self.cal_button.toolTip())
         model = self.mode_box.model()
         for i, mode in enumerate(MODES):
             reason = caps.get(mode)

@@ -116,3 +116,13 @@ def test_capabilities_disable_modes():
     item = p.mode_box.model().item(1)
     assert not item.isEnabled() and "MAVLink" in item.toolTip()
     p.deleteLater()
+
+
+def test_calibrate_button(qtbot, panel):
+    session, p = panel
+    calls = []
+    session.fake.calibrate = lambda: calls.append("CAL")
+    p.cal_button.click()
+    qtbot.waitUntil(lambda: calls == ["CAL"], timeout=3000)
+    p.apply_capabilities({"CAL": "not over MAVLink"})
+    assert not p.cal_button.isEnabled() and p.cal_button.toolTip() == "not over MAVLink"
