@@ -96,6 +96,8 @@ def joint_target_from_attitude(theta, alpha, alpha_des, r_des=None) -> tuple[flo
 def jinv_apply(roll: float, pitch: float, p_yaw: float, p_roll: float, p_pitch: float):
     """J^-1 (2.37) at (roll, pitch) applied to (yaw, roll, pitch) camera rates ((2.38) order fix)."""
     c2, s2, c3, s3 = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    if -1e-6 < c2 < 1e-6:  # gimbal lock (roll = +/-90 deg): keep the numbers finite
+        c2 = 1e-6
     w1 = (c3 * p_yaw - s3 * p_roll) / c2
     return w1, s3 * p_yaw + c3 * p_roll, p_pitch - s2 * w1
 
