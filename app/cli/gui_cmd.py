@@ -14,7 +14,7 @@ def register(sub) -> None:
                        description="Open the main window: live plots, gains editor, setpoints, STOP.")
     p.add_argument("--link", default="sim",
                    help="sim (default), uart:/dev/ttyUSB0, uart:socket://host:port, mavlink:..., replay:FILE")
-    p.add_argument("--baud", type=int, default=921600, help="UART baud rate (default 921600)")
+    p.add_argument("--baud", type=int, default=None, help="UART baud rate (default: last used, else 921600)")
     p.add_argument("--speed", type=float, default=1.0, help="simulation speed on sim (default 1.0 = real time)")
     p.add_argument("--trate", type=int, default=None, metavar="HZ",
                    help="telemetry rate to ask for (default: last used; 100 on sim, 50 otherwise)")
@@ -22,7 +22,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    if args.baud <= 0:
+    if args.baud is not None and args.baud <= 0:
         raise CliError(f"--baud must be positive, got {args.baud}")
     if not 0.0 < args.speed <= 100.0:
         raise CliError(f"--speed must be in (0, 100], got {args.speed}")

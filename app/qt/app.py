@@ -24,13 +24,19 @@ from app.qt.main_window import MainWindow
 ICON = Path(__file__).resolve().parents[2] / "assets" / "icons" / "kardan.svg"
 
 
-def run(link: str = "sim", baud: int = 921600, speed: float = 1.0, telemetry_hz: int | None = None) -> int:
-    """Open the main window on ``link`` and run the Qt event loop; returns the exit code."""
+def run(link: str = "sim", baud: int | None = None, speed: float = 1.0, telemetry_hz: int | None = None) -> int:
+    """Open the main window on ``link`` and run the Qt event loop; returns the exit code.
+
+    ``baud`` and ``telemetry_hz`` default to the last ones used (settings), else 921600 and
+    100 Hz on sim / 50 Hz (the device's power-up rate) elsewhere.
+    """
     app = QApplication.instance() or QApplication(sys.argv[:1])
     app.setApplicationName("Kardan")
     app.setStyle("Fusion")
     app.setWindowIcon(QIcon(str(ICON)))
     settings = Settings()
+    if baud is None:
+        baud = int(settings.get("baud", 921600))
     if telemetry_hz is None:
         telemetry_hz = int(settings.get("telemetry_hz", 100 if link == "sim" else 50))
     # sim and replay links are paced by the wall clock times this speed

@@ -31,6 +31,7 @@ class ConnectionBar(QWidget):
         self.session = session
         self._last = (now_s(), session.stats.rx_frames)
         self.rx_rate_hz = 0.0
+        self._recent: list[str] = []
         layout = QHBoxLayout()
         layout.setContentsMargins(0, 0, 0, 0)
         counters = QHBoxLayout()
@@ -85,11 +86,18 @@ class ConnectionBar(QWidget):
         self.update_stats()
 
     # -- pickers ---------------------------------------------------------------------------
+    def add_recent(self, link: str | None) -> None:
+        """Offer a link used before (from the settings) in the picker."""
+        if link and link not in self._recent:
+            self._recent.append(link)
+            self.refresh_ports()
+
     def refresh_ports(self) -> None:
         current = self.link_box.currentText()
         self.link_box.blockSignals(True)
         self.link_box.clear()
-        self.link_box.addItems(["sim", *serial_ports()])
+        found = ["sim", *serial_ports()]
+        self.link_box.addItems(found + [r for r in self._recent if r not in found])
         self.link_box.setCurrentText(current or self.session.link)
         self.link_box.blockSignals(False)
 

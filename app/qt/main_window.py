@@ -199,6 +199,7 @@ class MainWindow(QMainWindow):
             if state:
                 self.restoreState(QByteArray(base64.b64decode(state)))
             self.plot_panel.restore_state(s.get("plots", {}))
+            self.connection_bar.add_recent(s.get("last_link"))
         except (ValueError, TypeError) as exc:
             self.show_message(f"some settings were ignored: {exc}", error=True)
 

@@ -171,3 +171,14 @@ def test_rejection_reason_is_one_line(qtbot):
         assert "\n" not in s.gains.entry(KEY).reason
     finally:
         s.close()
+
+
+def test_last_link_is_offered_in_the_picker(qtbot, fake_session):
+    s = Settings()
+    s.set("last_link", "uart:/dev/ttyACM7")
+    s.save()
+    w = MainWindow(fake_session, Settings(), redraw_ms=0)
+    qtbot.addWidget(w)
+    box = w.connection_bar.link_box
+    assert "uart:/dev/ttyACM7" in [box.itemText(i) for i in range(box.count())]
+    assert box.currentText() == "fake"  # offered, not chosen
