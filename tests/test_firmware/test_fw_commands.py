@@ -266,3 +266,28 @@ def test_fixed_point_firmware_runs_the_loop_and_quantises():
     assert fl.firmware.motor_permille != fx.firmware.motor_permille or \
         fl.firmware.joint_angles_rad != fx.firmware.joint_angles_rad
     assert math.isfinite(fx.firmware.omega_ref_rad_s[0])
+
+
+def test_a_terminal_enter_ends_a_frame(dev):
+    dev.uart_write(b"$PING*10\r")  # picocom sends a lone CR on Enter
+    dev.advance_ticks(1)
+    assert b"$PONG,1," in dev.uart_read()
+
+
+def test_tick_hooks_run_before_physics_and_after_telemetry(dev):
+    seen = []
+
+    def before(d):
+        seen.append(("before", d.ticks))
+
+    def after(d):
+        seen.append(("after", d.ticks, d.output_pending > 0))
+
+    dev.add_tick_hook(before, before=True)
+    dev.add_tick_hook(after)
+    dev.advance_ticks(2)
+    assert seen == [("before", 0), ("after", 1, False), ("before", 1), ("after", 2, True)]  # $T/$R on even ticks
+    dev.remove_tick_hook(before)
+    dev.remove_tick_hook(after)
+    dev.advance_ticks(1)
+    assert len(seen) == 4
