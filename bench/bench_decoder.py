@@ -13,7 +13,7 @@ serial reader gets.  Figures are printed side by side, in the same run, with:
 The goal is >= 300x the frame rate of a saturated 921600-baud link (~760 frames/s,
 ``../shared/TOOLCHAIN.md``).  Run::
 
-    .venv/bin/python bench/bench_decoder.py [--ticks 20000] [--repeat 5]
+    .venv/bin/python bench/bench_decoder.py [--ticks 5000] [--repeat 15]
 """
 
 from __future__ import annotations
@@ -90,15 +90,21 @@ def decoder_and_messages(pieces: list[bytes]) -> int:
     return n
 
 
-def best_rate(fn, arg, expected: int, repeat: int) -> float:
-    best = float("inf")
+def best_rates(fns, arg, expected: int, repeat: int) -> list[float]:
+    """Best-of-``repeat`` frames/s of each function, runs interleaved round-robin.
+
+    Interleaving puts every method under the same share of a busy machine, so the
+    ratios stay meaningful even when the absolute figures move.
+    """
+    best = [float("inf")] * len(fns)
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        got = fn(arg)
-        best = min(best, time.perf_counter() - t0)
-        if got != expected:
-            raise SystemExit(f"{fn.__name__}: {got} frames, expected {expected}")
-    return expected / best
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            got = fn(arg)
+            best[i] = min(best[i], time.perf_counter() - t0)
+            if got != expected:
+                raise SystemExit(f"{fn.__name__}: {got} frames, expected {expected}")
+    return [expected / b for b in best]
 
 
 def encode_rate(ticks: int, repeat: int) -> float:
@@ -116,8 +122,8 @@ def encode_rate(ticks: int, repeat: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--ticks", type=int, default=20000, help="control ticks of telemetry (default 20000)")
-    ap.add_argument("--repeat", type=int, default=5, help="best of N runs (default 5)")
+    ap.add_argument("--ticks", type=int, default=5000, help="control ticks of telemetry (default 5000)")
+    ap.add_argument("--repeat", type=int, default=15, help="best of N interleaved runs (default 15)")
     args = ap.parse_args()
     data, frames = make_stream(args.ticks)
     print(f"stream: {frames} frames, {len(data)} bytes ({len(data) / frames:.1f} B/frame), best of {args.repeat}")
@@ -125,9 +131,8 @@ def main() -> None:
           f"{'+decode_reply':>14} {'x760/s':>8}")
     for size in (64, 512, 4096, 65536):
         pieces = chunks(data, size)
-        r_naive = best_rate(naive, pieces, frames, args.repeat)
-        r_dec = best_rate(decoder_only, pieces, frames, args.repeat)
-        r_full = best_rate(decoder_and_messages, pieces, frames, args.repeat)
+        r_naive, r_dec, r_full = best_rates((naive, decoder_only, decoder_and_messages), pieces, frames,
+                                            args.repeat)
         print(f"{size:>8} {r_naive:>15,.0f}/s {r_dec:>12,.0f}/s {r_dec / SATURATED_921600_FRAMES_S:>7.0f}x "
               f"{r_dec / r_naive:>8.2f}x {r_full:>12,.0f}/s {r_full / SATURATED_921600_FRAMES_S:>7.0f}x")
     r_enc = encode_rate(args.ticks, args.repeat)
