@@ -104,6 +104,11 @@ class UartClient(GimbalClient):
         Extra attempts of an unanswered command (spec: up to 3).
     read_timeout_s
         How long one ``read`` may block; bounds how fast ``close()`` returns.
+    lockstep_read_timeout_s
+        The same on a lock-step transport (``advance_ticks``), kept short so the
+        ``pending_bytes`` handshake's extra reader cycle is quick.
+    name
+        For messages and the reader thread's name (default: the transport's ``name``).
     """
 
     protocol_name = "uart"
