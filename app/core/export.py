@@ -87,35 +87,41 @@ def export_session(session_path: str | os.PathLike, fmt: str, out: str | os.Path
 
 
 # -- CSV -------------------------------------------------------------------------------------
+_POW10 = 10 ** np.arange(1, 19, dtype=np.int64)
+#: rows formatted per block: keeps the character matrices in cache-sized pieces
+CSV_BLOCK_ROWS = 32768
+
+
 def format_fixed(values: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndarray]:
     """Fixed-point text of ``values`` as a right-aligned uint8 matrix padded with 0 bytes.
 
     Returns ``(chars[n, width], is_nan)``; NaN rows are all padding (an empty CSV field).
-    Rounds half away from zero to ``decimals`` (the values are exact multiples already).
+    Values are rounded to ``decimals`` (telemetry values are exact multiples already).
     """
     x = np.asarray(values, dtype=float)
     nan = ~np.isfinite(x)
-    scaled = np.where(nan, 0.0, x) * (10.0**decimals)
-    n = np.sign(scaled) * np.floor(np.abs(scaled) + 0.5)
-    a = np.abs(n).astype(np.int64)
-    neg = (n < 0) & ~nan
-    digits = max(decimals + 1, len(str(int(a.max()))) if a.size else 1)
-    width = digits + (1 if decimals else 0) + 1  # + '.' + sign
-    chars = np.zeros((x.size, width), np.uint8)
-    # number of digits of each value (at least decimals+1, for a leading "0.")
-    nd = np.maximum(decimals + 1, np.floor(np.log10(np.maximum(a, 1))).astype(np.int64) + 1)
-    col = width - 1
+    n = np.rint(np.where(nan, 0.0, x) * (10.0**decimals)).astype(np.int64)
+    neg = n < 0
+    a = np.abs(n)
+    top = int(a.max()) if a.size else 0
+    if top < 2**31:
+        a = a.astype(np.int32)  # narrower integers: the digit loop below runs ~2x faster
+    digits = max(decimals + 1, len(str(top)))
+    point = 1 if decimals else 0
+    width = digits + point + 1  # + sign
+    chars = np.empty((x.size, width), np.uint8)
+    # digit k (from the right) sits in column width-1-k, shifted left of the '.'
     rem = a.copy()
     for k in range(digits):
-        if decimals and k == decimals:
-            chars[:, col] = ord(".")
-            col -= 1
-        d = (rem % 10).astype(np.uint8) + ord("0")
-        chars[:, col] = np.where(k < nd, d, 0)
+        col = width - 1 - k - (point if k >= decimals else 0)
+        chars[:, col] = rem % 10 + ord("0")
         rem //= 10
-        col -= 1
-    # sign just left of the first digit
-    used = nd + (1 if decimals else 0)
+    if point:
+        chars[:, width - 1 - decimals] = ord(".")
+    # significant digits of each value (at least decimals+1, for a leading "0.")
+    nd = np.maximum(decimals + 1, np.searchsorted(_POW10, a, side="right") + 1)
+    used = nd + point                       # characters right of the sign
+    chars[np.arange(width)[None, ::-1] >= used[:, None]] = 0  # blank the leading zeros
     rows = np.nonzero(neg)[0]
     chars[rows, width - 1 - used[rows]] = ord("-")
     chars[nan] = 0
@@ -125,15 +131,17 @@ def format_fixed(values: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndar
 def csv_text(telem: Telemetry, columns: tuple[str, ...] = COLUMNS) -> bytes:
     """The CSV body (header row and one row per sample) as bytes."""
     n = len(telem)
-    blocks = []
-    for i, name in enumerate(columns):
-        chars, _ = format_fixed(telem.columns[name], _DECIMALS.get(name, 6))
-        blocks.append(chars)
-        sep = np.full((n, 1), ord("\n") if i == len(columns) - 1 else ord(","), np.uint8)
-        blocks.append(sep)
-    mat = np.hstack(blocks) if n else np.zeros((0, 1), np.uint8)
-    body = mat[mat != 0].tobytes()
-    return (",".join(columns) + "\n").encode() + body
+    out = [(",".join(columns) + "\n").encode()]
+    for lo in range(0, n, CSV_BLOCK_ROWS):
+        hi = min(n, lo + CSV_BLOCK_ROWS)
+        blocks = []
+        for i, name in enumerate(columns):
+            chars, _ = format_fixed(telem.columns[name][lo:hi], _DECIMALS.get(name, 6))
+            blocks.append(chars)
+            blocks.append(np.full((hi - lo, 1), ord("\n") if i == len(columns) - 1 else ord(","), np.uint8))
+        mat = np.hstack(blocks)
+        out.append(mat[mat != 0].tobytes())
+    return b"".join(out)
 
 
 def write_csv(telem: Telemetry, out: Path, meta: dict) -> list[Path]:
