@@ -264,7 +264,8 @@ def _execute(args, specs, *, title: str | None, file_meta: dict | None = None) -
 
 
 _SHOW = ("rise_time_s", "overshoot_pct", "settling_time_s", "steady_state_error_deg", "steady_state_error_deg_s",
-         "residual_peak_deg", "residual_rms_deg", "attenuation_db", "phase_deg")
+         "residual_peak_deg", "residual_rms_deg", "attenuation_db", "phase_deg", "min_attenuation_db",
+         "max_residual_peak_deg")
 
 
 def _fmt(v) -> str:
@@ -273,7 +274,8 @@ def _fmt(v) -> str:
 
 def _print_table(results) -> None:
     for r in results:
-        shown = "  ".join(f"{k}={_fmt(r.metrics[k])}" for k in _SHOW if k in r.metrics)
+        shown = "  ".join(f"{k}={_fmt(r.metrics[k])}" for k in _SHOW
+                          if k in r.metrics and not isinstance(r.metrics[k], list))
         print(f"{'PASS' if r.passed else 'FAIL'}  {r.spec.name:<28} {shown}")
         for row in r.rows:
             print(f"      {row['freq_hz']:7.3f} Hz  magnitude {row['magnitude_db']:7.2f} dB  "

@@ -65,6 +65,9 @@ def test_stabilise_and_sweep(capsys, tmp_path):
     assert code == 0 and [r["freq_hz"] for r in doc["rows"]] == [0.5, 1.5]
     assert all("magnitude_db" in r and "phase_deg" in r for r in doc["rows"])
     assert Path(doc["plots"][0]).stat().st_size > 1000  # the Bode plot
+    code, out, _ = run(capsys, "test", "sweep", "--axis", "pitch", "--freqs", "2", "--amplitude", "5",
+                       "--duration", "1", "--no-plot", "--log-dir", str(tmp_path))
+    assert code == 0 and "2.000 Hz  magnitude" in out and "1/1 tests passed" in out
 
 
 def test_run_file(capsys, tmp_path):
