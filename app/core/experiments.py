@@ -706,6 +706,8 @@ def plot_result(result: TestResult, path: str | Path) -> Path:
         ax2.semilogx(f, [r["phase_deg"] for r in result.rows], "o-")
         ax2.set_ylabel("phase [deg]")
         ax2.set_xlabel("frequency [Hz]")
+        ax2.set_xticks(f, [f"{x:g}" for x in f])  # the tested frequencies, not 2x10^0
+        ax2.minorticks_off()
         ax2.grid(True, which="both")
         ax1.set_title(spec.name + ("" if result.passed else "  (FAIL)"))
     else:
