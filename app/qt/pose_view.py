@@ -19,7 +19,8 @@ BODY_COLOURS = ("#9aa4b0", "#4da6ff", "#33cc66", "#ff9933")  # base, yaw link, r
 
 
 def pose_points(params, theta) -> list[np.ndarray]:
-    """Polylines (frame 0, metres) of body 0 (mount post), links 1-2, the cradle and the camera axis.
+    """Polylines (frame 0, metres): body 0 (mount post), links 1-2, the cradle, the camera axis
+    (x3, 8 cm) and the camera body.
 
     Follows the factorisation of ``plant.kinematics``: each link runs from its joint axis
     along the offsets of its transform.
@@ -37,7 +38,21 @@ def pose_points(params, theta) -> list[np.ndarray]:
                       at(t02, (0.0, params.b2, 0.0)), at(t02, (0.0, params.b2 / 2, 0.0))])
     cradle = np.array([at(t02, (0.0, params.b2 / 2, 0.0)), at(t03, (0.0, 0.0, 0.0))])
     camera = np.array([at(t03, (0.0, 0.0, 0.0)), at(t03, (0.08, 0.0, 0.0))])
-    return [base, link1, link2, cradle, camera]
+    return [base, link1, link2, cradle, camera, camera_box(t03)]
+
+
+# a 5 x 4 x 3 cm camera body centred on the cradle's origin, as edges split by NaN rows
+_BOX = np.array([[x, y, z] for x in (-0.02, 0.03) for y in (-0.02, 0.02) for z in (-0.015, 0.015)])
+_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+
+
+def camera_box(t03: np.ndarray) -> np.ndarray:
+    """The camera body's 12 edges in frame 0 (NaN between edges, for ``connect="finite"``)."""
+    corners = (t03[:3, :3] @ _BOX.T).T + t03[:3, 3]
+    rows = []
+    for a, b in _EDGES:
+        rows += [corners[a], corners[b], [np.nan] * 3]
+    return np.array(rows)
 
 
 def project(points: np.ndarray, azimuth_rad: float = math.radians(35),
@@ -71,16 +86,17 @@ class PoseView(QWidget):
         self.plot.setMouseEnabled(False, False)
         self.plot.setMenuEnabled(False)
         # frame the pose at rest, with room for the links to swing
-        rest = project(np.vstack(pose_points(params, np.zeros(3))))
+        rest = project(np.vstack(pose_points(params, np.zeros(3))[:-1]))
         centre = 0.5 * (rest.min(axis=0) + rest.max(axis=0))
         half = 0.75 * float(np.ptp(rest, axis=0).max()) + 0.02
         self.plot.setRange(xRange=(centre[0] - half, centre[0] + half),
                            yRange=(centre[1] - half, centre[1] + half), padding=0)
-        names = ("mount", "yaw link", "roll link", "cradle", "camera axis")
-        colours = (*BODY_COLOURS, "#ff4060")
-        self.ghosts = [self.plot.plot(pen=pg.mkPen("#505860", width=1)) for _ in names]
-        self.lines = [self.plot.plot(pen=pg.mkPen(c, width=3 if n != "camera axis" else 2), name=n)
-                      for n, c in zip(names, colours, strict=True)]
+        names = ("mount", "yaw link", "roll link", "cradle", "camera axis", "camera")
+        colours = (*BODY_COLOURS, "#ff4060", "#ff4060")
+        widths = (3, 3, 3, 3, 2, 1)
+        self.ghosts = [self.plot.plot(pen=pg.mkPen("#505860", width=1), connect="finite") for _ in names]
+        self.lines = [self.plot.plot(pen=pg.mkPen(c, width=w), name=n, connect="finite")
+                      for n, c, w in zip(names, colours, widths, strict=True)]
         self.label = QLabel("")
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)

@@ -156,7 +156,7 @@ def test_pose_points_follow_the_kinematics():
 
     params = load_params()
     theta = np.array([0.3, -0.2, 0.5])
-    camera = pose_points(params, theta)[-1]
+    camera = pose_points(params, theta)[-2]
     axis = (camera[1] - camera[0]) / np.linalg.norm(camera[1] - camera[0])
     assert np.allclose(axis, kin.camera_rotation(theta)[:, 0])
     assert np.allclose(camera[0], kin.fk_transforms(params, theta)[2][:3, 3])
@@ -169,11 +169,11 @@ def test_pose_view_draws_the_newest_pose_and_reference(qtbot):
     view = PoseView(store, refresh_ms=0)
     qtbot.addWidget(view)
     view.show()
-    before = view.lines[-1].getData()[0].copy()
+    before = view.lines[-2].getData()[0].copy()
     store.append_telemetry(TelemetrySample(1, (0.5, 0.1, -0.4), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0)))
     store.append_reference(ReferenceSample(1, (0.0, 0.0, 0.0), (0, 0, 0)))
     view.refresh()
     assert view.theta_rad == pytest.approx([0.5, 0.1, -0.4])
-    assert not np.allclose(view.lines[-1].getData()[0], before)
-    assert np.allclose(view.ghosts[-1].getData()[0], before)  # the ghost is the reference (rest) pose
+    assert not np.allclose(view.lines[-2].getData()[0], before)
+    assert np.allclose(view.ghosts[-2].getData()[0], before)  # the ghost is the reference (rest) pose
     assert "yaw +28.6°" in view.label.text()
