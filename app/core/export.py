@@ -23,6 +23,7 @@ second instead of the ~3 s that per-value ``%`` formatting takes.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from pathlib import Path
@@ -169,9 +170,10 @@ def read_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Read an exported CSV back into columns (empty fields are NaN)."""
     with open(path, encoding="ascii") as f:
         header = f.readline().strip().split(",")
-        data = np.genfromtxt(f, delimiter=",", dtype=float, ndmin=2) if len(header) else None
-    if data is None or data.size == 0:
+        body = f.read()
+    if not body.strip():
         return {c: np.zeros(0) for c in header}
+    data = np.genfromtxt(io.StringIO(body), delimiter=",", dtype=float, ndmin=2)
     return {c: data[:, i] for i, c in enumerate(header)}
 
 
