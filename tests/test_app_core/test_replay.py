@@ -247,3 +247,18 @@ def test_runs_panel_lists_runs_and_overlays_a_and_b(tmp_path, qtbot, capsys):
     assert len(items) >= 2  # at least run A's (or B's) response and setpoint
     rows = {panel.compare.item(i, 0).text() for i in range(panel.compare.rowCount())}
     assert "rise_time_s" in rows
+
+
+def test_export_reimport_equals_what_the_live_client_saw(recorded, tmp_path):
+    from app.core import export
+
+    path, _, live = recorded
+    (csv, *_sidecars) = export.export_session(path, "csv", tmp_path / "live.csv")
+    cols = export.read_csv(csv)
+    by_tick = {s.tick: s for s in live.telemetry}
+    ticks = cols["tick"].astype(np.int64)
+    assert len(ticks) > 300 and all(int(k) in by_tick for k in ticks)
+    for name, attr, j in (("theta_roll_rad", "theta_rad", 1), ("omega_yaw_rad_s", "omega_rad_s", 0),
+                          ("att_pitch_rad", "attitude_rad", 2), ("motor_roll_permille", "motor_permille", 1)):
+        want = np.array([getattr(by_tick[int(k)], attr)[j] for k in ticks])
+        np.testing.assert_array_equal(cols[name], np.round(want * 1e4) / 1e4 if "permille" not in name else want)
