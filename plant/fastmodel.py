@@ -37,7 +37,7 @@ S_DUTY = 10      # 10-12 PWM command (permille of V_batt)
 S_BASE_AMP = 13  # 13-15 base sine amplitude (rad) per axis yaw, roll, pitch
 S_BASE_FREQ = 16  # 16-18 base sine frequency (Hz)
 S_BASE_T0 = 19   # 19-21 time the sine started (phase 0)
-S_BASE_STOP = 22  # 22-24 time at which a stopping axis reaches zero and stops (0: not stopping)
+S_BASE_STOP = 22  # 22-24 time a stop was asked; the axis ramps down over one period (0: not stopping)
 S_POS_HIST = 25  # 25-33 IMU point in the ground frame at t-2dt, t-dt, t (for the accelerometer)
 S_HIST_N = 34    # how many history entries are valid (0..3)
 S_KINEMATIC = 35  # 1.0: base motion kinematic only (seed imusim): no inertial coupling
@@ -265,7 +265,11 @@ def solve3_masked(D, rhs, free, out):
 def base_motion(S, t):
     """Platform at time t: Euler angles e (yaw, roll, pitch), body rate w and acceleration dw
     (frame 0, x y z), and gravity g in frame 0, as a flat 12-tuple (e, w, dw, g).
-    Each axis is a sine starting at phase 0."""
+
+    Each axis is A env(t) sin(2 pi f (t - t0)): phase 0 at the start, with a raised-cosine
+    envelope over the first period (and over one period after a stop request), because a
+    real platform cannot jump in rate and a rate step would kick the bodies impulsively.
+    """
     e0 = e1 = e2 = 0.0
     d0 = d1 = d2 = 0.0
     dd0 = dd1 = dd2 = 0.0
@@ -273,15 +277,38 @@ def base_motion(S, t):
         amp = S[S_BASE_AMP + k]
         if amp == 0.0:
             continue
-        wf = 2.0 * math.pi * S[S_BASE_FREQ + k]
-        ph = wf * (t - S[S_BASE_T0 + k])
+        f = S[S_BASE_FREQ + k]
+        wf = 2.0 * math.pi * f
+        tau = t - S[S_BASE_T0 + k]
+        ph = wf * tau
         sp, cp = math.sin(ph), math.cos(ph)
+        # envelope u (ramp up) times v (ramp down), each over one period
+        k_r = math.pi * f
+        u, du, ddu = 1.0, 0.0, 0.0
+        if tau < 1.0 / f:
+            x = k_r * tau
+            u, du, ddu = 0.5 * (1.0 - math.cos(x)), 0.5 * k_r * math.sin(x), 0.5 * k_r * k_r * math.cos(x)
+        v, dv, ddv = 1.0, 0.0, 0.0
+        t_stop = S[S_BASE_STOP + k]
+        if t_stop > 0.0:
+            sig = t - t_stop
+            if sig >= 1.0 / f:
+                continue
+            if sig > 0.0:
+                x = k_r * sig
+                v, dv, ddv = 0.5 * (1.0 + math.cos(x)), -0.5 * k_r * math.sin(x), -0.5 * k_r * k_r * math.cos(x)
+        env = u * v
+        denv = du * v + u * dv
+        ddenv = ddu * v + 2.0 * du * dv + u * ddv
+        e = amp * env * sp
+        de = amp * (denv * sp + env * wf * cp)
+        dde = amp * (ddenv * sp + 2.0 * denv * wf * cp - env * wf * wf * sp)
         if k == 0:
-            e0, d0, dd0 = amp * sp, amp * wf * cp, -amp * wf * wf * sp
+            e0, d0, dd0 = e, de, dde
         elif k == 1:
-            e1, d1, dd1 = amp * sp, amp * wf * cp, -amp * wf * wf * sp
+            e1, d1, dd1 = e, de, dde
         else:
-            e2, d2, dd2 = amp * sp, amp * wf * cp, -amp * wf * wf * sp
+            e2, d2, dd2 = e, de, dde
     c2, s2 = math.cos(e1), math.sin(e1)
     c3, s3 = math.cos(e2), math.sin(e2)
     # body rate of a Z-X-Y Euler frame, expressed in that frame (x, y, z), and its derivative
@@ -498,10 +525,10 @@ def _push_imu_history(P, S, th, t, pos, R, O):
 
 @njit(cache=True, fastmath=True)
 def _finish_base_stop(S, t):
-    """An axis told to stop ends at its next zero crossing, so the platform returns to level smoothly."""
+    """An axis told to stop has ramped down over one period: clear it."""
     for k in range(3):
         t_stop = S[S_BASE_STOP + k]
-        if t_stop > 0.0 and t >= t_stop:
+        if t_stop > 0.0 and S[S_BASE_FREQ + k] > 0.0 and t >= t_stop + 1.0 / S[S_BASE_FREQ + k]:
             S[S_BASE_AMP + k] = 0.0
             S[S_BASE_STOP + k] = 0.0
 

@@ -244,8 +244,9 @@ class Simulator:
     def set_base_motion(self, axis, amplitude_rad: float, freq_hz: float = 0.0) -> None:
         """Sinusoidal attitude of body 0 about one base axis, starting now at phase 0.
 
-        Amplitude 0 stops the axis at its next zero crossing, so the platform returns to
-        level without a jump.
+        The amplitude ramps in over the first period (raised cosine), and amplitude 0 ramps
+        the axis out over one period back to level: a real platform cannot jump in rate.
+        A new command on a moving axis starts that axis afresh.
         """
         k = AXIS_INDEX[axis.upper()] if isinstance(axis, str) else int(axis)
         if not (0 <= k <= 2):
@@ -253,11 +254,8 @@ class Simulator:
         S = self._S
         t = S[fm.S_T]
         if amplitude_rad == 0.0:
-            if S[fm.S_BASE_AMP + k] != 0.0:
-                f = S[fm.S_BASE_FREQ + k]
-                ph = 2 * math.pi * f * (t - S[fm.S_BASE_T0 + k])
-                next_zero = (math.floor(ph / math.pi) + 1.0) * math.pi
-                S[fm.S_BASE_STOP + k] = S[fm.S_BASE_T0 + k] + next_zero / (2 * math.pi * f)
+            if S[fm.S_BASE_AMP + k] != 0.0 and S[fm.S_BASE_STOP + k] == 0.0:
+                S[fm.S_BASE_STOP + k] = max(t, 1e-12)
             return
         if not (freq_hz > 0 and math.isfinite(freq_hz) and math.isfinite(amplitude_rad)):
             raise ValueError("base motion needs a finite amplitude and a frequency > 0")
