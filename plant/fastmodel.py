@@ -137,9 +137,9 @@ def dyn_terms(P, th, om, bw0, bw1, bw2, ba0, ba1, ba2, g00, g01, g02, D, h, W, R
         base = 5 + 13 * r
         for i in range(3):
             W[6 + r, i] = O[r, i] + R[r, i, 0] * P[base + 1] + R[r, i, 1] * P[base + 2] + R[r, i, 2] * P[base + 3]
-        # I_world = R I R^T
+        # I_world = R I R^T (symmetric: the upper triangle, mirrored)
         for i in range(3):
-            for j in range(3):
+            for j in range(i, 3):
                 acc = 0.0
                 for k in range(3):
                     rik = R[r, i, k]
@@ -147,6 +147,7 @@ def dyn_terms(P, th, om, bw0, bw1, bw2, ba0, ba1, ba2, g00, g01, g02, D, h, W, R
                         for m in range(3):
                             acc += rik * P[base + 4 + 3 * k + m] * R[r, j, m]
                 IW[r, i, j] = acc
+                IW[r, j, i] = acc
     # mass matrix from body Jacobians
     for i in range(3):
         for j in range(3):
@@ -372,6 +373,7 @@ def _stiction(P, S, th, om, t, free, fsign, D, h, W, R, O, IW, rhs):
         if not free[k]:
             n_held += 1
     acc = W[26]
+    valid = False
     for _ in range(n_held):
         _accel(P, S, th, om, t, free, fsign, acc, D, h, W, R, O, IW, rhs, True)
         worst = -1
@@ -395,11 +397,13 @@ def _stiction(P, S, th, om, t, free, fsign, D, h, W, R, O, IW, rhs):
                 worst = k
                 worst_sign = 1.0 if drive > 0.0 else -1.0
         if worst < 0:
+            valid = True  # acc is omega_dot for the final held set: the caller reuses it
             break
         free[worst] = True
         fsign[worst] = worst_sign
     for k in range(3):
         S[S_STUCK + k] = 0.0 if free[k] else 1.0
+    return valid
 
 
 @njit(cache=True, fastmath=True)
@@ -459,8 +463,9 @@ def simulate(P, S, n, dt, friction_on):
         for k in range(3):
             th[k] = S[S_THETA + k]
             om[k] = S[S_OMEGA + k]
+        have_k1 = False
         if friction_on:
-            _stiction(P, S, th, om, t, free, fsign, D, h, W, R, O, IW, rhs)
+            have_k1 = _stiction(P, S, th, om, t, free, fsign, D, h, W, R, O, IW, rhs)
         else:
             for k in range(3):
                 free[k] = True
@@ -475,7 +480,11 @@ def simulate(P, S, n, dt, friction_on):
             _push_imu_history(P, S, th, t + dt, pos, R, O)
             continue
         # RK4 on (theta, omega); frictionless joints use fsign = 0 and mu only if friction_on
-        _accel(P, S, th, om, t, free, fsign, k1, D, h, W, R, O, IW, rhs, friction_on)
+        if have_k1:
+            for k in range(3):
+                k1[k] = W[26, k]
+        else:
+            _accel(P, S, th, om, t, free, fsign, k1, D, h, W, R, O, IW, rhs, friction_on)
         for k in range(3):
             th2[k] = th[k] + 0.5 * dt * om[k]
             om2[k] = om[k] + 0.5 * dt * k1[k]
