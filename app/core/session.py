@@ -126,7 +126,7 @@ class Session:
                  backoff_s: Sequence[float] = BACKOFF_S, silence_s: float = 3.0, **open_kwargs) -> None:
         self.link = link
         self.baud = baud
-        self._open_kwargs = open_kwargs
+        self.open_kwargs = open_kwargs  # passed to open_client (e.g. speed=... on sim)
         self._opener = opener or self._default_opener
         self.store = store or TelemetryStore()
         self.gains = gains or GainTable()
@@ -154,7 +154,7 @@ class Session:
     def _default_opener(self):
         from app.core.links import open_client
 
-        kwargs = dict(self._open_kwargs)
+        kwargs = dict(self.open_kwargs)
         if self.link.startswith("uart:"):
             kwargs.setdefault("baud", self.baud)
         return open_client(self.link, **kwargs)

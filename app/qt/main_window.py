@@ -123,6 +123,8 @@ class MainWindow(QMainWindow):
                 from app.qt.sim_panel import SimPanel
 
                 self.sim_panel = SimPanel(self.session, self.bridge)
+                self.sim_panel.speed_changed.connect(self.setpoint_panel.set_time_scale)
+                self.setpoint_panel.set_time_scale(self.sim_panel.speed_spin.value())
                 self._add_dock("Simulator", self.sim_panel, tab_with="3D view", scroll=True)
             except ImportError as exc:
                 log.info("simulator panel unavailable: %s", exc)

@@ -27,7 +27,7 @@ from PySide6.QtWidgets import (
 from protocol.types import AXES, DEFAULT_JOINT_LIMITS_RAD, MODES
 
 DEG = 180.0 / math.pi
-RESEND_MS = 100  # well inside the device's 0.5 s setpoint expiry
+RESEND_MS = 100  # well inside the device's 0.5 s setpoint expiry (device time)
 RATE_MAX_DEG_S = 180.0
 
 # mode -> (unit, per-axis display range, SI per display unit)
@@ -304,6 +304,11 @@ class SetpointPanel(QWidget):
     def calibrate(self) -> None:
         self.session.call("CAL", lambda c: c.calibrate())
         self.sent.append(("CAL",))
+
+    def set_time_scale(self, speed: float) -> None:
+        """A simulator running ``speed`` x real time expires setpoints sooner in wall time:
+        re-send proportionally faster (no faster than every 20 ms)."""
+        self._resend.setInterval(max(20, int(RESEND_MS / max(1.0, float(speed)))))
 
     def stopped(self) -> None:
         """After STOP: forget held keys and show IDLE without sending another MODE."""

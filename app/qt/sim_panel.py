@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from PySide6.QtCore import Signal
 from PySide6.QtWidgets import (
     QComboBox,
     QDoubleSpinBox,
@@ -42,6 +43,8 @@ def sim_device(client):
 
 class SimPanel(QWidget):
     """Knobs of the simulated gimbal, sent through ``session`` (never on the GUI thread)."""
+
+    speed_changed = Signal(float)  # new simulation speed (x real time), when the user sets one
 
     def __init__(self, session, bridge, parent: QWidget | None = None) -> None:
         super().__init__(parent)
@@ -83,8 +86,8 @@ class SimPanel(QWidget):
         self.preset_box.setToolTip("Physical parameters of the plant; the firmware keeps its gains")
         self.preset_box.activated.connect(lambda _i: self.apply_preset(self.preset_box.currentData()))
         form.addRow("preset", self.preset_box)
-        self.speed_spin = _spin(0.1, 10.0, 1.0, 0.5, " ×", "Simulation speed relative to the wall clock",
-                                self.apply_speed)
+        self.speed_spin = _spin(0.1, 10.0, float(session.open_kwargs.get("speed") or 1.0), 0.5, " ×",
+                                "Simulation speed relative to the wall clock", self.apply_speed)
         form.addRow("speed", self.speed_spin)
         layout.addWidget(plant)
         self.calm_button = QPushButton("Stop all base motion")
@@ -151,6 +154,7 @@ class SimPanel(QWidget):
 
     def apply_speed(self, speed: float) -> None:
         self.applied["speed"] = speed
+        self.speed_changed.emit(float(speed))
 
         def run(client):
             runner = getattr(getattr(client, "transport", None), "runner", None)

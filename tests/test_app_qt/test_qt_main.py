@@ -182,3 +182,25 @@ def test_last_link_is_offered_in_the_picker(qtbot, fake_session):
     box = w.connection_bar.link_box
     assert "uart:/dev/ttyACM7" in [box.itemText(i) for i in range(box.count())]
     assert box.currentText() == "fake"  # offered, not chosen
+
+
+@pytest.mark.slow
+def test_sim_hold_pad_moves_and_stops(qtbot, sim_window):
+    session, w = sim_window
+    sp = w.setpoint_panel
+    assert sp._resend.interval() == 25  # speed 4: re-sent every 0.1 s of device time
+    sp.mode_box.setCurrentText("JVEL")
+    start = session.store.snapshot().channel("theta_rad.YAW")[1][-1]
+    sp.pad.speed.setValue(60.0)
+    sp.pad.press((0, +1))
+    qtbot.waitUntil(lambda: session.store.snapshot().channel("theta_rad.YAW")[1][-1] > start + math.radians(20),
+                    timeout=15_000)
+    sp.pad.release((0, +1))
+
+    def still():  # zero rate asked and the joint no longer moving (encoder rates are too noisy)
+        snap = session.store.snapshot()
+        ref = snap.channel("omega_ref_rad_s.YAW")[1]
+        theta = snap.channel("theta_rad.YAW")[1]
+        return ref.size > 100 and ref[-1] == 0.0 and abs(theta[-1] - theta[-100]) < math.radians(1.0)
+    qtbot.waitUntil(still, timeout=15_000)
+    assert [c for c in sp.sent if c[0] == "SP"][-1][2] == (0.0, 0.0, 0.0)
