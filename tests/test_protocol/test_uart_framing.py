@@ -193,3 +193,25 @@ def test_any_bytes_never_raise_and_chunking_does_not_matter(parts, data):
         assert f.raw.count(b"$") == 1
     # Every '$' starts exactly one frame, one drop, or the one frame still pending.
     assert stream.count(b"$") == dec.frames + dec.dropped_total + (1 if dec._pending else 0)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.one_of(st.tuples(st.just("junk"), st.binary(max_size=40)),
+                          st.tuples(st.just("frame"), valid_frame()),
+                          st.tuples(st.just("junk"), st.sampled_from([b"$", b"\n", b"\r", b"\r\n"]))),
+                max_size=16), st.integers(1, 50))
+def test_bare_cr_mode_is_split_safe_too(parts, chunk):
+    stream = b"".join(b for _, b in parts)
+    whole = FrameDecoder(accept_bare_cr=True)
+    frames = whole.feed(stream)
+    pieces = FrameDecoder(accept_bare_cr=True)
+    out = []
+    for i in range(0, len(stream), chunk):
+        out += pieces.feed(stream[i : i + chunk])
+    assert out == frames and counters(pieces) == counters(whole)
+    # Every whole valid frame of the input comes out, in order (junk may add its own).
+    raws = iter(f.raw for f in frames)
+    for kind, b in parts:
+        if kind == "frame":
+            want = b.replace(b"\r", b"")
+            assert any(raw == want for raw in raws), want
