@@ -179,10 +179,12 @@ def test_interleaved_garbage_yields_exactly_the_valid_frames(pairs, trailing, da
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.lists(st.one_of(st.binary(max_size=60), valid_frame(), st.sampled_from([b"$", b"\n", b"*", b"\r"])),
+@given(st.lists(st.one_of(st.tuples(st.just("junk"), st.binary(max_size=60)),
+                          st.tuples(st.just("frame"), valid_frame()),
+                          st.tuples(st.just("junk"), st.sampled_from([b"$", b"\n", b"*", b"\r"]))),
                 max_size=20), st.data())
 def test_any_bytes_never_raise_and_chunking_does_not_matter(parts, data):
-    stream = b"".join(parts)
+    stream = b"".join(b for _, b in parts)
     frames, dec = decode_all(stream)
     for chunk in (1, data.draw(st.integers(1, 200))):
         frames2, dec2 = decode_all(stream, chunk)
@@ -193,6 +195,11 @@ def test_any_bytes_never_raise_and_chunking_does_not_matter(parts, data):
         assert f.raw.count(b"$") == 1
     # Every '$' starts exactly one frame, one drop, or the one frame still pending.
     assert stream.count(b"$") == dec.frames + dec.dropped_total + (1 if dec._pending else 0)
+    # Junk, even with '$' and '\n' in it, never costs a whole valid frame after it.
+    raws = iter(f.raw for f in frames)
+    for kind, b in parts:
+        if kind == "frame":
+            assert any(raw == b for raw in raws), b
 
 
 @settings(max_examples=150, deadline=None)
