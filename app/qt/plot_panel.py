@@ -196,6 +196,8 @@ class PlotPanel(QWidget):
                 self.cursors.append(cursor)
                 self.plots[(axis, column)] = plot
         self._master = master
+        self._panning = False
+        master.getViewBox().sigXRangeChanged.connect(self._x_range_changed)
 
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
@@ -282,7 +284,16 @@ class PlotPanel(QWidget):
             return Snapshot(f.t_s[a:b], f.telemetry[:, a:b], f.t_ref_s[c:d], f.reference[:, c:d])
         return self.store.snapshot(lo, hi)
 
-    def _draw(self, x_range: tuple[float, float]) -> None:
+    def _x_range_changed(self, _vb, x_range) -> None:
+        # paused: the user pans/zooms the frozen copy; draw the part now in view
+        if self.paused and not self._panning:
+            self._panning = True
+            try:
+                self._draw((float(x_range[0]), float(x_range[1])), set_range=False)
+            finally:
+                self._panning = False
+
+    def _draw(self, x_range: tuple[float, float], set_range: bool = True) -> None:
         lo, hi = x_range
         # one min/max pair per pixel column: more cannot be seen and costs drawing time
         n_bins = int(min(N_BINS, max(100, self._master.getViewBox().width())))
@@ -308,9 +319,14 @@ class PlotPanel(QWidget):
                     b[0], b[1] = min(b[0], float(y.min())), max(b[1], float(y.max()))
         if self.autoscale:
             self._autoscale(bounds)
-        vb = self._master.getViewBox()
-        vb.setXRange(lo, hi, padding=0.0)
-        vb.updateMatrix()  # else the X change and the data change paint twice
+        if set_range:
+            vb = self._master.getViewBox()
+            self._panning = True  # our own range change is not a user pan
+            try:
+                vb.setXRange(lo, hi, padding=0.0)
+            finally:
+                self._panning = False
+            vb.updateMatrix()  # else the X change and the data change paint twice
         self.frames += 1
         self.redrawn.emit()
 

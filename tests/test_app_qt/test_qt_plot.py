@@ -116,3 +116,14 @@ def test_timer_pulls_frames(qtbot):
     p = PlotPanel(store, redraw_ms=10)
     qtbot.addWidget(p)
     qtbot.waitUntil(lambda: p.frames >= 3, timeout=3000)
+
+
+def test_panning_while_paused_draws_the_frozen_data_in_view(panel):
+    store, p = panel
+    fill(store, 3000)  # 30 s
+    p.set_window_s(5)
+    p.redraw()
+    p.set_paused(True)
+    p.plots[("YAW", "angle")].getViewBox().setXRange(2.0, 6.0, padding=0)
+    x, _ = p.curves[("theta", "YAW")].getData()
+    assert x[0] == pytest.approx(2.0, abs=0.02) and x[-1] == pytest.approx(6.0, abs=0.02)
