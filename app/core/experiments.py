@@ -22,7 +22,8 @@ Tests
     attitude.
 ``stabilise``
     Camera held level in ``ATT``; a base sine about one axis (``client.sim_base`` on the
-    simulator; on hardware the base is moved by hand); after ``settle_s`` a whole number
+    simulator; on hardware the base is moved by hand); after ``settle_s`` (at least 1.5
+    periods: the simulator ramps the sine in over one period) a whole number
     of periods is measured.  The base motion is computed from the IMU attitude and the
     encoders (:func:`app.core.metrics.base_attitude_from_imu`), so no second IMU is used.
 ``sweep``
@@ -149,15 +150,23 @@ class TestSpec:
         if self.kind == "step":
             return _ticks(self.pre_s) + _ticks(self.duration_s)
         if self.kind == "stabilise":
-            return _ticks(self.pre_s) + _ticks(self.settle_s) + _ticks(_whole_periods(self.duration_s, self.freq_hz))
+            return (_ticks(self.pre_s) + _ticks(settle_time_s(self.settle_s, self.freq_hz))
+                    + _ticks(_whole_periods(self.duration_s, self.freq_hz)))
         if self.kind == "sweep":
-            return sum(_ticks(self.pre_s) + _ticks(self.settle_s) + _ticks(_whole_periods(self.duration_s, f))
+            return sum(_ticks(self.pre_s) + _ticks(settle_time_s(self.settle_s, f))
+                       + _ticks(_whole_periods(self.duration_s, f))
                        for f in self.freqs_hz)
         return _ticks(self.duration_s)
 
 
 def _ticks(t_s: float) -> int:
     return int(round(t_s / TICK_S))
+
+
+def settle_time_s(settle_s: float, freq_hz: float) -> float:
+    """Wait before measuring a base sine: ``settle_s``, but at least 1.5 periods, because the
+    simulator ramps the sine in over one period and the loop needs a moment after that."""
+    return max(settle_s, 1.5 / freq_hz)
 
 
 def _whole_periods(duration_s: float, freq_hz: float) -> float:
@@ -619,7 +628,7 @@ class TestEngine:
             self.notes.append(note)
             if self.progress:
                 self.progress(self._done_ticks / self._total_ticks, note)
-        self._wait(_ticks(spec.settle_s))
+        self._wait(_ticks(settle_time_s(spec.settle_s, freq_hz)))
         tick_from = self._now()
         self._mark("test_start", name=spec.name, spec=spec.as_dict(), tick_from=tick_from, freq_hz=freq_hz)
         tick_to = self._wait(_ticks(_whole_periods(spec.duration_s, freq_hz)))

@@ -187,8 +187,8 @@ def test_measure_span_and_load_run(recorded):
     assert s2.metrics["freq_hz"] == pytest.approx(3.0, abs=0.6)
     s3 = ex.measure_span(series, t0, t0 + 1.0, kind="stabilise", axis="pitch", freq_hz=3.0)
     assert s3.metrics["attenuation_db"] == pytest.approx(stab.metrics["attenuation_db"], abs=1e-9)
-    with pytest.raises(ValueError, match="does not change"):
-        ex.measure_span(series, t0 + 0.2, t0 + 0.8, kind="step", axis="yaw", loop="pos")
+    with pytest.raises(ValueError, match="does not change"):  # yaw is held at 0 during the roll step
+        ex.measure_span(series, t_from, t_from + 1.5, kind="step", axis="yaw", loop="pos")
 
 
 @pytest.mark.gui
