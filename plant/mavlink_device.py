@@ -207,6 +207,13 @@ class MavlinkGimbalServer:
         instead of ``conn_str``; used by tests.
     """
 
+    #: label of the stdout line ``kardan sim`` prints for each link
+    kind = "mavlink"
+
+    @property
+    def name(self) -> str:
+        return self.conn_str or "(transport)"
+
     def __init__(self, device, conn_str: str | None = None, *, system_id: int = 1,
                  component_id: int = codec.MAV_COMP_ID_GIMBAL, transport=None) -> None:
         if not (1 <= system_id <= 254) or not (1 <= component_id <= 255) or component_id <= 6:

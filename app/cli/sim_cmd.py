@@ -5,6 +5,7 @@
     kardan sim --uart pty                 # first stdout line: "uart: /dev/pts/N"
     kardan sim --uart tcp:5760            # "uart: socket://127.0.0.1:5760"
     kardan sim --baud 115200 --seed 3 --params assets/gimbal-seed-faithful.toml --speed 0.5
+    kardan sim --mavlink udpin:127.0.0.1:14560   # also a MAVLink 2 gimbal ("mavlink: udpin:...")
 
 Then drive it with any tool: ``kardan ping --link uart:/dev/pts/N``, ``picocom
 /dev/pts/N`` (type ``$PING*10`` and Enter), or a test rig.  Runs in real time (x
@@ -45,7 +46,10 @@ def register(sub) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="device seconds per wall-clock second (default 1)")
     p.add_argument("--fixed-point", action="store_true", help="run the controller arithmetic in IQ24")
     p.add_argument("--nv", metavar="FILE", help="file holding the simulated flash ($SAVE / $LOAD)")
-    # More links sharing the same device go here (see attach_links), e.g. --mavlink CONN.
+    p.add_argument("--mavlink", metavar="CONN", action="append", default=[],
+                   help="also serve the gimbal over MAVLink 2 on a pymavlink connection string, e.g. "
+                        "udpin:127.0.0.1:14560 or udpout:127.0.0.1:14550 (repeatable; docs/mavlink.md)")
+    # More links sharing the same device go here (see attach_links).
     p.set_defaults(func=cmd_sim)
 
 
@@ -238,7 +242,23 @@ def attach_links(args, device) -> list:
     UART's first), ``start()`` and ``close()``; all of them share ``device`` (per-tick
     hooks, ``device.lock``).
     """
-    return [open_uart_port(args.uart, device)]
+    mavlinks = []
+    for conn in getattr(args, "mavlink", None) or []:
+        from plant.mavlink_device import MavlinkGimbalServer
+
+        try:
+            mavlinks.append(MavlinkGimbalServer(device, conn))  # opened (bound) now, served on start()
+        except (OSError, ValueError) as exc:
+            for link in mavlinks:
+                link.close()
+            raise CliError(f"bad --mavlink {conn!r}: {exc}") from None
+    try:
+        uart = open_uart_port(args.uart, device)
+    except BaseException:
+        for link in mavlinks:
+            link.close()
+        raise
+    return [uart, *mavlinks]
 
 
 def cmd_sim(args) -> int:

@@ -311,7 +311,7 @@ class MavTransport:
         try:
             self._conn = mavutil.mavlink_connection(conn_str, baud=baud, dialect="ardupilotmega",
                                                     autoreconnect=False)
-        except (OSError, ValueError) as exc:
+        except Exception as exc:  # OSError, ValueError, OverflowError (port > 65535), SerialException
             raise LinkError(f"cannot open MAVLink connection {conn_str!r}: {exc}") from exc
         self.conn_str = conn_str
         self._write_lock = threading.Lock()
