@@ -210,6 +210,8 @@ def _slug(text: str) -> str:
 def _execute(args, specs, *, title: str | None, file_meta: dict | None = None) -> int:
     from app.core.experiments import TestEngine, plot_result
 
+    if str(args.link or "").lower().startswith("replay:"):
+        raise CliError("a recording cannot run tests; measure it again with `kardan replay FILE --headless --analyse`")
     if not 1 <= args.trate <= 100:
         raise CliError(f"--trate must be 1..100 Hz, got {args.trate}")
 

@@ -94,6 +94,7 @@ def test_run_file(capsys, tmp_path):
         (("test", "step", "--axis", "roll", "--max", "rise_time_s"), "KEY=NUMBER"),
         (("test", "run", "/no/such.toml"), "cannot read"),
         (("test", "step", "--axis", "roll", "--link", "bogus"), "unknown link"),
+        (("test", "step", "--axis", "roll", "--link", "replay:x.kdlog"), "--analyse"),
         (("export", "/no/such.kdlog", "--to", "csv"), "no such session"),
         (("replay", "/no/such.kdlog", "--headless"), "no such session"),
     ],
