@@ -28,7 +28,7 @@ def _sim_argv(conn: str) -> list[str]:
     except (OSError, subprocess.TimeoutExpired):
         help_text = ""
     if "--mavlink" in help_text:
-        return [sys.executable, "-m", "app", "sim", "--mavlink", conn]
+        return [sys.executable, "-m", "app", "sim", "--uart", "tcp:0", "--mavlink", conn]
     return [sys.executable, "-m", "plant.mavlink_device", conn]
 
 
@@ -41,7 +41,12 @@ def sim_process():
         port = s.getsockname()[1]
     argv = _sim_argv(f"udpin:127.0.0.1:{port}")
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    yield port, proc, argv
+    uart = None
+    if "app" in argv:  # kardan sim prints "uart: <url>" then "mavlink: <conn>" first
+        first = proc.stdout.readline().strip()
+        if first.startswith("uart: "):
+            uart = first[len("uart: "):]
+    yield port, proc, uart
     proc.terminate()
     try:
         proc.wait(timeout=5)
@@ -55,7 +60,7 @@ def _client(port: int, **kw):
 
 
 def test_subprocess_gimbal_end_to_end(sim_process):
-    port, proc, argv = sim_process
+    port, proc, _uart = sim_process
     c = _client(port)
     try:
         assert proc.poll() is None, proc.stderr.read()
@@ -93,3 +98,22 @@ def test_subprocess_gimbal_end_to_end(sim_process):
     finally:
         c.close()
     assert proc.poll() is None  # the gimbal survived all of it
+
+
+def test_uart_and_mavlink_drive_the_same_gimbal(sim_process):
+    port, proc, uart = sim_process
+    if uart is None:
+        pytest.skip("kardan sim --mavlink not available: stand-alone server has no UART")
+    from app.core.links import open_client
+
+    key = GainKey("VEL", "PITCH", "N")
+    m = _client(port, component_id=195, take_control=False)
+    u = open_client(f"uart:{uart}", record=False)
+    try:
+        m.set_gain(key, Gain(0.0625, 0.02, 0.0))
+        assert u.get_gain(key) == Gain(0.0625, 0.02, 0.0)    # set over MAVLink, read over UART
+        u.set_gain(key, Gain(0.07, 0.01, 0.0))
+        assert m.get_gain(key) == Gain(0.07, 0.01, 0.0)      # and the other way round
+    finally:
+        u.close()
+        m.close()
