@@ -504,7 +504,8 @@ class TestEngine:
         self._prepared = True
 
     def close(self) -> None:
-        """Detach from the client and leave the gimbal holding still (base motion stopped)."""
+        """Detach from the client (the gimbal keeps its last setpoint; base motion is stopped by
+        each stabilise test itself, also when it fails)."""
         if self._prepared:
             self.client.remove_listener(self.collector)
             self._prepared = False
@@ -537,10 +538,6 @@ class TestEngine:
     def _mark(self, type_: str, **fields) -> None:
         if self.recorder is not None:
             self.recorder.write_event(type_, **fields)
-
-    def _theta_now(self) -> np.ndarray:
-        s = self.collector.latest()
-        return np.zeros(3) if s is None else np.array(s.theta_rad, float)
 
     # -- public ----------------------------------------------------------------------------
     def run(self, spec: TestSpec) -> TestResult:
@@ -628,16 +625,15 @@ class TestEngine:
             self.notes.append(note)
             if self.progress:
                 self.progress(self._done_ticks / self._total_ticks, note)
-        self._wait(_ticks(settle_time_s(spec.settle_s, freq_hz)))
-        tick_from = self._now()
-        self._mark("test_start", name=spec.name, spec=spec.as_dict(), tick_from=tick_from, freq_hz=freq_hz)
-        tick_to = self._wait(_ticks(_whole_periods(spec.duration_s, freq_hz)))
-        if moved:
-            self.client.sim_base(axis, 0.0, freq_hz)
-        one = TestSpec(kind="stabilise", axis=spec.axis, amplitude_rad=spec.amplitude_rad, freq_hz=freq_hz,
-                       duration_s=spec.duration_s, pre_s=spec.pre_s, settle_s=spec.settle_s,
-                       name=spec.name if spec.kind == "stabilise" else f"{spec.name} {freq_hz:g} Hz",
-                       limits=spec.limits if spec.kind == "stabilise" else {})
+        try:
+            self._wait(_ticks(settle_time_s(spec.settle_s, freq_hz)))
+            tick_from = self._now()
+            self._mark("test_start", name=spec.name, spec=spec.as_dict(), tick_from=tick_from, freq_hz=freq_hz)
+            tick_to = self._wait(_ticks(_whole_periods(spec.duration_s, freq_hz)))
+        finally:
+            if moved:  # never leave the simulated base shaking, whatever happened
+                self.client.sim_base(axis, 0.0, freq_hz)
+        one = _at_frequency(spec, freq_hz)
         result = analyse_stabilise(self.collector.series(tick_from - 10), one, tick_from, tick_to, freq_hz)
         self._mark("test_end", name=one.name, metrics=result.as_json(), tick_to=tick_to)
         return result
@@ -650,6 +646,16 @@ class TestEngine:
         result = combine_sweep(spec, parts)
         self._mark("sweep_end", name=spec.name, metrics=result.as_json())
         return result
+
+
+def _at_frequency(spec: TestSpec, freq_hz: float) -> TestSpec:
+    """The stabilise test at one frequency: the spec itself, or one point of a sweep
+    (named ``<sweep> <f> Hz``, no limits of its own: the sweep's apply to the whole)."""
+    single = spec.kind == "stabilise"
+    return TestSpec(kind="stabilise", axis=spec.axis, amplitude_rad=spec.amplitude_rad, freq_hz=freq_hz,
+                    duration_s=spec.duration_s, pre_s=spec.pre_s, settle_s=spec.settle_s,
+                    name=spec.name if single else f"{spec.name} {freq_hz:g} Hz",
+                    limits=spec.limits if single else {})
 
 
 # -- replayed sessions ------------------------------------------------------------------------
@@ -675,9 +681,7 @@ def analyse_series_with_marks(series: Series, events: list[dict]) -> list[tuple[
             result = analyse_step(series, spec, int(start["tick_step"]), float(start["start_value"]))
         else:
             freq = float(start["freq_hz"])
-            one = TestSpec(kind="stabilise", axis=spec.axis, amplitude_rad=spec.amplitude_rad, freq_hz=freq,
-                           duration_s=spec.duration_s, pre_s=spec.pre_s, settle_s=spec.settle_s,
-                           name=ev.get("name", spec.name), limits=spec.limits if spec.kind == "stabilise" else {})
+            one = _at_frequency(spec, freq)
             result = analyse_stabilise(series, one, int(start["tick_from"]), int(ev["tick_to"]), freq)
         out.append((ev.get("metrics", {}), result))
     return out
