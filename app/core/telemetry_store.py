@@ -174,10 +174,15 @@ class RingBuffer:
             else:
                 use_raw = False
                 jb0, jb1 = -(-lo // BLOCK), hi // BLOCK   # whole blocks inside [lo, hi)
-                cols = np.arange(jb0, jb1) % self._n_blocks
-                bmin, bmax = self._bmin[:, cols], self._bmax[:, cols]
-                t_first = self._t[(np.arange(jb0, jb1) * BLOCK) % self._size]
-                t_last = self._t[(np.arange(jb0, jb1) * BLOCK + BLOCK - 1) % self._size]
+                # whole blocks are at most two slices of the ring: copies, not fancy indexing
+                a0, n_blk = jb0 % self._n_blocks, jb1 - jb0
+                parts = ([slice(a0, a0 + n_blk)] if a0 + n_blk <= self._n_blocks
+                         else [slice(a0, self._n_blocks), slice(0, a0 + n_blk - self._n_blocks)])
+                t_blocks = self._t.reshape(self._n_blocks, BLOCK)
+                bmin = np.concatenate([self._bmin[:, p] for p in parts], axis=1)
+                bmax = np.concatenate([self._bmax[:, p] for p in parts], axis=1)
+                t_first = np.concatenate([t_blocks[p, 0] for p in parts])
+                t_last = np.concatenate([t_blocks[p, -1] for p in parts])
                 head = self._rows(lo, jb0 * BLOCK)
                 tail = self._rows(jb1 * BLOCK, hi)
         if use_raw:

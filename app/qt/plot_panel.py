@@ -4,6 +4,8 @@ A QTimer pulls a window from the :class:`TelemetryStore` and draws it after one 
 decimation over all curves (see ../shared/TOOLCHAIN.md "Plotting": per-curve built-in
 downsampling cannot keep up with long windows).  X axes are linked, only the bottom row
 draws tick labels, and ``updateMatrix()`` follows ``setXRange`` so a frame paints once.
+X is time relative to the newest sample (0 at the right edge): the axes then stay still
+while the data scroll, so no axis re-ticks on a live frame; the readout gives device time.
 """
 
 from __future__ import annotations
@@ -172,7 +174,7 @@ class PlotPanel(QWidget):
                 if row < len(AXES) - 1:
                     plot.hideAxis("bottom")
                 else:
-                    plot.setLabel("bottom", "device time [s]")
+                    plot.setLabel("bottom", "time [s], 0 = newest sample")
                 if master is None:
                     master = plot
                 else:
@@ -197,6 +199,7 @@ class PlotPanel(QWidget):
                 self.plots[(axis, column)] = plot
         self._master = master
         self._panning = False
+        self._t0 = 0.0  # device time of x = 0 (the newest sample drawn)
         master.getViewBox().sigXRangeChanged.connect(self._x_range_changed)
 
         layout = QVBoxLayout(self)
@@ -244,9 +247,10 @@ class PlotPanel(QWidget):
             # keep 60 s so the window can still be widened or panned while frozen
             self._frozen = self.store.snapshot(t_end - 60.0, t_end)
             lo, hi = self._frozen_range()
+            self._t0 = hi
             for cursor in self.cursors:
                 cursor.blockSignals(True)
-                cursor.setValue(hi - 0.2 * (hi - lo))
+                cursor.setValue(-0.2 * (hi - lo))
                 cursor.blockSignals(False)
                 cursor.setVisible(True)
             self._draw((lo, hi))
@@ -273,8 +277,9 @@ class PlotPanel(QWidget):
         self._draw((t_end - self.window_s, t_end))
 
     def visible_range(self) -> tuple[float, float]:
+        """The time window in view, in device time (s)."""
         lo, hi = self._master.getViewBox().viewRange()[0]
-        return float(lo), float(hi)
+        return float(lo) + self._t0, float(hi) + self._t0
 
     def _snapshot(self, lo: float, hi: float) -> Snapshot:
         if self._frozen is not None:
@@ -289,12 +294,14 @@ class PlotPanel(QWidget):
         if self.paused and not self._panning:
             self._panning = True
             try:
-                self._draw((float(x_range[0]), float(x_range[1])), set_range=False)
+                self._draw((float(x_range[0]) + self._t0, float(x_range[1]) + self._t0), set_range=False)
             finally:
                 self._panning = False
 
     def _draw(self, x_range: tuple[float, float], set_range: bool = True) -> None:
         lo, hi = x_range
+        if self._frozen is None:
+            self._t0 = hi
         # one min/max pair per pixel column: more cannot be seen and costs drawing time
         n_bins = int(min(N_BINS, max(100, self._master.getViewBox().width())))
         if self._frozen is None:
@@ -303,6 +310,7 @@ class PlotPanel(QWidget):
             snap = self._snapshot(lo, hi)
             t, tel = minmax_decimate(snap.t_s, snap.telemetry, n_bins)
             tr, ref = minmax_decimate(snap.t_ref_s, snap.reference, n_bins)
+        t, tr = t - self._t0, tr - self._t0
         bounds: dict[tuple[str, str], list[float]] = {}
         for sig in SIGNALS:
             if sig.name in self.hidden:
@@ -323,7 +331,7 @@ class PlotPanel(QWidget):
             vb = self._master.getViewBox()
             self._panning = True  # our own range change is not a user pan
             try:
-                vb.setXRange(lo, hi, padding=0.0)
+                vb.setXRange(lo - self._t0, hi - self._t0, padding=0.0)
             finally:
                 self._panning = False
             vb.updateMatrix()  # else the X change and the data change paint twice
@@ -355,14 +363,14 @@ class PlotPanel(QWidget):
                 cursor.blockSignals(True)
                 cursor.setValue(x)
                 cursor.blockSignals(False)
-        self.readout.setText(self.readout_text(x))
+        self.readout.setText(self.readout_text(x + self._t0))
 
     def readout_text(self, t_s: float) -> str:
         """Values of the visible signals at ``t_s`` (nearest sample), in display units."""
         snap = self._frozen
         if snap is None or snap.t_s.size == 0:
             return ""
-        parts = [f"t={t_s:.2f} s"]
+        parts = [f"t={t_s:.2f} s ({t_s - self._t0:+.2f})"]
         for axis in AXES:
             vals = []
             for sig in SIGNALS:

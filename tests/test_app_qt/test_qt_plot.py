@@ -37,7 +37,7 @@ def test_redraw_shows_the_window_in_display_units(panel):
     p.set_window_s(10)
     p.redraw()
     x, y = p.curves[("theta", "ROLL")].getData()
-    assert x[0] >= 20.0 - 1e-9 and x[-1] == pytest.approx(30.0)
+    assert x[0] >= -10.0 - 1e-9 and x[-1] == pytest.approx(0.0)  # 0 = the newest sample
     assert np.allclose(y, math.degrees(0.1))
     _, yr = p.curves[("gyro", "PITCH")].getData()
     assert np.allclose(yr, math.degrees(0.3))
@@ -66,18 +66,19 @@ def test_pause_freezes_and_cursor_reads_values(panel):
     fill(store, 1000)
     p.redraw()
     p.set_paused(True)
-    frozen = p.curves[("theta", "YAW")].getData()[0][-1]
+    frozen = p.curves[("theta", "YAW")].getData()[1].copy()
     fill(store, 500, start=1001)
     p.redraw()
-    assert p.curves[("theta", "YAW")].getData()[0][-1] == frozen
-    p.cursors[0].setValue(5.0)
-    assert all(c.value() == 5.0 for c in p.cursors)  # cursors move together
+    assert np.array_equal(p.curves[("theta", "YAW")].getData()[1], frozen)
+    assert p.visible_range()[1] == pytest.approx(10.0)
+    p.cursors[0].setValue(-5.0)
+    assert all(c.value() == -5.0 for c in p.cursors)  # cursors move together
     text = p.readout.text()
-    assert text.startswith("t=5.00 s")
+    assert text.startswith("t=5.00 s (-5.00)")
     assert f"θ {math.degrees(0.5 * math.sin(5.0)):.1f}" in text
     p.set_paused(False)
     p.redraw()
-    assert p.curves[("theta", "YAW")].getData()[0][-1] == pytest.approx(15.0)
+    assert p.visible_range()[1] == pytest.approx(15.0)
     assert not p.cursors[0].isVisible()
 
 
@@ -124,6 +125,7 @@ def test_panning_while_paused_draws_the_frozen_data_in_view(panel):
     p.set_window_s(5)
     p.redraw()
     p.set_paused(True)
-    p.plots[("YAW", "angle")].getViewBox().setXRange(2.0, 6.0, padding=0)
+    p.plots[("YAW", "angle")].getViewBox().setXRange(2.0 - 30.0, 6.0 - 30.0, padding=0)
+    assert p.visible_range() == pytest.approx((2.0, 6.0))
     x, _ = p.curves[("theta", "YAW")].getData()
-    assert x[0] == pytest.approx(2.0, abs=0.02) and x[-1] == pytest.approx(6.0, abs=0.02)
+    assert x[0] + 30.0 == pytest.approx(2.0, abs=0.02) and x[-1] + 30.0 == pytest.approx(6.0, abs=0.02)
