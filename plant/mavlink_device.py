@@ -536,45 +536,43 @@ class MavlinkGimbalServer:
         self._require_control(sender)
         self._pitchyaw(math.radians(p[0]), math.radians(p[1]), math.radians(p[2]), math.radians(p[3]), p[4])
 
-    def _on_set_pitchyaw(self, msg, sender) -> None:
-        if not self._device_id_ok(msg.gimbal_device_id, self.component_id):
+    def _stream(self, msg, sender: tuple[int, int], apply: Callable[[], None]) -> None:
+        """Common frame of streamed setpoints (no ACK): device id, control, refusals."""
+        if not self._device_id_ok(getattr(msg, "gimbal_device_id", 0), self.component_id):
             return
         if not self._in_control(sender):
             self._stream_rejected(sender, f"not in control ({self.primary[0]}/{self.primary[1]} is)")
             return
         try:
-            self._pitchyaw(msg.pitch, msg.yaw, msg.pitch_rate, msg.yaw_rate, msg.flags)
+            apply()
         except _Reject as rej:
             self._stream_rejected(sender, rej.why)
         except CommandRejected as exc:
             self._stream_rejected(sender, exc.code)
 
+    def _on_set_pitchyaw(self, msg, sender) -> None:
+        self._stream(msg, sender, lambda: self._pitchyaw(msg.pitch, msg.yaw, msg.pitch_rate, msg.yaw_rate,
+                                                          msg.flags))
+
     def _on_set_attitude(self, msg, sender) -> None:
-        if not self._device_id_ok(msg.gimbal_device_id, self.component_id):
+        self._stream(msg, sender, lambda: self._set_attitude(msg))
+
+    def _set_attitude(self, msg) -> None:
+        if self._apply_flags_only(msg.flags):
             return
-        if not self._in_control(sender):
-            self._stream_rejected(sender, f"not in control ({self.primary[0]}/{self.primary[1]} is)")
-            return
-        try:
-            if self._apply_flags_only(msg.flags):
-                return
-            earth = self._earth_from_flags(msg.flags)
-            self.yaw_in_earth = earth
-            q = list(msg.q)
-            rates = (msg.angular_velocity_x, msg.angular_velocity_y, msg.angular_velocity_z)
-            if all(math.isfinite(v) for v in q):
-                try:
-                    codec.matrix_from_quat(q)
-                except ValueError as exc:
-                    raise _Reject(DENIED, "bad quaternion") from exc
-                self._apply_attitude(tuple(q), earth)
-            elif any(not math.isnan(v) for v in rates):
-                self._apply_rates(*rates)
-            self.mount_mode = mav2.MAV_MOUNT_MODE_MAVLINK_TARGETING
-        except _Reject as rej:
-            self._stream_rejected(sender, rej.why)
-        except CommandRejected as exc:
-            self._stream_rejected(sender, exc.code)
+        earth = self._earth_from_flags(msg.flags)
+        self.yaw_in_earth = earth
+        q = list(msg.q)
+        rates = (msg.angular_velocity_x, msg.angular_velocity_y, msg.angular_velocity_z)
+        if all(math.isfinite(v) for v in q):
+            try:
+                codec.matrix_from_quat(q)
+            except ValueError as exc:
+                raise _Reject(DENIED, "bad quaternion") from exc
+            self._apply_attitude(tuple(q), earth)
+        elif any(not math.isnan(v) for v in rates):
+            self._apply_rates(*rates)
+        self.mount_mode = mav2.MAV_MOUNT_MODE_MAVLINK_TARGETING
 
     def _follow_update(self) -> None:
         """Yaw follow: keep the camera's yaw fixed relative to the moving vehicle."""
@@ -628,20 +626,12 @@ class MavlinkGimbalServer:
         self.mount_mode = mode
 
     def _on_mount_control(self, msg, sender) -> None:
-        if not self._in_control(sender):
-            self._stream_rejected(sender, "not in control")
-            return
-        try:
-            self._mount(msg.input_a / 100.0, msg.input_b / 100.0, msg.input_c / 100.0,
-                        mav2.MAV_MOUNT_MODE_MAVLINK_TARGETING)
-        except (_Reject, CommandRejected) as exc:
-            self._stream_rejected(sender, getattr(exc, "why", "") or getattr(exc, "code", "rejected"))
+        self._stream(msg, sender, lambda: self._mount(msg.input_a / 100.0, msg.input_b / 100.0,
+                                                      msg.input_c / 100.0, mav2.MAV_MOUNT_MODE_MAVLINK_TARGETING))
 
     def _on_mount_configure(self, msg, sender) -> None:
-        try:
-            self._cmd_mount_configure([msg.mount_mode, 0, 0, 0, 0, 0, 0], sender, False)
-        except (_Reject, CommandRejected) as exc:
-            self._stream_rejected(sender, getattr(exc, "why", "") or getattr(exc, "code", "rejected"))
+        self._stream(msg, sender, lambda: self._cmd_mount_configure([msg.mount_mode, 0, 0, 0, 0, 0, 0], sender,
+                                                                    False))
 
     def _cmd_arm_disarm(self, p, sender, _is_int) -> None:
         self._require_control(sender)

@@ -328,21 +328,29 @@ def test_yaw_follow_and_yaw_lock_with_a_turning_vehicle(lockstep):
     """Follow keeps the yaw joint still while the base turns; lock keeps the camera's heading."""
     P = mav2.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW
     dev = lockstep.device
+
+    def turn_base():
+        dev.set_base_motion("YAW", 0.4, 0.5)
+        best = (0.0, 0.0, 0.0)
+        for _ in range(40):  # sample one second; keep the moment the base is turned furthest
+            lockstep.run(5)
+            base_yaw = dev.sim.base_attitude_rad()[0]
+            if abs(base_yaw) > abs(best[0]):
+                best = (base_yaw, dev.firmware.joint_angles_rad[0], dev.firmware.attitude_rad[0])
+        dev.set_base_motion("YAW", 0.0, 0.0)
+        lockstep.run(300)
+        return best
+
     _cmd(lockstep, P, -10, 0, NAN, NAN, codec.FLAG_YAW_IN_VEHICLE_FRAME, ticks=100)
-    dev.set_base_motion("YAW", 0.3, 0.5)
-    lockstep.run(50)  # quarter period: base yaw at +0.3 rad
-    follow_theta_yaw = dev.firmware.joint_angles_rad[0]
-    dev.set_base_motion("YAW", 0.0, 0.0)
-    lockstep.run(400)
+    base, theta_yaw, _heading = turn_base()
+    assert abs(base) > 0.15
+    assert abs(theta_yaw) < 0.25 * abs(base)           # follow: the joint stays put
     _cmd(lockstep, P, -10, 0, NAN, NAN, codec.FLAG_YAW_IN_EARTH_FRAME, ticks=100)
     heading0 = dev.firmware.attitude_rad[0]
-    dev.set_base_motion("YAW", 0.3, 0.5)
-    lockstep.run(50)
-    lock_theta_yaw = dev.firmware.joint_angles_rad[0]
-    lock_heading = dev.firmware.attitude_rad[0]
-    assert abs(follow_theta_yaw) < 0.1
-    assert lock_theta_yaw < -0.15          # the joint turned against the base
-    assert abs(codec.wrap_pi(lock_heading - heading0)) < 0.1
+    base, theta_yaw, heading = turn_base()
+    assert abs(base) > 0.15
+    assert theta_yaw == pytest.approx(-base, abs=0.25 * abs(base))   # lock: the joint turns against it
+    assert abs(codec.wrap_pi(heading - heading0)) < 0.25 * abs(base)
 
 
 def test_garbage_and_foreign_traffic_change_nothing(lockstep):
