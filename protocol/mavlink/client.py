@@ -90,6 +90,7 @@ class MavlinkClient(GimbalClient):
         self.component_id = component_id
         self.target_system = target_system
         self.target_component = target_component
+        self._target_locked = target_system is not None and target_component is not None
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self._tx = codec.new_mavlink(system_id, component_id)
         self._tx_lock = threading.Lock()
@@ -169,10 +170,14 @@ class MavlinkClient(GimbalClient):
     def _on_message(self, msg) -> None:
         kind = msg.get_type()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if kind == "HEARTBEAT" and self.target_system is None:
-            if msg.type == mav2.MAV_TYPE_GIMBAL and src != (self.system_id, self.component_id):
+        if kind == "HEARTBEAT" and not self._target_locked:
+            # discovery: the first gimbal heard that fits the ids given (if any)
+            if (src != (self.system_id, self.component_id)
+                    and self.target_system in (None, src[0]) and self.target_component in (None, src[1])
+                    and (msg.type == mav2.MAV_TYPE_GIMBAL or self.target_component is not None)):
                 with self._cond:
                     self.target_system, self.target_component = src
+                    self._target_locked = True
                     self._cond.notify_all()
         if not self._is_gimbal(msg):
             return  # other vehicles, other components, ourselves: not our gimbal
@@ -196,6 +201,7 @@ class MavlinkClient(GimbalClient):
             if tgt in ((0, 0), (self.system_id, self.component_id)):
                 with self._cond:
                     self._acks.append(msg)
+                    del self._acks[:-50]  # unclaimed ACKs must not pile up
                     self._cond.notify_all()
         elif kind == "PARAM_VALUE":
             self._on_param_value(msg)
@@ -312,7 +318,7 @@ class MavlinkClient(GimbalClient):
         return (self.target_system, self.target_component)
 
     def _require_target(self) -> tuple[int, int]:
-        if self.target_system is None:
+        if not self._target_locked:
             self.wait_for_gimbal()
         return (self.target_system, self.target_component)
 
