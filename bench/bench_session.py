@@ -6,7 +6,8 @@
    next to just reading its bytes and a naive per-record ``struct`` walk;
 2. CSV export of it (goal <= 5 s), next to per-value ``%`` formatting of the same columns;
 3. ``assets/tests/seed.toml`` on the lock-step simulated gimbal (goal >= 100x real time), next
-   to the simulated device alone advancing the same number of ticks (the ceiling).
+   to the simulated device alone in closed loop with 100 Hz telemetry for the same number of
+   ticks (the ceiling: no client decoding), and the same run recorded (as ``kardan test`` does).
 
 Numbers on shared machines vary by about +/-20 %: read the ratios, not the absolutes.
 """
@@ -105,12 +106,25 @@ def bench_seed() -> None:
         t_rec, _ = _t(lambda: TestEngine(rec_client, recorder=rec_client.recorder).run_all(specs))
         rec_s = (rec_client.last_tick - start) * 0.01
         rec_client.close()
+    # Ceiling: the simulated device alone, closed loop (ATT) with 100 Hz telemetry, its
+    # output read and dropped - what is left when no client decodes anything.
+    from protocol.uart.codec import encode_frame
+
     device = make_sim_device()
+    device.uart_write(encode_frame("TRATE", ["100"]) + encode_frame("SP", ["ATT", "0", "0", "0"]))
+    device.advance_ticks(10)
+    device.uart_read()
     ticks = int(device_s * 100)
-    t_dev, _ = _t(lambda: device.advance_ticks(ticks))
+
+    def device_alone():
+        for _ in range(ticks // 50):
+            device.advance_ticks(50)
+            device.uart_read()
+
+    t_dev, _ = _t(device_alone)
     passed = sum(r.passed for r in results)
     print(f"seed test file:    {device_s:.1f} s device time in {t_run:.3f} s = {device_s / t_run:6.1f}x real time "
-          f"(goal >= 100x), {passed}/{len(results)} passed | device alone {device_s / t_dev:6.1f}x (ceiling)"
+          f"(goal >= 100x), {passed}/{len(results)} passed | device alone, closed loop {device_s / t_dev:6.1f}x"
           f" | recorded {rec_s / t_rec:6.1f}x")
 
 

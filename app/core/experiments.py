@@ -357,6 +357,13 @@ def _quantise(x) -> np.ndarray:
     return np.round(np.asarray(x, float) * 1e4) / 1e4
 
 
+def _first_at_or_after(samples: list, tick: int) -> int:
+    i = len(samples)
+    while i > 0 and samples[i - 1].tick >= tick:
+        i -= 1
+    return i
+
+
 class _Collector:
     """Client listener that keeps telemetry and reference samples (reader thread appends)."""
 
@@ -375,8 +382,9 @@ class _Collector:
         tel = list(self.telemetry)
         ref = list(self.references)
         if tick_from is not None:
-            tel = [t for t in tel if t.tick >= tick_from]
-            ref = [r for r in ref if r.tick >= tick_from]
+            # ticks rise (a replay seek aside): walk back from the newest instead of scanning all
+            tel = tel[_first_at_or_after(tel, tick_from):]
+            ref = ref[_first_at_or_after(ref, tick_from):]
         return Series.from_samples(tel, ref)
 
     def latest(self):
@@ -592,10 +600,11 @@ class TestEngine:
             self._wait(_ticks(spec.pre_s) - hold)
             zero = functools.partial(self.client.set_setpoint, "JVEL", (0.0, 0.0, 0.0))
             zero()
-            self._wait(hold, keepalive=zero)
+            tick_step = self._wait(hold, keepalive=zero)
         else:
-            self._wait(_ticks(spec.pre_s))
-        tick_step = self._now()
+            tick_step = self._wait(_ticks(spec.pre_s))
+        if not _ticks(spec.pre_s):
+            tick_step = self._now()  # _wait(0) returns no fresh tick
         target = start.copy()
         target[i] += spec.amplitude_rad
         self._mark("test_start", name=spec.name, spec=spec.as_dict(), tick_step=tick_step,
@@ -626,8 +635,7 @@ class TestEngine:
             if self.progress:
                 self.progress(self._done_ticks / self._total_ticks, note)
         try:
-            self._wait(_ticks(settle_time_s(spec.settle_s, freq_hz)))
-            tick_from = self._now()
+            tick_from = self._wait(_ticks(settle_time_s(spec.settle_s, freq_hz)))  # all delivered
             self._mark("test_start", name=spec.name, spec=spec.as_dict(), tick_from=tick_from, freq_hz=freq_hz)
             tick_to = self._wait(_ticks(_whole_periods(spec.duration_s, freq_hz)))
         finally:
