@@ -300,3 +300,33 @@ def test_no_gimbal_times_out_cleanly(udp_port):
     with pytest.raises(ReplyTimeout):
         open_mavlink_client(f"udpout:127.0.0.1:{udp_port}", discovery_timeout_s=0.5)
     assert time.monotonic() - t0 < 3
+
+
+def test_recorded_session_decodes_like_the_live_stream(live_gimbal, tmp_path):
+    """The session recorder keeps whole MAVLink frames; decode_frames gets the telemetry back."""
+    from app.core.recording import KIND_RX, KIND_TX, open_session, start_recording
+    from protocol.mavlink.decode import decode_frames
+
+    port, _device, _server = live_gimbal
+    c = open_mavlink_client(f"udpout:127.0.0.1:{port}", component_id=194, take_control=False)
+    live = []
+    try:
+        rec = start_recording(c, link=f"mavlink:udpout:127.0.0.1:{port}", log_dir=tmp_path, read_gains=False)
+        c.add_listener(lambda e, p: live.append(p) if e == "telemetry" else None)
+        c.wait_ticks(120)
+        c.remove_listener(rec.listener)
+        rec.close()
+    finally:
+        c.close()
+    session = open_session(rec.path)
+    names = {KIND_RX: "rx", KIND_TX: "tx"}
+    out = decode_frames((t, names[k], p) for t, k, p in session.frames((KIND_RX, KIND_TX)))
+    assert out.bad_frames == 0 and len(out.tick) >= 50 and out.status
+    by_tick = {s.tick: s for s in live}
+    common = [i for i, t in enumerate(out.tick.tolist()) if t in by_tick]
+    assert len(common) >= 40
+    for i in common:
+        s = by_tick[int(out.tick[i])]
+        assert out.values[i, 0:3] == pytest.approx(s.theta_rad, abs=1e-6)
+        assert out.values[i, 9:12] == pytest.approx(s.attitude_rad, abs=1e-6)
+    assert any("HEARTBEAT" in text for _t, d, text in out.messages if d == "tx")  # our GCS heartbeat
