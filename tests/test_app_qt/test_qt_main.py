@@ -3,6 +3,7 @@
 import math
 import os
 
+import numpy as np
 import pytest
 from fake_client import FakeClient, FakeOpener
 from PySide6.QtCore import Qt
@@ -197,10 +198,11 @@ def test_sim_hold_pad_moves_and_stops(qtbot, sim_window):
                     timeout=15_000)
     sp.pad.release((0, +1))
 
-    def still():  # zero rate asked and the joint no longer moving (encoder rates are too noisy)
+    def still():  # the reference holds and the joint no longer moves (encoder rates are too noisy)
         snap = session.store.snapshot()
-        ref = snap.channel("omega_ref_rad_s.YAW")[1]
-        theta = snap.channel("theta_rad.YAW")[1]
-        return ref.size > 100 and ref[-1] == 0.0 and abs(theta[-1] - theta[-100]) < math.radians(1.0)
+        ref = snap.channel("theta_ref_rad.YAW")[1][-100:]
+        theta = snap.channel("theta_rad.YAW")[1][-100:]
+        return (ref.size == 100 and np.ptp(ref) < math.radians(0.5)
+                and abs(theta[-1] - theta[0]) < math.radians(1.0))
     qtbot.waitUntil(still, timeout=15_000)
     assert [c for c in sp.sent if c[0] == "SP"][-1][2] == (0.0, 0.0, 0.0)
