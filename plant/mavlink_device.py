@@ -102,6 +102,7 @@ CAPABILITY_BITS = (
 FIRMWARE_VERSION = 1 | (0 << 8) | (0 << 16)    # 1.0.0, encoded Dev<<24|Patch<<16|Minor<<8|Major
 PARAMS_PER_TICK = 2                             # PARAM_VALUE pacing for a list request (200/s)
 NOT_IN_CONTROL_NOTE_TICKS = 100                 # at most one "not in control" STATUSTEXT per sender per s
+MAX_INBOX = 5000                                # messages queued for the next ticks at most
 FOLLOW_UPDATE_RAD = 2e-4                        # re-issue a yaw-follow ATT setpoint past this change
 
 
@@ -292,6 +293,9 @@ class MavlinkGimbalServer:
     def feed(self, data: bytes) -> None:
         """Bytes received from the link; their messages are handled at the next tick."""
         for msg in self._parser.feed(data):
+            if self._inbox.qsize() >= MAX_INBOX:  # device paused or a flood: drop, never grow
+                self.ignored_messages += 1
+                continue
             self._inbox.put(msg)
 
     # -- sending ---------------------------------------------------------------------------

@@ -41,6 +41,7 @@ from protocol.types import (
     ReferenceSample,
     StatusSample,
     TelemetrySample,
+    all_gain_keys,
 )
 
 REPLY_TIMEOUT_S = 0.5
@@ -101,6 +102,7 @@ class MavlinkClient(GimbalClient):
         self._lost = False
         self._last_heartbeat_mono: float | None = None
         self._last_tick: int | None = None
+        self._tlm_mono: float | None = None  # when the last KDN_TLM arrived
         self._acks: list = []
         self._params: dict[str, float] = {}
         self._param_seen: dict[str, int] = {}  # name -> arrival counter, to spot fresh replies
@@ -192,7 +194,10 @@ class MavlinkClient(GimbalClient):
             self._on_array(msg)
         elif kind == "GIMBAL_DEVICE_ATTITUDE_STATUS":
             self.attitude_status = msg
-            if self._last_tick is None:
+            # device time from here only while KDN_TLM is off: it is sent first within a
+            # tick, so counting it would end wait_ticks before that tick's telemetry
+            seen = self._tlm_mono
+            if seen is None or time.monotonic() - seen > 1.0:
                 self._set_tick(msg.time_boot_ms // 10)
         elif kind == "GIMBAL_MANAGER_STATUS":
             self._on_manager_status(msg)
@@ -234,6 +239,7 @@ class MavlinkClient(GimbalClient):
             ref = ReferenceSample(tick, tuple(d[15:18]), tuple(d[18:21]))
             self._emit("telemetry", tlm)
             self._emit("reference", ref)
+            self._tlm_mono = time.monotonic()
             self._set_tick(tick)
         elif name == codec.STATUS_ARRAY_NAME and msg.array_id == codec.STATUS_ARRAY_ID:
             mode_i = int(d[0])
@@ -484,7 +490,7 @@ class MavlinkClient(GimbalClient):
             flags |= codec.FLAG_YAW_IN_VEHICLE_FRAME
             msg = self._tx.gimbal_manager_set_attitude_encode(ts, tc, flags, self._device_id(), [NAN] * 4,
                                                               roll_rate, pitch_rate, yaw_rate)
-        if self.in_control is False:
+        if self._control is not None and self._control[0] != (0, 0) and self.in_control is False:
             raise CommandRejected(f"SP {mode}", "DENIED", f"not in control ({self.control_text()})")
         with self._cond:
             mark = self._reject_counter
@@ -563,6 +569,14 @@ class MavlinkClient(GimbalClient):
             if n not in self._params:
                 self.get_param(n)
         return {n: self._params[n] for n in names}
+
+    def get_all_gains(self) -> dict[GainKey, Gain]:
+        """All 12 sets with one PARAM_REQUEST_LIST (0.2 s) instead of 36 reads."""
+        values = self.request_all_params()
+        out = {}
+        for key in all_gain_keys():
+            out[key] = Gain(*(values[params.param_name(key, t)] for t in ("K", "Ti", "Td")))
+        return out
 
     def save_gains(self) -> None:
         self.command(mav2.MAV_CMD_PREFLIGHT_STORAGE, 1, name="SAVE")

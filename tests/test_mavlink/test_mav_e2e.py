@@ -330,3 +330,27 @@ def test_recorded_session_decodes_like_the_live_stream(live_gimbal, tmp_path):
         assert out.values[i, 0:3] == pytest.approx(s.theta_rad, abs=1e-6)
         assert out.values[i, 9:12] == pytest.approx(s.attitude_rad, abs=1e-6)
     assert any("HEARTBEAT" in text for _t, d, text in out.messages if d == "tx")  # our GCS heartbeat
+
+
+def test_all_gains_watching_client_and_device_time_without_extra_telemetry(live_gimbal):
+    port, device, server = live_gimbal
+    c = open_mavlink_client(f"udpout:127.0.0.1:{port}", component_id=196, take_control=False)
+    try:
+        assert c.get_all_gains() == device.firmware.all_gains()
+        # nobody in control: a watching client may still steer (as MAVProxy does)
+        owner = open_mavlink_client(f"udpout:127.0.0.1:{port}", component_id=197)
+        owner.release_control()
+        owner.close()
+        assert server.primary == (0, 0)
+        c._refresh_control()
+        c.set_setpoint("ATT", (0.0, 0.0, -0.05))
+        # device time still advances with KDN_TLM off (from GIMBAL_DEVICE_ATTITUDE_STATUS)
+        c.set_telemetry_rate(0)
+        try:
+            time.sleep(1.2)
+            t0 = c.last_tick
+            assert c.wait_ticks(50, timeout_s=3.0) >= t0 + 50
+        finally:
+            c.set_telemetry_rate(50)
+    finally:
+        c.close()
