@@ -85,6 +85,11 @@ class MainWindow(QMainWindow):
 
         self.firmware_label = QLabel("firmware: ?")
         self.statusBar().addPermanentWidget(self.firmware_label)
+        # a session connected before the window opened: every panel hears what it knows
+        if session.device_info is not None:
+            self.bridge.event_received.emit("device_info", session.device_info)
+        if session.capabilities:
+            self.bridge.event_received.emit("capabilities", dict(session.capabilities))
         if settings is not None:
             self.restore_settings()
             if settings.problem:

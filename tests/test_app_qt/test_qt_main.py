@@ -28,9 +28,7 @@ def window(qtbot, fake_session):
 
 def test_status_bar_shows_firmware_and_errors(qtbot, window):
     session, w = window
-    session.read_all_gains()  # any event after the window exists; device_info came before
-    session._emit("device_info", session.device_info)
-    qtbot.waitUntil(lambda: "fake-fw-0.1" in w.firmware_label.text(), timeout=3000)
+    assert "fake-fw-0.1" in w.firmware_label.text()  # the session connected before the window
     assert "protocol v1" in w.firmware_label.text()
     session.fake.hang = True
     session.set_mode("JPOS")
@@ -206,3 +204,21 @@ def test_sim_hold_pad_moves_and_stops(qtbot, sim_window):
                 and abs(theta[-1] - theta[0]) < math.radians(1.0))
     qtbot.waitUntil(still, timeout=15_000)
     assert [c for c in sp.sent if c[0] == "SP"][-1][2] == (0.0, 0.0, 0.0)
+
+
+def test_window_on_a_connected_limited_client_greys_what_it_lacks(qtbot):
+    caps = {"JPOS": "joint setpoints are not in MAVLink gimbal v2", "FLASH": "no flash", "TRATE": "fixed rate",
+            "CAL": None, "GAINS": None}
+    session = Session("mavlink:fake", opener=lambda: FakeClient(rate_hz=0, caps=caps))
+    try:
+        session.connect()
+        assert session.wait_idle()
+        w = MainWindow(session, None, redraw_ms=0)
+        qtbot.addWidget(w)
+        assert not w.gains_panel.save_flash_button.isEnabled()
+        assert w.gains_panel.save_flash_button.toolTip() == "no flash"
+        assert not w.connection_bar.trate_box.isEnabled()
+        assert not w.setpoint_panel.mode_box.model().item(1).isEnabled()
+        assert w.setpoint_panel.mode_box.model().item(4).isEnabled()  # RATE is offered
+    finally:
+        session.close()
