@@ -23,6 +23,7 @@ Commands are sent one at a time and retried (3 times, 0.5 s each) like MAVSDK do
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -43,6 +44,8 @@ from protocol.types import (
     TelemetrySample,
     all_gain_keys,
 )
+
+log = logging.getLogger(__name__)
 
 REPLY_TIMEOUT_S = 0.5
 RETRIES = 3
@@ -150,9 +153,7 @@ class MavlinkClient(GimbalClient):
                     try:
                         self._on_message(msg)
                     except Exception:  # a strange message must not kill the reader
-                        import logging
-
-                        logging.getLogger(__name__).exception("MAVLink message %s", msg.get_type())
+                        log.exception("MAVLink message %s", msg.get_type())
             hb = self._last_heartbeat_mono
             if hb is not None and not self._lost and time.monotonic() - hb > self.heartbeat_timeout_s:
                 self._link_lost(f"no heartbeat from the gimbal for {self.heartbeat_timeout_s:g} s")
