@@ -84,19 +84,26 @@ def run_panel(app, n_points: int, seconds: float, size) -> float:
     panel = PlotPanel(store, redraw_ms=0)
     panel.resize(*size)
     panel.show()
+    span_s = n_points / RATE_HZ
+
+    def frame(end: float) -> None:
+        panel._draw((end - span_s, end))  # the panel's frame, with the whole buffer in view
+    return measure(app, store, panel, frame, n_points, seconds)
+
+
+def measure(app, store, widget, frame, n_points: int, seconds: float) -> float:
+    """Frames per second of ``frame(newest_t)`` + Qt painting, new samples before each frame."""
     rng = np.random.default_rng(5)
     t_next = n_points / RATE_HZ
-    span_s = n_points / RATE_HZ
     frames, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         t_next = append_frame(store, t_next, 2, rng)
-        end = t_next - 1 / RATE_HZ
-        panel._draw((end - span_s, end))  # the panel's frame, with the whole buffer in view
+        frame(t_next - 1 / RATE_HZ)
         app.processEvents()
         frames += 1
     fps = frames / (time.perf_counter() - t0)
-    panel.close()
-    panel.deleteLater()
+    widget.close()
+    widget.deleteLater()
     app.processEvents()
     return fps
 
@@ -120,23 +127,14 @@ def run_naive(app, n_points: int, seconds: float, size) -> float:
             for q in {0: (0,), 1: (1,), 2: ()}[col]:
                 curves_ref.append((plot.plot(pen=pg.mkPen("w", width=1)), q * 3 + row))
     win.show()
-    rng = np.random.default_rng(5)
-    t_next = n_points / RATE_HZ
-    frames, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        t_next = append_frame(store, t_next, 2, rng)
+
+    def frame(_end: float) -> None:
         snap = store.snapshot()
         for curve, i in curves_tel:
             curve.setData(snap.t_s, snap.telemetry[i])
         for curve, i in curves_ref:
             curve.setData(snap.t_ref_s, snap.reference[i])
-        app.processEvents()
-        frames += 1
-    fps = frames / (time.perf_counter() - t0)
-    win.close()
-    win.deleteLater()
-    app.processEvents()
-    return fps
+    return measure(app, store, win, frame, n_points, seconds)
 
 
 def main() -> int:
