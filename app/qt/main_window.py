@@ -183,15 +183,22 @@ class MainWindow(QMainWindow):
         elif event == "state":
             state, detail = payload
             if state == "connected":
-                hint = ("" if self.session.link.startswith("replay:") else
-                        ": pick a mode (e.g. JPOS) and move a slider; STOP or Esc stops the motors")
-                self.show_message(f"connected to {self.session.link}{hint}")
+                self.show_message(f"connected to {self.session.link}{self._driving_hint()}")
             elif state in ("lost", "reconnecting"):
                 self.show_message(f"link {state}: {detail}", error=state == "lost")
         elif event == "capabilities":
             self.setpoint_panel.apply_capabilities(payload)
         elif event == "status":
             self.setpoint_panel.show_device_mode(payload.mode, payload.motors_on)
+
+    def _driving_hint(self) -> str:
+        if self.session.link.startswith("replay:"):
+            return ""
+        caps = self.session.capabilities
+        mode = next((m for m in ("JPOS", "ATT") if caps.get(m) is None), None)
+        if mode is None:
+            return ""
+        return f": pick a mode (e.g. {mode}) and move a slider; STOP or Esc stops the motors"
 
     # -- settings ------------------------------------------------------------------------
     def restore_settings(self) -> None:

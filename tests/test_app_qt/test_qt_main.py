@@ -222,3 +222,45 @@ def test_window_on_a_connected_limited_client_greys_what_it_lacks(qtbot):
         assert w.setpoint_panel.mode_box.model().item(4).isEnabled()  # RATE is offered
     finally:
         session.close()
+
+
+@pytest.mark.slow
+def test_window_over_mavlink_greys_joint_modes_and_edits_gains(qtbot):
+    """The same window on a MAVLink gimbal (the simulated one behind a UDP port)."""
+    import socket
+
+    pytest.importorskip("plant.mavlink_device")
+    from plant.device import SimulatedGimbal
+    from plant.mavlink_device import MavlinkGimbalServer
+    from plant.realtime import RealtimeRunner
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    device = SimulatedGimbal(seed=3)
+    server = MavlinkGimbalServer(device, f"udpin:127.0.0.1:{port}").start()
+    runner = RealtimeRunner(device).start()
+    session = Session(f"mavlink:udpout:127.0.0.1:{port}")
+    w = MainWindow(session, None, redraw_ms=50)
+    qtbot.addWidget(w)
+    try:
+        session.connect()
+        qtbot.waitUntil(lambda: session.state == "connected", timeout=20_000)
+        qtbot.waitUntil(lambda: w.gains_panel.cell_state(KEY) is GainState.CONFIRMED, timeout=20_000)
+        modes = w.setpoint_panel.mode_box.model()
+        assert not modes.item(1).isEnabled() and "MAVLink" in modes.item(1).toolTip()  # JPOS
+        assert modes.item(3).isEnabled()  # ATT
+        assert w.sim_panel is None and "protocol v2" in w.firmware_label.text()
+        old = session.gains.entry(KEY).confirmed.K
+        w.gains_panel.table.item(w.gains_panel._row[KEY], TERMS.index("K")).setText(f"{old + 1:g}")
+        qtbot.waitUntil(lambda: session.gains.entry(KEY).state is GainState.CONFIRMED
+                        and session.gains.entry(KEY).confirmed.K == old + 1, timeout=20_000)
+        qtbot.waitUntil(lambda: len(session.store.telemetry) > 20, timeout=20_000)
+        w.setpoint_panel.mode_box.setCurrentText("ATT")
+        qtbot.waitUntil(lambda: device.firmware.mode == "ATT", timeout=10_000)
+        w.stop_button.click()
+        qtbot.waitUntil(lambda: device.firmware.mode == "IDLE", timeout=10_000)
+    finally:
+        w.close()
+        runner.stop()
+        server.close()
