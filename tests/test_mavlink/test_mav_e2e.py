@@ -201,7 +201,7 @@ def test_independent_pymavlink_peer_moves_gimbal(live_gimbal):
         flags = mavutil.mavlink.GIMBAL_MANAGER_FLAGS_ROLL_LOCK | mavutil.mavlink.GIMBAL_MANAGER_FLAGS_PITCH_LOCK
         assert command(mavutil.mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW, -30, 20, float("nan"), float("nan"),
                        flags, 0, info.gimbal_device_id).result == 0
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 10  # wall clock; the gimbal needs about 1 s of device time
         euler = None
         while time.monotonic() < deadline:
             st = conn.recv_match(type="GIMBAL_DEVICE_ATTITUDE_STATUS", blocking=True, timeout=1)
