@@ -101,7 +101,8 @@ CAPABILITY_BITS = (
 )
 FIRMWARE_VERSION = 1 | (0 << 8) | (0 << 16)    # 1.0.0, encoded Dev<<24|Patch<<16|Minor<<8|Major
 PARAMS_PER_TICK = 2                             # PARAM_VALUE pacing for a list request (200/s)
-NOT_IN_CONTROL_NOTE_TICKS = 100                 # at most one "not in control" STATUSTEXT per sender per s
+NOT_IN_CONTROL_NOTE_TICKS = 100                 # at most one "no control" STATUSTEXT per sender per s
+MANUAL_RATE_RAD_S = 1.0                         # full stick of GIMBAL_MANAGER_SET_MANUAL_CONTROL
 MAX_INBOX = 5000                                # messages queued for the next ticks at most
 FOLLOW_UPDATE_RAD = 2e-4                        # re-issue a yaw-follow ATT setpoint past this change
 
@@ -410,12 +411,16 @@ class MavlinkGimbalServer:
 
     def _require_control(self, sender: tuple[int, int]) -> None:
         if not self._in_control(sender):
-            raise _Reject(DENIED, f"not in control ({self.primary[0]}/{self.primary[1]} is)")
+            raise _Reject(DENIED, self._no_control_why())
+
+    def _no_control_why(self) -> str:
+        # STATUSTEXT holds 50 characters: "KDN REJECT 255/255 stream " leaves 24 for the reason
+        return f"no control: {self.primary[0]}/{self.primary[1]} has"
 
     def _stream_rejected(self, sender: tuple[int, int], why: str) -> None:
         """A streamed setpoint (no ACK) was refused: say so, rate-limited per sender."""
         last = self._last_note.get(sender)
-        if why.startswith("not in control") and last is not None and self._tick - last < NOT_IN_CONTROL_NOTE_TICKS:
+        if why.startswith("no control") and last is not None and self._tick - last < NOT_IN_CONTROL_NOTE_TICKS:
             return
         self._last_note[sender] = self._tick
         self._note(f"KDN REJECT {sender[0]}/{sender[1]} stream {why}")
@@ -545,7 +550,7 @@ class MavlinkGimbalServer:
         if not self._device_id_ok(getattr(msg, "gimbal_device_id", 0), self.component_id):
             return
         if not self._in_control(sender):
-            self._stream_rejected(sender, f"not in control ({self.primary[0]}/{self.primary[1]} is)")
+            self._stream_rejected(sender, self._no_control_why())
             return
         try:
             apply()
@@ -557,6 +562,26 @@ class MavlinkGimbalServer:
     def _on_set_pitchyaw(self, msg, sender) -> None:
         self._stream(msg, sender, lambda: self._pitchyaw(msg.pitch, msg.yaw, msg.pitch_rate, msg.yaw_rate,
                                                           msg.flags))
+
+    def _on_manual_control(self, msg, sender) -> None:
+        self._stream(msg, sender, lambda: self._manual(msg))
+
+    def _manual(self, msg) -> None:
+        """GIMBAL_MANAGER_SET_MANUAL_CONTROL: unitless -1..1 (angles: of the joint range, rates: of
+        MANUAL_RATE_RAD_S)."""
+        vals = [msg.pitch, msg.yaw, msg.pitch_rate, msg.yaw_rate]
+        if any(math.isfinite(v) and abs(v) > 1.0 for v in vals) or any(math.isinf(v) for v in vals):
+            raise _Reject(DENIED, "manual outside -1..1")
+        lim = self.dev.joint_limits_rad()
+
+        def scale(v: float, axis: str) -> float:
+            if math.isnan(v):
+                return NAN
+            lo, hi = lim[axis]
+            return v * (hi if v > 0 else -lo)
+
+        self._pitchyaw(scale(msg.pitch, "PITCH"), scale(msg.yaw, "YAW"),
+                       msg.pitch_rate * MANUAL_RATE_RAD_S, msg.yaw_rate * MANUAL_RATE_RAD_S, msg.flags)
 
     def _on_set_attitude(self, msg, sender) -> None:
         self._stream(msg, sender, lambda: self._set_attitude(msg))
@@ -873,6 +898,7 @@ _HANDLERS: dict[str, Callable] = {
     "COMMAND_INT": _on_command_entry,
     "GIMBAL_MANAGER_SET_ATTITUDE": MavlinkGimbalServer._on_set_attitude,
     "GIMBAL_MANAGER_SET_PITCHYAW": MavlinkGimbalServer._on_set_pitchyaw,
+    "GIMBAL_MANAGER_SET_MANUAL_CONTROL": MavlinkGimbalServer._on_manual_control,
     "MOUNT_CONTROL": MavlinkGimbalServer._on_mount_control,
     "MOUNT_CONFIGURE": MavlinkGimbalServer._on_mount_configure,
     "PARAM_REQUEST_LIST": MavlinkGimbalServer._on_param_request_list,

@@ -213,7 +213,7 @@ def test_only_the_controller_steers(lockstep):
     msgs = _cmd(lockstep, mav2.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW, -40, 0, NAN, NAN, 0, peer=b)
     assert _acks(msgs)[0].result == mav2.MAV_RESULT_DENIED
     texts = [str(m.text) for m in _of(msgs, "STATUSTEXT")]
-    assert any("246/190" in t and "not in control" in t for t in texts)
+    assert any("246/190" in t and "no control: 245/190 has" in t for t in texts)
     q = codec.quat_from_euler321(0, math.radians(-40), 0)
     lockstep.send(b.gimbal_manager_set_attitude_encode(1, 154, 0, 0, list(q), NAN, NAN, NAN), peer=b)
     lockstep.run(200)
@@ -405,3 +405,18 @@ def test_get_message_interval_and_mavlink1_input(lockstep):
     lockstep.server.feed(bytes(old.param_request_read_encode(1, 154, b"VEL_PIT_P_K", -1).pack(old)))
     lockstep.device.advance_ticks(1)
     assert [codec.param_id_str(m.param_id) for m in _of(lockstep.received(), "PARAM_VALUE")] == ["VEL_PIT_P_K"]
+
+
+def test_manual_control_scales_to_the_joint_range_and_max_rate(lockstep):
+    mav = lockstep.peer()
+    # pitch -0.5 of the range down (-1.6 rad joint limit) -> -0.8 rad, yaw unchanged (NaN)
+    lockstep.send(mav.gimbal_manager_set_manual_control_encode(1, 154, 0, 1, -0.5, NAN, NAN, NAN))
+    lockstep.run(200)
+    assert lockstep.device.firmware.attitude_rad[2] == pytest.approx(-0.8, abs=0.03)
+    yaw0 = lockstep.device.firmware.attitude_rad[0]
+    for _ in range(5):
+        lockstep.send(mav.gimbal_manager_set_manual_control_encode(1, 154, 0, 1, NAN, NAN, NAN, 0.5), ticks=10)
+    assert lockstep.device.firmware.mode == "RATE"
+    assert lockstep.device.firmware.attitude_rad[0] - yaw0 > 0.1
+    msgs = lockstep.send(mav.gimbal_manager_set_manual_control_encode(1, 154, 0, 1, 3.0, NAN, NAN, NAN))
+    assert any("manual outside -1..1" in str(m.text) for m in _of(msgs, "STATUSTEXT"))
