@@ -727,7 +727,7 @@ class MavlinkGimbalServer:
         # only the gyro (param1 = 1) can be calibrated; the final ACK comes when it is done
         vals = [0.0 if not math.isfinite(v) else v for v in p]
         if vals[0] != 1 or any(vals[1:]):
-            raise _Reject(DENIED, "only gyro calibration (param1=1)")
+            raise _Reject(DENIED, "gyro only (param1=1)")
         self._require_control(sender)
         self.dev.calibrate(lambda: self._ack(CMD_CALIBRATION, ACCEPTED, sender))
         return mav2.MAV_RESULT_IN_PROGRESS
