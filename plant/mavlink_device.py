@@ -527,10 +527,10 @@ class MavlinkGimbalServer:
         if not (math.isnan(pitch_rad) and math.isnan(yaw_rad)):
             if abs(pitch_rad) > math.pi or abs(yaw_rad) > 2 * math.pi:
                 raise _Reject(DENIED, "angle out of range")
-            if self._target_q is not None and self._target_earth == earth:
-                base_q = self._target_q
+            if self._target_q is not None and self._target_earth == earth and self.dev.mode() == "ATT":
+                base_q = self._target_q  # "NaN = unchanged" keeps our last target ...
             else:
-                base_q = self._present_q(earth)
+                base_q = self._present_q(earth)  # ... else (stopped, another link steering) the present pose
             roll, pitch, yaw = codec.euler321_from_quat(base_q)
             pitch = pitch if math.isnan(pitch_rad) else pitch_rad
             yaw = yaw if math.isnan(yaw_rad) else yaw_rad
