@@ -180,7 +180,8 @@ class GainsPanel(QWidget):
                 GainState.PENDING: "pending…", GainState.REJECTED: f"rejected: {entry.reason}"}[entry.state]
         if any(entry.differs_from_flash(t) for t in TERMS):
             text += " ≠ flash"
-        state_item.setText(text)
+        # a long client message must not squeeze the value columns; the tooltip has it all
+        state_item.setText(text if len(text) <= 30 else text[:29] + "…")
         state_item.setBackground(background)
         state_item.setToolTip(text)
 

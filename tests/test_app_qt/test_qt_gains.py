@@ -44,6 +44,7 @@ def test_rejected_value_shows_reason_and_old_value_stays(qtbot, panel):
     qtbot.waitUntil(lambda: p.cell_state(KEY) is GainState.REJECTED, timeout=3000)
     assert p.cell_text(KEY, "Ti") == "0"
     assert "rejected: NAK RANGE" in p.table.item(p._row[KEY], 3).text()
+    assert "outside 0.0..100.0" in p.table.item(p._row[KEY], 3).toolTip()  # the whole reason
     assert "refused 500" in p.table.item(p._row[KEY], 1).toolTip()
     assert session.fake.gains[KEY].Ti_s == 0.0
 
