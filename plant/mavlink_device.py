@@ -103,6 +103,7 @@ FIRMWARE_VERSION = 1 | (0 << 8) | (0 << 16)    # 1.0.0, encoded Dev<<24|Patch<<1
 PARAMS_PER_TICK = 2                             # PARAM_VALUE pacing for a list request (200/s)
 NOT_IN_CONTROL_NOTE_TICKS = 100                 # at most one "no control" STATUSTEXT per sender per s
 MANUAL_RATE_RAD_S = 1.0                         # full stick of GIMBAL_MANAGER_SET_MANUAL_CONTROL
+MAX_PER_TICK = 200                               # messages handled in one tick at most (20 k/s)
 MAX_INBOX = 5000                                # messages queued for the next ticks at most
 FOLLOW_UPDATE_RAD = 2e-4                        # re-issue a yaw-follow ATT setpoint past this change
 
@@ -319,7 +320,7 @@ class MavlinkGimbalServer:
     def on_tick(self, _device=None) -> None:
         """Device tick hook: handle queued messages, then send what is due at this tick."""
         self._tick = self.dev.tick()
-        for _ in range(1000):  # bounded: a flood cannot stall the control loop forever
+        for _ in range(MAX_PER_TICK):  # bounded: a flood cannot stall the control loop
             try:
                 msg = self._inbox.get_nowait()
             except queue.Empty:

@@ -316,11 +316,29 @@ class MavTransport:
         self.conn_str = conn_str
         self._write_lock = threading.Lock()
         self._closed = False
+        #: bytes thrown away because a serial line had no room (nobody reading)
+        self.dropped_bytes = 0
+        # A serial port or pty is written by us, non-blocking: mavserial's blocking write
+        # would freeze the simulated gimbal's control loop once nobody reads the line, and it
+        # prints "Device ... is dead" on errors.  A frame cut short is resynced by the reader.
+        self._raw_fd = None
+        if type(self._conn).__name__ == "mavserial" and getattr(self._conn, "fd", None) is not None:
+            os.set_blocking(self._conn.fd, False)
+            self._raw_fd = self._conn.fd
 
     def write(self, data: bytes) -> None:
         if self._closed:
             raise LinkLost("MAVLink connection closed")
         with self._write_lock:
+            if self._raw_fd is not None:
+                try:
+                    n = os.write(self._raw_fd, data)
+                except BlockingIOError:
+                    n = 0
+                except OSError as exc:
+                    raise LinkLost(f"MAVLink write failed: {exc}") from exc
+                self.dropped_bytes += len(data) - n
+                return
             try:
                 self._conn.write(data)
             except OSError as exc:

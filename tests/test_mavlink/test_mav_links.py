@@ -116,3 +116,35 @@ def test_bad_connection_strings_are_one_line_errors(udp_port):
         with pytest.raises(LinkError) as info:
             open_mavlink_client(bad, discovery_timeout_s=0.2)
         assert "\n" not in str(info.value)
+
+
+def test_unread_pty_never_blocks_the_gimbal():
+    """Nobody reads the serial line: the control loop must run on, dropping output."""
+    import tty
+
+    from plant.device import SimulatedGimbal
+    from protocol.mavlink import codec
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    tty.setraw(master)
+    device = SimulatedGimbal(seed=4)
+    srv = MavlinkGimbalServer(device, os.ttyname(slave)).start()
+    try:
+        t0 = time.monotonic()
+        device.advance_ticks(1500)  # ~100 kB of streams: far more than a pty buffers
+        assert time.monotonic() - t0 < 10
+        assert srv._transport.dropped_bytes > 0
+        parser = codec.MavParser()
+        got = []
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline and not any(m.get_type() == "HEARTBEAT" for m in got):
+            device.advance_ticks(20)
+            r, _, _ = select.select([master], [], [], 0.05)
+            if r:
+                got += parser.feed(os.read(master, 65536))
+        assert any(m.get_type() == "HEARTBEAT" for m in got)  # the line recovers once read
+    finally:
+        srv.close()
+        os.close(master)
+        os.close(slave)
