@@ -308,9 +308,13 @@ class MavTransport:
 
         if not conn_str or conn_str.lower().endswith((".tlog", ".bin", ".log", ".mavlink", ".raw")):
             raise LinkError(f"not a live MAVLink connection string: {conn_str!r}")
+        device, sep, tail = conn_str.rpartition(",")
+        if sep and tail.isdigit() and ":" not in device.split("/")[0]:
+            conn_str, baud = device, int(tail)  # "/dev/ttyUSB0,57600", as MAVProxy writes it
         try:
             self._conn = mavutil.mavlink_connection(conn_str, baud=baud, dialect="ardupilotmega",
                                                     autoreconnect=False)
+            self.baud = baud
         except Exception as exc:  # OSError, ValueError, OverflowError (port > 65535), SerialException
             raise LinkError(f"cannot open MAVLink connection {conn_str!r}: {exc}") from exc
         self.conn_str = conn_str

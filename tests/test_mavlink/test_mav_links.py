@@ -148,3 +148,21 @@ def test_unread_pty_never_blocks_the_gimbal():
         srv.close()
         os.close(master)
         os.close(slave)
+
+
+def test_serial_connection_string_with_baud():
+    import tty
+
+    from protocol.mavlink import codec
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        t = codec.MavTransport(f"{os.ttyname(slave)},57600")
+        assert t.baud == 57600 and t._raw_fd is not None
+        t.write(b"\xfd\x00")
+        assert os.read(master, 16) == b"\xfd\x00"
+        t.close()
+    finally:
+        os.close(master)
+        os.close(slave)
