@@ -28,11 +28,15 @@ DEFAULT_BAUD = 921600
 TICK_HZ = 100
 
 
-def _open_client(link: str, baud: int):
+def _open_client(link: str, baud: int, **kwargs):
     """The one place this module gets a client (tests replace it)."""
     from app.core.links import open_client
 
-    return open_client(link, baud=baud)
+    return open_client(link, baud=baud, **kwargs)
+
+
+def _is_mavlink(link: str) -> bool:
+    return link.strip().lower().startswith("mavlink:")
 
 
 def _pipe_safe(func):
@@ -116,11 +120,16 @@ def _usage(parser: argparse.ArgumentParser) -> int:
 class _Client:
     """Open a client for a command and always close it."""
 
-    def __init__(self, args) -> None:
+    def __init__(self, args, *, take_control: bool = True) -> None:
         self.args = args
+        self.take_control = take_control
 
     def __enter__(self):
-        self.client = _open_client(self.args.link, self.args.baud)
+        if not self.take_control and _is_mavlink(self.args.link):
+            # a command that only looks must not take gimbal-manager control from whoever has it
+            self.client = _open_client(self.args.link, self.args.baud, take_control=False)
+        else:
+            self.client = _open_client(self.args.link, self.args.baud)
         return self.client
 
     def __exit__(self, *exc) -> None:
@@ -170,12 +179,31 @@ def setpoint_si(mode: str, values, *, rad: bool) -> tuple[str, tuple[float, floa
 
 
 # -- commands ------------------------------------------------------------------------------
+def gimbal_ids_text(info) -> str | None:
+    """``sysid 1 compid 154`` when the device has MAVLink ids, else None (UART)."""
+    if info is None or info.system_id is None or info.component_id is None:
+        return None
+    return f"sysid {info.system_id} compid {info.component_id}"
+
+
+def control_text(client) -> str | None:
+    """Who has gimbal-manager control, if the client knows such a thing (MAVLink), else None."""
+    text = getattr(client, "control_text", None)
+    return text() if callable(text) else None
+
+
 def cmd_ping(args) -> int:
-    with _Client(args) as client:
+    with _Client(args, take_control=False) as client:
         t0 = time.perf_counter()
         info = client.ping()
         dt_ms = (time.perf_counter() - t0) * 1000.0
+        control = control_text(client)
     print(f"{args.link}: protocol {info.protocol_version}, firmware {info.firmware_id} ({dt_ms:.1f} ms)")
+    ids = gimbal_ids_text(info)
+    if ids is not None:
+        print(f"gimbal: {ids}")
+    if control is not None:
+        print(f"control: {control}")
     return 0
 
 
@@ -218,23 +246,35 @@ def cmd_setpoint(args) -> int:
     mode, values = setpoint_si(args.mode, args.values, rad=args.rad)
     if args.wait < 0:
         raise CliError("--wait must be >= 0")
+    unit = "permille" if mode == "DUTY" else ("rad" if args.rad else "deg") + ("/s" if mode in ("JVEL", "RATE")
+                                                                                 else "")
+    shown = values if mode == "DUTY" or args.rad else tuple(math.degrees(v) for v in values)
     last = {}
     with _Client(args) as client:
         client.add_listener(lambda e, p: last.__setitem__(e, p) if e == "telemetry" else None)
         client.set_setpoint(mode, values)
+        print(f"{mode} setpoint yaw {shown[0]:g} roll {shown[1]:g} pitch {shown[2]:g} {unit}: accepted",
+              flush=True)
         if args.wait > 0:
-            client.wait_ticks(round(args.wait * TICK_HZ), timeout_s=args.wait + 5.0)
-    unit = "permille" if mode == "DUTY" else ("rad" if args.rad else "deg") + ("/s" if mode in ("JVEL", "RATE")
-                                                                                 else "")
-    shown = values if mode == "DUTY" or args.rad else tuple(math.degrees(v) for v in values)
-    print(f"{mode} setpoint yaw {shown[0]:g} roll {shown[1]:g} pitch {shown[2]:g} {unit}: accepted")
-    sample = last.get("telemetry")
-    if sample is not None:
-        th = [math.degrees(v) for v in sample.theta_rad]
-        at = [math.degrees(v) for v in sample.attitude_rad]
-        print(f"tick {sample.tick}: joints {th[0]:.2f} {th[1]:.2f} {th[2]:.2f} deg, "
-              f"camera attitude {at[0]:.2f} {at[1]:.2f} {at[2]:.2f} deg")
+            start = client.last_tick
+            reached = client.wait_ticks(round(args.wait * TICK_HZ), timeout_s=args.wait + 5.0)
+            sample = last.get("telemetry")
+            if sample is None or (start is not None and sample.tick <= start):
+                print(f"tick {reached}: no telemetry from the gimbal during the wait")
+            else:
+                print(f"{_pose_text(sample)} (after {args.wait:g} s)")
+        else:
+            sample = last.get("telemetry")
+            if sample is not None:
+                print(f"{_pose_text(sample)} (when accepted; --wait S shows where it went)")
     return 0
+
+
+def _pose_text(sample) -> str:
+    th = [math.degrees(v) for v in sample.theta_rad]
+    at = [math.degrees(v) for v in sample.attitude_rad]
+    return (f"tick {sample.tick}: joints {th[0]:.2f} {th[1]:.2f} {th[2]:.2f} deg, "
+            f"camera attitude {at[0]:.2f} {at[1]:.2f} {at[2]:.2f} deg")
 
 
 def cmd_stop(args) -> int:
@@ -255,6 +295,8 @@ class MonitorState:
         self.frames = 0
         self.bad = 0
         self.lost: str | None = None
+        self.gimbal: str | None = None   # "sysid 1 compid 154" (MAVLink)
+        self.control: str | None = None  # who has gimbal-manager control (MAVLink), live
 
     def __call__(self, event: str, payload) -> None:
         if event == "telemetry":
@@ -270,6 +312,8 @@ class MonitorState:
             self.bad += 1
         elif event == "link_lost":
             self.lost = payload
+        elif event == "control":
+            self.control = str(payload)
 
 
 def render_monitor(state: MonitorState, *, link: str, frame_rate_hz: float, stats: dict,
@@ -304,6 +348,10 @@ def render_monitor(state: MonitorState, *, link: str, frame_rate_hz: float, stat
         lines.append(f"{axis:<6}{math.degrees(t.theta_rad[i]):9.2f}{ref_th}{math.degrees(t.omega_rad_s[i]):9.2f}"
                      f"{ref_om}{math.degrees(t.gyro_rad_s[i]):9.2f}{math.degrees(t.attitude_rad[i]):9.2f}"
                      f"{t.motor_permille[i]:8.0f}")
+    if state.gimbal is not None or state.control is not None:
+        parts = ([f"gimbal {state.gimbal}"] if state.gimbal is not None else []) + (
+            [f"control: {state.control}"] if state.control is not None else [])
+        lines.append("  ".join(parts))
     if state.lost:
         lines.append(f"LINK LOST: {state.lost}")
     return "\n".join(lines)
@@ -316,8 +364,12 @@ def cmd_monitor(args) -> int:
         raise CliError("--duration must be >= 0")
     tty = sys.stdout.isatty()
     state = MonitorState()
-    with _Client(args) as client:
+    with _Client(args, take_control=False) as client:
         client.add_listener(state)
+        state.gimbal = gimbal_ids_text(getattr(client, "device_info", None))
+        # the client heard the holder while it connected, before this listener; newer changes
+        # arrive as control events
+        state.control = control_text(client)
         lockstep = hasattr(getattr(client, "transport", None), "advance_ticks")
         t_start = time.monotonic()
         t_prev, frames_prev = t_start, 0
