@@ -22,7 +22,8 @@ Events to listeners, ``(event, payload)``, on the worker or client reader thread
 ``gains``         ``list[GainKey]`` whose entries in :attr:`Session.gains` changed
 ``error``         one-line message for the user (NAK, timeout, lost link, bad input)
 ``done``          name of a command that finished without error
-``control``       who has control (MAVLink), passed through
+``control``       who has control (MAVLink), free text: once after connecting (what the client
+                  learnt while it connected), then each time it changes hands
 ================  ====================================================================
 """
 
@@ -140,6 +141,8 @@ class Session:
         self.device_info: DeviceInfo | None = None
         self.capabilities: dict[str, str | None] = {}
         self.last_status: StatusSample | None = None
+        self.control: str | None = None  # who has control (MAVLink clients only), newest text
+        self.in_control: bool | None = None  # this client holds it; None = unknown / no such thing
         self.client = None
         self._listeners: list[Callable] = []
         self._queue: collections.deque[_Task] = collections.deque()
@@ -300,6 +303,7 @@ class Session:
 
     def _close_client(self, announce: bool = True) -> None:
         client, self.client = self.client, None
+        self.control = self.in_control = None
         if client is not None:
             client.remove_listener(self._on_client_event)
             try:
@@ -316,6 +320,10 @@ class Session:
         try:
             self.device_info = client.ping()
             self.capabilities = dict(client.capabilities())
+            # a MAVLink client took control while it opened, before this session listened
+            text = getattr(client, "control_text", None)
+            self.control = str(text()) if callable(text) else None
+            self.in_control = getattr(client, "in_control", None)
             if self.telemetry_hz is not None and self.capabilities.get("TRATE", None) is None:
                 client.set_telemetry_rate(int(self.telemetry_hz))
         except BaseException:
@@ -353,6 +361,8 @@ class Session:
             self._set_state("connected", self.device_info.firmware_id if self.device_info else "")
             self._emit("device_info", self.device_info)
             self._emit("capabilities", self.capabilities)
+            if self.control is not None:
+                self._emit("control", self.control)
             self._read_all_gains(self.client, first=not self._flash_known)
             return
         if self.state != "disconnected":
@@ -393,7 +403,9 @@ class Session:
             self._emit("error", f"link lost: {payload}")
             self._on_link_lost(str(payload))
         elif event == "control":
-            self._emit("control", payload)
+            self.in_control = getattr(self.client, "in_control", None)
+            self.control = str(payload)
+            self._emit("control", self.control)
 
     # -- commands ------------------------------------------------------------------------
     def set_mode(self, mode: str) -> None:

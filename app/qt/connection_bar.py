@@ -1,4 +1,5 @@
-"""Connection bar: link and baud pickers, connect/disconnect, state, rates, link budget."""
+"""Connection bar: link and baud pickers, connect/disconnect, state, rates, link budget, and on
+MAVLink the gimbal's system/component ids and who has gimbal-manager control."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ BAUDS = (115200, 230400, 460800, 921600)
 TRATES_HZ = (1, 2, 4, 5, 10, 20, 25, 50, 100)  # divisors of the 100 Hz loop
 STATE_COLOURS = {"connected": "#3fbf5f", "connecting": "#e0c040", "reconnecting": "#e09030",
                  "lost": "#e04040", "disconnected": "#909090"}
+CONTROL_COLOURS = {True: "#3fbf5f", False: "#e09030", None: "#c0c0c0"}  # in control / someone else / unknown
 
 
 def serial_ports() -> list[str]:
@@ -69,6 +71,13 @@ class ConnectionBar(QWidget):
         self.trate_box.currentIndexChanged.connect(self._trate_chosen)
         self.rx_label = QLabel()
         self.budget_label = QLabel()
+        self.gimbal_label = QLabel()   # "gimbal sysid 1 compid 154" (MAVLink only)
+        self.gimbal_label.setToolTip("MAVLink system and component id of the gimbal found on the link")
+        self.control_label = QLabel()  # who has gimbal-manager control, live (MAVLink only)
+        self.control_label.setToolTip("Gimbal-manager control (primary/secondary sysid/compid), as the gimbal "
+                                      "reports it (green: this Kardan has it, orange: it has not); it changes when "
+                                      "another ground station takes control")
+        self.control_text: str | None = None
         for w in (QLabel("Link"), self.link_box, ports, self.baud_box, self.connect_button, self.state_label,
                   QLabel("Telemetry"), self.trate_box):
             layout.addWidget(w)
@@ -76,7 +85,12 @@ class ConnectionBar(QWidget):
         counters.addWidget(self.rx_label)
         counters.addWidget(QLabel("·"))
         counters.addWidget(self.budget_label)
+        self._gimbal_sep, self._control_sep = QLabel("·"), QLabel("·")
+        for w in (self._gimbal_sep, self.gimbal_label, self._control_sep, self.control_label):
+            counters.addWidget(w)
         counters.addStretch(1)
+        self.show_gimbal(session.device_info)
+        self.show_control(session.control)
         bridge.event_received.connect(self._on_event)
         self._timer = QTimer(self)
         self._timer.timeout.connect(self.update_stats)
@@ -136,6 +150,29 @@ class ConnectionBar(QWidget):
             reason = payload.get("TRATE")
             self.trate_box.setEnabled(reason is None)
             self.trate_box.setToolTip(reason or "Telemetry rate ($TRATE)")
+        elif event == "device_info":
+            self.show_gimbal(payload)
+        elif event == "control":
+            self.show_control(payload)
+
+    def show_gimbal(self, info) -> None:
+        """The gimbal's MAVLink ids from ``DeviceInfo``; hidden when it has none (UART)."""
+        has_ids = info is not None and info.system_id is not None and info.component_id is not None
+        self.gimbal_label.setText(f"gimbal sysid {info.system_id} compid {info.component_id}" if has_ids else "")
+        self.gimbal_label.setVisible(has_ids)
+        self._gimbal_sep.setVisible(has_ids)
+
+    def show_control(self, text: str | None) -> None:
+        """Who has control (the session's ``control`` text); hidden when the link has no such thing."""
+        self.control_text = text
+        shown = text is not None
+        if shown:
+            colour = CONTROL_COLOURS[getattr(self.session, "in_control", None)]
+            self.control_label.setText(f"<span style='color:{colour}'>control: {_html(text)}</span>")
+        else:
+            self.control_label.setText("")
+        self.control_label.setVisible(shown)
+        self._control_sep.setVisible(shown)
 
     def _show_state(self, state: str, detail: str) -> None:
         colour = STATE_COLOURS.get(state, "#909090")
@@ -143,6 +180,9 @@ class ConnectionBar(QWidget):
         self.state_label.setToolTip(detail)
         self.connect_button.setText("Connect" if state == "disconnected" else "Disconnect")
         self.link_box.setEnabled(state == "disconnected")
+        if state in ("disconnected", "connecting"):  # nothing known about the next gimbal yet
+            self.show_gimbal(None)
+            self.show_control(None)
 
     def update_stats(self) -> None:
         stats = self.session.stats
@@ -162,3 +202,7 @@ class ConnectionBar(QWidget):
         else:
             self.budget_label.setText(text)
         self.budget_fits = budget.fits
+
+
+def _html(text: str) -> str:
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")

@@ -81,6 +81,7 @@ class MainWindow(QMainWindow):
         self._add_dock("Gains", self.gains_panel)
         self.sim_panel = None
         self.pose_view = None
+        self._control: str | None = None  # newest control text of this connection
         self._add_optional_panels()
 
         self.firmware_label = QLabel("firmware: ?")
@@ -90,6 +91,8 @@ class MainWindow(QMainWindow):
             self.bridge.event_received.emit("device_info", session.device_info)
         if session.capabilities:
             self.bridge.event_received.emit("capabilities", dict(session.capabilities))
+        if session.control is not None:
+            self.bridge.event_received.emit("control", session.control)
         if settings is not None:
             self.restore_settings()
             if settings.problem:
@@ -123,16 +126,7 @@ class MainWindow(QMainWindow):
             self._add_dock("3D view", self.pose_view)
         except ImportError as exc:  # plant.kinematics not there: the rest of the window works
             log.info("3D view unavailable: %s", exc)
-        if self.session.link == "sim":
-            try:
-                from app.qt.sim_panel import SimPanel
-
-                self.sim_panel = SimPanel(self.session, self.bridge)
-                self.sim_panel.speed_changed.connect(self.setpoint_panel.set_time_scale)
-                self.setpoint_panel.set_time_scale(self.sim_panel.speed_spin.value())
-                self._add_dock("Simulator", self.sim_panel, tab_with="3D view", scroll=True)
-            except ImportError as exc:
-                log.info("simulator panel unavailable: %s", exc)
+        self._follow_link_kind()
         self.replay_panel = None
         self.runs_panel = None
         try:  # the test/replay engineer's panels; the window works without them
@@ -162,6 +156,24 @@ class MainWindow(QMainWindow):
         self.resizeDocks([self.docks[d] for d in order], [sizes[d] for d in order], Qt.Orientation.Vertical)
         self.resizeDocks([self.docks["Gains"]], [480], Qt.Orientation.Horizontal)
 
+    def _follow_link_kind(self) -> None:
+        """The Simulator panel only while the link is the built-in ``sim`` (its knobs reach
+        into the in-process device); made on first need, hidden on any other link."""
+        on_sim = self.session.link == "sim"
+        if on_sim and self.sim_panel is None:
+            try:
+                from app.qt.sim_panel import SimPanel
+
+                self.sim_panel = SimPanel(self.session, self.bridge)
+                self.sim_panel.speed_changed.connect(self.setpoint_panel.set_time_scale)
+                self._add_dock("Simulator", self.sim_panel, tab_with="3D view", scroll=True)
+            except ImportError as exc:
+                log.info("simulator panel unavailable: %s", exc)
+        if self.sim_panel is not None:
+            self.docks["Simulator"].setVisible(on_sim)
+        self.setpoint_panel.set_time_scale(self.sim_panel.speed_spin.value()
+                                           if on_sim and self.sim_panel is not None else 1.0)
+
     # -- actions -----------------------------------------------------------------------
     def stop(self) -> None:
         self.session.stop()
@@ -180,8 +192,17 @@ class MainWindow(QMainWindow):
             self.show_message(payload, error=True)
         elif event == "device_info":
             self.firmware_label.setText(f"firmware {payload.firmware_id} · protocol v{payload.protocol_version}")
+        elif event == "control":
+            previous, self._control = self._control, payload
+            if previous is not None and payload != previous:  # it changed hands while connected
+                self.show_message(f"gimbal control changed: {payload}", error=self.session.in_control is False)
         elif event == "state":
             state, detail = payload
+            if state in ("connecting", "disconnected"):
+                self._control = None
+            if state == "connecting":  # the link picked in the bar: title and panels follow it
+                self.setWindowTitle(f"Kardan — {self.session.link}")
+                self._follow_link_kind()
             if state == "connected":
                 self.show_message(f"connected to {self.session.link}{self._driving_hint()}")
             elif state in ("lost", "reconnecting"):

@@ -200,3 +200,31 @@ class FakeOpener:
             raise OSError("port busy")
         self.clients.append(FakeClient(**self.client_kwargs))
         return self.clients[-1]
+
+
+class ControlFakeClient(FakeClient):
+    """A FakeClient that, like a MAVLink client, has gimbal ids and a gimbal-manager control holder."""
+
+    protocol_name = "fake-mavlink"
+
+    def __init__(self, *args, ids=(1, 154), control="primary: 245/190 (this Kardan)", **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.ids = ids
+        self._control_text = control
+        self.in_control = True
+
+    def ping(self) -> DeviceInfo:
+        self._command("PING")
+        return DeviceInfo(2, "fake-mavlink-gimbal", *self.ids)
+
+    def control_text(self) -> str:
+        return self._control_text
+
+    def hand_over(self, text: str, in_control: bool) -> None:
+        """Control changes hands: emitted on a thread of its own, as a reader thread would."""
+        def run():
+            self._control_text, self.in_control = text, in_control
+            self._emit("control", text)
+        t = threading.Thread(target=run, name="fake-control")
+        t.start()
+        t.join()

@@ -225,21 +225,9 @@ def test_window_on_a_connected_limited_client_greys_what_it_lacks(qtbot):
 
 
 @pytest.mark.slow
-def test_window_over_mavlink_greys_joint_modes_and_edits_gains(qtbot):
+def test_window_over_mavlink_greys_joint_modes_and_edits_gains(qtbot, mavlink_gimbal):
     """The same window on a MAVLink gimbal (the simulated one behind a UDP port)."""
-    import socket
-
-    pytest.importorskip("plant.mavlink_device")
-    from plant.device import SimulatedGimbal
-    from plant.mavlink_device import MavlinkGimbalServer
-    from plant.realtime import RealtimeRunner
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    device = SimulatedGimbal(seed=3)
-    server = MavlinkGimbalServer(device, f"udpin:127.0.0.1:{port}").start()
-    runner = RealtimeRunner(device).start()
+    port, device, _server = mavlink_gimbal
     session = Session(f"mavlink:udpout:127.0.0.1:{port}")
     w = MainWindow(session, None, redraw_ms=50)
     qtbot.addWidget(w)
@@ -262,5 +250,3 @@ def test_window_over_mavlink_greys_joint_modes_and_edits_gains(qtbot):
         qtbot.waitUntil(lambda: device.firmware.mode == "IDLE", timeout=10_000)
     finally:
         w.close()
-        runner.stop()
-        server.close()
