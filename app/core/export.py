@@ -16,9 +16,14 @@ mcap     JSON-schema channels ``/kardan/telemetry``, ``/kardan/status``, ``/kard
          log time = device time (Foxglove, PlotJuggler)
 =======  =====================================================================================
 
+UART and MAVLink sessions export alike (same columns; a MAVLink session's telemetry comes
+from ``KDN_TLM``, its status from ``KDN_STS``, its events include every other MAVLink
+message as pymavlink's text).
+
 CSV numbers are written in fixed point with the telemetry's own resolution (1e-4 rad, 1
 permille, 10 ms ticks) by a vectorised formatter, so a 1 h session exports in about a
-second instead of the ~3 s that per-value ``%`` formatting takes.
+second instead of the ~3 s that per-value ``%`` formatting takes.  MAVLink values (float32
+on the wire) are written as the shortest decimal that reads back as the same float32.
 """
 
 from __future__ import annotations
@@ -30,13 +35,23 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.recording import COLUMNS, R_COLUMNS, T_COLUMNS, Telemetry, decode_telemetry, open_session
+from app.core.recording import (
+    COLUMNS,
+    R_COLUMNS,
+    STATUS_COLUMNS,
+    T_COLUMNS,
+    Telemetry,
+    decode_telemetry,
+    open_session,
+    session_protocol,
+)
 
 FORMATS = ("csv", "mat", "h5", "mcap")
 
 # decimals each column is written with in CSV (its resolution on the wire)
 _DECIMALS: dict[str, int] = {"t_s": 2, "tick": 0, "t_rx_s": 6}
 _DECIMALS.update({c: (0 if c.endswith("_permille") else 4) for c in (*T_COLUMNS, *R_COLUMNS)})
+_FLOAT32_COLUMNS = frozenset((*T_COLUMNS, *R_COLUMNS))
 
 
 def unit_of(column: str) -> str:
@@ -51,17 +66,15 @@ def unit_of(column: str) -> str:
 
 
 def load_telemetry(session_path: str | os.PathLike) -> Telemetry:
-    """Open a session and decode its telemetry (UART sessions).
+    """Open a session (UART or MAVLink) and decode its telemetry.
 
     Raises
     ------
     ValueError
-        The session is not a UART session (MAVLink decoding is not available yet).
+        A session of another protocol, or not a session file.
     """
     session = open_session(session_path)
-    protocol = session.meta.get("protocol", "uart")
-    if protocol not in ("uart", "?", "replay"):
-        raise ValueError(f"{session_path}: export of {protocol} sessions is not supported yet (UART only)")
+    session_protocol(session)  # refuses other protocols by name
     return decode_telemetry(session)
 
 
@@ -129,15 +142,33 @@ def format_fixed(values: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndar
     return chars, nan
 
 
+def format_float32(values: np.ndarray) -> np.ndarray:
+    """The shortest decimal that reads back as the same float32, as a uint8 matrix padded
+    with 0 bytes (NaN: all padding, an empty CSV field), like :func:`format_fixed`."""
+    x = np.asarray(values, dtype=np.float32)
+    chars = x.astype("S16").view(np.uint8).reshape(x.size, 16)
+    chars[np.isnan(x)] = 0
+    return chars
+
+
 def csv_text(telem: Telemetry, columns: tuple[str, ...] = COLUMNS) -> bytes:
-    """The CSV body (header row and one row per sample) as bytes."""
+    """The CSV body (header row and one row per sample) as bytes.
+
+    UART telemetry is written in fixed point at the wire's resolution; MAVLink telemetry
+    (float32 on the wire) as the shortest decimal of each float32, so either reads back
+    to exactly the values the live client decoded.
+    """
+    float32 = telem.protocol == "mavlink"
     n = len(telem)
     out = [(",".join(columns) + "\n").encode()]
     for lo in range(0, n, CSV_BLOCK_ROWS):
         hi = min(n, lo + CSV_BLOCK_ROWS)
         blocks = []
         for i, name in enumerate(columns):
-            chars, _ = format_fixed(telem.columns[name][lo:hi], _DECIMALS.get(name, 6))
+            if float32 and name in _FLOAT32_COLUMNS:
+                chars = format_float32(telem.columns[name][lo:hi])
+            else:
+                chars, _ = format_fixed(telem.columns[name][lo:hi], _DECIMALS.get(name, 6))
             blocks.append(chars)
             blocks.append(np.full((hi - lo, 1), ord("\n") if i == len(columns) - 1 else ord(","), np.uint8))
         mat = np.hstack(blocks)
@@ -159,7 +190,7 @@ def write_csv(telem: Telemetry, out: Path, meta: dict) -> list[Path]:
     status_path = out.with_name(out.stem + ".status.csv")
     with open(status_path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
-        names = ["t_s", "tick", "mode", "motors", "vbat_v", "rx_bad", "tx_drop"]
+        names = list(STATUS_COLUMNS)
         w.writerow(names)
         for row in zip(*(telem.status[k].tolist() for k in names), strict=True):
             w.writerow(row)

@@ -23,6 +23,7 @@ of milliseconds; telemetry is decoded for all frames at once (:func:`decode_tele
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import logging
@@ -48,6 +49,7 @@ RECORD_DTYPE = np.dtype([("t_s", "<f8"), ("kind", "u1"), ("flags", "u1"), ("rese
 KIND_RX, KIND_TX, KIND_META, KIND_EVENT = 0, 1, 2, 3
 KIND_NAMES = {KIND_RX: "rx", KIND_TX: "tx", KIND_META: "meta", KIND_EVENT: "event"}
 SESSION_SUFFIX = ".kdlog"
+TLOG_SUFFIX = ".tlog"
 FORMAT_VERSION = 1
 
 #: events of the client (besides ``raw``) that go into the file as event records
@@ -121,18 +123,29 @@ class SessionRecorder:
     ----------
     path : pathlib.Path
     records_written : int
+    tlog : protocol.mavlink.codec.TlogWriter or None
+        With ``tlog_path``: every raw frame is also written there as a MAVLink ``.tlog``
+        (what ``mavlogdump.py`` and MAVExplorer read), flushed with each chunk and closed
+        with the recorder.
     """
 
-    def __init__(self, path: str | os.PathLike, *, meta: dict | None = None, flush_interval_s: float = 0.25):
+    def __init__(self, path: str | os.PathLike, *, meta: dict | None = None, flush_interval_s: float = 0.25,
+                 tlog_path: str | os.PathLike | None = None):
         if not 0 < flush_interval_s <= 0.5:
             raise ValueError("flush_interval_s must be in (0, 0.5]")
         self.path = Path(path)
+        self.tlog_path = Path(tlog_path) if tlog_path is not None else None
         self.flush_interval_s = float(flush_interval_s)
         self.records_written = 0
         self._lock = threading.Lock()
         self._pending: list[tuple[float, int, bytes]] = []
         self._file = open(self.path, "xb")  # noqa: SIM115 - kept open for the session
         self._file.write(MAGIC)
+        try:
+            self.tlog = _tlog_writer_class()(self.tlog_path) if self.tlog_path is not None else None
+        except BaseException:
+            self._file.close()
+            raise
         self._last_flush = time.monotonic()
         self._closed = False
         self._client = None
@@ -171,6 +184,9 @@ class SessionRecorder:
         try:
             if event == "raw":
                 direction, data, t_mono_s = payload
+                if self.tlog is not None:
+                    # before the record: the flush that writes the record flushes this too
+                    self.tlog(event, payload)
                 self.write_frame(direction, data, t_mono_s)
             elif event == "gain":
                 key, gain = payload
@@ -182,7 +198,7 @@ class SessionRecorder:
             log.exception("recording %s failed", event)
 
     def flush(self) -> None:
-        """Write everything pending as one chunk now."""
+        """Write everything pending as one chunk now (and flush the ``.tlog``)."""
         with self._lock:
             records, self._pending = self._pending, []
             self._last_flush = time.monotonic()
@@ -192,6 +208,9 @@ class SessionRecorder:
             self._file.write(chunk_bytes(records))
             self._file.flush()
             self.records_written += len(records)
+        if self.tlog is not None:
+            # each frame went to the tlog before its record was queued: all of these are in
+            self.tlog.flush()
 
     def _flush_loop(self) -> None:
         while not self._stop.wait(self.flush_interval_s / 2):
@@ -222,6 +241,8 @@ class SessionRecorder:
         with self._lock:
             self._closed = True
             self._file.close()
+        if self.tlog is not None:
+            self.tlog.close()
 
     @property
     def closed(self) -> bool:
@@ -232,6 +253,21 @@ class SessionRecorder:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+@functools.cache
+def _tlog_writer_class() -> type:
+    """:class:`protocol.mavlink.codec.TlogWriter` plus ``flush()`` (pymavlink imported on first use)."""
+    from protocol.mavlink.codec import TlogWriter
+
+    class FlushedTlogWriter(TlogWriter):
+        def flush(self) -> None:
+            """Hand the buffered frames to the OS (the recorder calls it with every chunk)."""
+            with self._lock:
+                if not self._f.closed:
+                    self._f.flush()
+
+    return FlushedTlogWriter
 
 
 def _utc_now() -> str:
@@ -263,13 +299,21 @@ def start_recording(
     Returns
     -------
     SessionRecorder
-        ``.path`` is the file; call ``.close()`` at the end of the session.
+        ``.path`` is the file; call ``.close()`` at the end of the session.  A MAVLink
+        client (``protocol_name == "mavlink"``) is also written to ``.tlog_path``, the
+        same name with ``.tlog``.
     """
     from app import __version__
 
-    head = {"link": link, "app_version": __version__, "protocol": getattr(client, "protocol_name", "?")}
+    protocol = getattr(client, "protocol_name", "?")
+    head = {"link": link, "app_version": __version__, "protocol": protocol}
+    path = new_session_path(log_dir, link)
+    tlog_path = None
+    if protocol == "mavlink":  # also a classic .tlog beside it, for pymavlink's own tools
+        tlog_path = path.with_suffix(TLOG_SUFFIX)
+        head["tlog"] = tlog_path.name
     head.update(meta or {})
-    rec = SessionRecorder(new_session_path(log_dir, link), meta=head)
+    rec = SessionRecorder(path, meta=head, tlog_path=tlog_path)
     rec.attach(client)
     if read_gains:
         try:
@@ -583,12 +627,16 @@ class Telemetry:
     ``status`` holds the ``$S`` sentences, ``events`` the JSON records plus commands
     and replies (``{"type": "tx"|"rx", "frame": ...}``), each with ``t_s`` on the
     device timeline, and ``bad_frames`` counts telemetry frames dropped while decoding.
+    A MAVLink session fills the same columns from ``KDN_TLM``, ``status`` from
+    ``KDN_STS`` and the frames of ``events`` are pymavlink's text of every other message.
     """
 
     columns: dict[str, np.ndarray]
     status: dict[str, np.ndarray]
     events: list[dict]
     bad_frames: int
+    #: "uart" (values exact multiples of the ``$T`` resolution) or "mavlink" (float32 on the wire)
+    protocol: str = "uart"
 
     def __len__(self) -> int:
         return int(self.columns["t_s"].size)
@@ -603,12 +651,41 @@ class Telemetry:
     _t0_mono: float = 0.0
 
 
+PROTOCOLS = ("uart", "mavlink")
+
+
+def session_protocol(session: Session, *, strict: bool = True) -> str:
+    """``"uart"`` or ``"mavlink"``: the metadata's ``protocol``, or (metadata lost, written by
+    a test double, ``strict=False``) told by the first received frame's first byte: a
+    MAVLink start marker, else UART.
+
+    Raises
+    ------
+    ValueError
+        ``strict`` and the metadata names another protocol.
+    """
+    proto = session.meta.get("protocol")
+    if proto in PROTOCOLS:
+        return proto
+    if strict and proto not in (None, "?"):
+        raise ValueError(f"{session.path}: {proto} sessions are not supported (only {', '.join(PROTOCOLS)})")
+    rx = np.nonzero((session.kind == KIND_RX) & (session.length > 0))[0]
+    if rx.size and int(session.buf[session.offset[rx[0]]]) in (0xFD, 0xFE):
+        return "mavlink"
+    return "uart"
+
+
 def decode_telemetry(session: Session) -> Telemetry:
-    """Decode every ``$T``/``$R``/``$S`` frame of a UART session, vectorised.
+    """Decode every ``$T``/``$R``/``$S`` frame of a UART session, vectorised; a MAVLink
+    session goes through :func:`protocol.mavlink.decode.decode_frames` instead.
 
     Checksums and field counts are verified; frames that fail are counted in
     ``bad_frames`` and left out, as the live decoder drops them.
+
+    A session whose metadata names neither is decoded as what its frames look like.
     """
+    if session_protocol(session, strict=False) == "mavlink":
+        return _decode_mavlink(session)
     t_idx = _frames_of_type(session, b"T")
     r_idx = _frames_of_type(session, b"R")
     t_keep, t_vals = _int_frames(session, t_idx, b"T", 16)
@@ -647,6 +724,52 @@ def decode_telemetry(session: Session) -> Telemetry:
     return telem
 
 
+STATUS_COLUMNS = ("t_s", "tick", "mode", "motors", "vbat_v", "rx_bad", "tx_drop")
+
+
+def _decode_mavlink(session: Session) -> Telemetry:
+    """The MAVLink twin of the UART path: ``KDN_TLM`` -> columns, ``KDN_STS`` -> status."""
+    from protocol.mavlink.decode import decode_frames
+
+    dec = decode_frames((t, KIND_NAMES[kind], payload) for t, kind, payload in session.frames())
+    t0_mono = float(session.t_s[0]) if len(session) else 0.0
+    tick = dec.tick
+    status_tick = np.array([r[1] for r in dec.status], np.int64)
+    tick0 = int(tick[0]) if tick.size else int(status_tick[0]) if status_tick.size else 0
+    cols: dict[str, np.ndarray] = {"t_s": (tick - tick0) / 100.0, "tick": tick, "t_rx_s": dec.t_rx_s - t0_mono}
+    for j, name in enumerate((*T_COLUMNS, *R_COLUMNS)):
+        cols[name] = dec.values[:, j]
+    telem = Telemetry(cols, {}, [], dec.bad_frames, protocol="mavlink")
+    telem._t0_mono = t0_mono
+    if dec.status:
+        # device time straight from each status frame's own tick (time_usec)
+        telem.status = {"t_s": (status_tick - tick0) / 100.0, "tick": status_tick}
+        for k, name in enumerate(STATUS_COLUMNS[2:], start=2):
+            telem.status[name] = np.array([int(r[k]) if name == "motors" else r[k] for r in dec.status])
+    else:
+        telem.status = {n: np.zeros(0) for n in STATUS_COLUMNS}
+    # JSON records and every other frame, merged in time order (both lists are in file order)
+    timed = [(t, 0, {"type": KIND_NAMES[kind], "payload": payload})
+             for t, kind, payload in session.frames((KIND_META, KIND_EVENT))]
+    timed += [(t, 1, {"type": direction, "frame": text}) for t, direction, text in dec.messages]
+    timed.sort(key=lambda item: item[0])
+    times = telem.to_device_time(np.array([t for t, _, _ in timed])) if timed else np.zeros(0)
+    for (t, is_frame, obj), t_dev in zip(timed, times.tolist(), strict=True):
+        if not is_frame:
+            obj = _json_record(obj["payload"])
+        obj["t_s"] = float(t_dev)
+        obj["t_mono_s"] = float(t - t0_mono)
+        telem.events.append(obj)
+    return telem
+
+
+def _json_record(payload: bytes) -> dict:
+    try:
+        return json.loads(payload)
+    except ValueError:
+        return {"type": "unreadable"}
+
+
 def _decode_status(session: Session, telem: Telemetry) -> dict[str, np.ndarray]:
     from protocol.uart.codec import checksum
 
@@ -664,12 +787,12 @@ def _decode_status(session: Session, telem: Telemetry) -> dict[str, np.ndarray]:
                          int(f[5]), int(f[6])))
         except ValueError:
             continue
-    names = ("t_mono_s", "tick", "mode", "motors", "vbat_v", "rx_bad", "tx_drop")
+    names = ("t_mono_s", *STATUS_COLUMNS[1:])
     out = {n: np.array([r[k] for r in rows]) for k, n in enumerate(names)}
     if rows:
         out["t_s"] = telem.to_device_time(out.pop("t_mono_s"))
     else:
-        out = {n: np.zeros(0) for n in ("t_s", *names[1:])}
+        out = {n: np.zeros(0) for n in STATUS_COLUMNS}
     return out
 
 
@@ -691,10 +814,7 @@ def _collect_events(session: Session, telem: Telemetry) -> list[dict]:
         kind = int(session.kind[i])
         payload = session.payload(i)
         if kind in (KIND_META, KIND_EVENT):
-            try:
-                obj = json.loads(payload)
-            except ValueError:
-                obj = {"type": "unreadable"}
+            obj = _json_record(payload)
         else:
             obj = {"type": KIND_NAMES[kind], "frame": payload.decode("ascii", "replace").rstrip("\r\n")}
         obj["t_s"] = float(t_dev)

@@ -15,12 +15,17 @@ decoder can (analysis, tests).  ``play()``, ``pause()``, ``seek(t_s)`` and ``set
 are thread-safe; a seek emits ``replay_seek`` (``t_s``) so views can clear their
 buffers, the end emits ``replay_end`` once.
 
-MAVLink sessions are not replayable here yet (the MAVLink engineer's decoder plugs in
-the same way); opening one raises ``ValueError``.
+A MAVLink session replays the same way through the live MAVLink client instead:
+:class:`protocol.mavlink.client.MavlinkClient` reads the recorded frames from the same
+paced transport (through :class:`MavlinkReplayPort`) and decodes them with the same
+``MavParser`` and message handlers as on a live link, locked onto the recorded gimbal's
+ids, with its heartbeat watchdog off (a paused replay is not a lost link).  What it
+sends (its own heartbeat) goes nowhere and is not passed on as ``raw``.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -29,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from app.core.recording import KIND_RX, Session, decode_telemetry, open_session
+from app.core.recording import KIND_RX, Session, decode_telemetry, open_session, session_protocol
 from protocol.client import CAPABILITIES, GimbalClient
 from protocol.errors import LinkLost, Unsupported
 
@@ -62,6 +67,7 @@ class ReplayTransport:
 
     def __init__(self, session: Session, *, speed: float | None = 1.0, paused: bool = False) -> None:
         self.session = session
+        self.protocol = session_protocol(session)
         rx = np.nonzero(session.kind == KIND_RX)[0]
         self._rx = rx
         telem = decode_telemetry(session)
@@ -209,6 +215,36 @@ class ReplayTransport:
             self._cond.notify_all()
 
 
+class MavlinkReplayPort:
+    """A :class:`ReplayTransport` as the byte transport a ``MavlinkClient`` reads
+    (``read(timeout_s)``).  Writes are dropped: a recording takes no commands, and the
+    only thing the client sends by itself is its heartbeat."""
+
+    def __init__(self, transport: ReplayTransport) -> None:
+        self.transport = transport
+
+    def read(self, timeout_s: float = 0.1) -> bytes:
+        return self.transport.read(4096, timeout_s)
+
+    def write(self, data: bytes) -> None:
+        pass
+
+    def close(self) -> None:
+        self.transport.close()
+
+
+def recorded_mavlink_ids(session: Session) -> tuple[int | None, int | None]:
+    """(system id, component id) of the gimbal in a MAVLink session: the source of its first
+    received frame (the client records only its gimbal's frames); (None, None) if none."""
+    from protocol.mavlink.codec import MavParser
+
+    parser = MavParser()
+    for _t, _kind, payload in session.frames((KIND_RX,)):
+        for msg in parser.feed(payload):
+            return msg.get_srcSystem(), msg.get_srcComponent()
+    return None, None
+
+
 class ReplayClient(GimbalClient):
     """Read-only client over a recorded session (see the module docstring).
 
@@ -227,8 +263,22 @@ class ReplayClient(GimbalClient):
         self.session = transport.session
         transport.on_event = self._emit
         self._gains: list | None = None  # (device t_s, key, (K, Ti, Td)) from the recording
-        self._inner = UartClient(transport, name="replay")
-        self._inner.add_listener(self._emit)
+        self._closed = False
+        if transport.protocol == "mavlink":
+            from protocol.mavlink.client import MavlinkClient
+
+            system_id, component_id = recorded_mavlink_ids(self.session)
+            self._inner = MavlinkClient(MavlinkReplayPort(transport), target_system=system_id,
+                                        target_component=component_id, heartbeat_timeout_s=math.inf)
+            self._inner.add_listener(self._from_mavlink)
+        else:
+            self._inner = UartClient(transport, name="replay")
+            self._inner.add_listener(self._emit)
+
+    def _from_mavlink(self, event: str, payload: Any) -> None:
+        if event == "raw" and payload[0] == "tx":
+            return  # the replaying client's own heartbeat, not part of the recording
+        self._emit(event, payload)
 
     # -- playback ----------------------------------------------------------------------------
     def play(self) -> None:
@@ -252,6 +302,8 @@ class ReplayClient(GimbalClient):
         return self.transport.duration_s
 
     def stats(self) -> dict[str, int]:
+        if self.transport.protocol == "mavlink":
+            return {"rx_bytes": self.transport.bytes_delivered}
         return self._inner.stats()
 
     # -- GimbalClient ------------------------------------------------------------------------
@@ -259,10 +311,13 @@ class ReplayClient(GimbalClient):
         return dict.fromkeys(CAPABILITIES, "replay: a recording cannot take commands")
 
     def close(self) -> None:
+        self._closed = True
         self._inner.close()
 
     @property
     def connected(self) -> bool:
+        if self.transport.protocol == "mavlink":  # no heartbeat before the first one replayed
+            return not self._closed
         return self._inner.connected
 
     @property
@@ -279,10 +334,17 @@ class ReplayClient(GimbalClient):
         """The device as recorded (its first ``$PONG``), so a window can show what it was.
 
         Not a command: nothing is sent.  Without a recorded ``PONG`` the firmware id is
-        ``"replay"``.
+        ``"replay"``.  A MAVLink session answers from its recorded ``device`` event
+        (what discovery found) and the gimbal's ids.
         """
         from protocol.types import DeviceInfo
 
+        if self.transport.protocol == "mavlink":
+            ids = recorded_mavlink_ids(self.session)
+            for ev in self.session.events():
+                if ev.get("type") == "device":
+                    return DeviceInfo(int(ev.get("protocol_version", 2)), str(ev.get("firmware_id")), *ids)
+            return DeviceInfo(2, "replay", *ids)
         for _t, _kind, payload in self.session.frames((KIND_RX,)):
             if payload.startswith(b"$PONG,"):
                 fields = payload.rstrip(b"\r\n").rpartition(b"*")[0].split(b",")
@@ -357,15 +419,11 @@ def open_replay_client(path: str | os.PathLike, speed: float | None = 1.0, *, pa
     Raises
     ------
     ValueError
-        Not a session file, a MAVLink session, or a speed outside 0.1..10.
+        Not a session file, a session of neither UART nor MAVLink, or a speed outside 0.1..10.
     OSError
         The file cannot be read.
     """
-    session = open_session(path)
-    protocol = session.meta.get("protocol", "uart")
-    if protocol not in ("uart", "?"):
-        raise ValueError(f"{path}: replay of {protocol} sessions is not supported yet (UART only)")
-    return ReplayClient(ReplayTransport(session, speed=speed, paused=paused))
+    return ReplayClient(ReplayTransport(open_session(path), speed=speed, paused=paused))
 
 
 # -- headless summary and re-analysis ---------------------------------------------------------
@@ -376,21 +434,13 @@ def summarise(path: str | os.PathLike) -> dict[str, Any]:
     ``frames`` (count per direction and TYPE, e.g. ``rx.T``), ``bad_frames`` (dropped by the
     decoder, by reason), ``gain_changes`` (gain events whose value differs from the one
     known before), ``tests`` (names of recorded tests), ``torn_tail_bytes``, ``clean_end``.
+    A MAVLink session counts its frames by message type (``rx.HEARTBEAT``, ``tx.COMMAND_LONG``;
+    Kardan's arrays as ``rx.KDN_TLM`` and ``rx.KDN_STS``), decoded by the MAVLink codec.
     """
-    from protocol.uart.framing import FrameDecoder
-
     session = open_session(path)
-    drops: dict[str, int] = {}
-
-    def on_drop(reason: str, _raw: bytes) -> None:
-        drops[reason] = drops.get(reason, 0) + 1
-
-    counts: dict[str, int] = {}
-    decoders = {0: FrameDecoder(on_drop=on_drop), 1: FrameDecoder()}
-    for _t, kind, payload in session.frames():
-        for frame in decoders[kind].feed(payload):
-            key = f"{'rx' if kind == 0 else 'tx'}.{frame.type}"
-            counts[key] = counts.get(key, 0) + 1
+    session_protocol(session)  # refuses other protocols by name
+    telem = decode_telemetry(session)
+    counts, drops = (_mavlink_counts if telem.protocol == "mavlink" else _uart_counts)(session, telem)
     gains: dict[str, tuple] = {}
     changes = 0
     tests = []
@@ -405,7 +455,6 @@ def summarise(path: str | os.PathLike) -> dict[str, Any]:
             gains[ev.get("key")] = value
         elif ev.get("type") == "test_end":
             tests.append(ev.get("name"))
-    telem = decode_telemetry(session)
     duration = float(telem.columns["t_s"][-1]) if len(telem) else 0.0
     return {
         "path": str(path),
@@ -424,6 +473,36 @@ def summarise(path: str | os.PathLike) -> dict[str, Any]:
         "clean_end": session.end_clean,
         "warnings": session.warnings,
     }
+
+
+def _uart_counts(session: Session, _telem) -> tuple[dict[str, int], dict[str, int]]:
+    """Frames per direction and type, and drops by reason, through the live ``FrameDecoder``."""
+    from protocol.uart.framing import FrameDecoder
+
+    drops: dict[str, int] = {}
+
+    def on_drop(reason: str, _raw: bytes) -> None:
+        drops[reason] = drops.get(reason, 0) + 1
+
+    counts: dict[str, int] = {}
+    decoders = {0: FrameDecoder(on_drop=on_drop), 1: FrameDecoder()}
+    for _t, kind, payload in session.frames():
+        for frame in decoders[kind].feed(payload):
+            key = f"{'rx' if kind == 0 else 'tx'}.{frame.type}"
+            counts[key] = counts.get(key, 0) + 1
+    return counts, drops
+
+
+def _mavlink_counts(_session: Session, telem) -> tuple[dict[str, int], dict[str, int]]:
+    """Frames per direction and message type from the MAVLink decode (``telem.events`` holds
+    pymavlink's ``TYPE {...}`` text of every frame that is not ``KDN_TLM``/``KDN_STS``)."""
+    counts = {"rx.KDN_TLM": len(telem), "rx.KDN_STS": int(telem.status["tick"].size)}
+    for ev in telem.events:
+        if ev.get("type") in ("rx", "tx"):
+            key = f"{ev['type']}.{ev['frame'].split(' ', 1)[0]}"
+            counts[key] = counts.get(key, 0) + 1
+    drops = {"bad CRC, unknown id or bad length": telem.bad_frames} if telem.bad_frames else {}
+    return {k: v for k, v in counts.items() if v}, drops
 
 
 def analyse_session(path: str | os.PathLike, *, timeout_s: float = 120.0):

@@ -153,11 +153,18 @@ def test_a_session_without_gains_cannot_answer_gain_reads(tmp_path):
         client.close()
 
 
-def test_mavlink_sessions_are_refused(tmp_path):
+def test_an_empty_mavlink_session_opens_with_nothing_to_play(tmp_path):
+    # MAVLink sessions replay through the MAVLink client (test_mavlink_sessions.py)
     r = rec.SessionRecorder(tmp_path / "m.kdlog", meta={"protocol": "mavlink"})
     r.close()
-    with pytest.raises(ValueError, match="mavlink sessions is not supported"):
-        rp.open_replay_client(r.path)
+    client = rp.open_replay_client(r.path, speed=None)
+    try:
+        assert client.duration_s == 0.0 and client.transport.wait_drained(5)
+        assert client.ping().firmware_id == "replay" and client.last_tick is None
+    finally:
+        client.close()
+    s = rp.summarise(r.path)
+    assert s["protocol"] == "mavlink" and s["frames"] == {} and s["clean_end"]
 
 
 def test_series_quantisation_makes_decoders_agree():
