@@ -101,6 +101,24 @@ class SimPanel(QWidget):
             reason = payload.get("SIM")
             self.setEnabled(reason is None)
             self.setToolTip(reason or "")
+        elif event == "state" and payload[0] == "connected" and self.session.link == "sim":
+            self.reapply()
+
+    def reapply(self) -> None:
+        """A new connection is a fresh simulated gimbal: send it every knob that is not at its
+        power-up value, so the panel shows what the device runs."""
+        self._base_params = None  # read the new device's preset again
+        for axis in AXES:
+            if self.amp_spins[axis].value() > 0:
+                self.apply_base(axis)
+        if self.preset_box.currentIndex() > 0:
+            self.apply_preset(self.preset_box.currentData())
+        elif self.mass_spin.value() > 0:
+            self.apply_payload(self.mass_spin.value())
+        if self.noise_spin.value() != 1.0:
+            self.apply_noise(self.noise_spin.value())
+        if self.speed_spin.value() != float(self.session.open_kwargs.get("speed") or 1.0):
+            self.apply_speed(self.speed_spin.value())
 
     # -- knobs ---------------------------------------------------------------------------
     def apply_base(self, axis: str) -> None:

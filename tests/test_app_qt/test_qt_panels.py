@@ -129,6 +129,44 @@ def test_sim_panel_knobs_reach_the_device(qtbot, sim_panel):
     assert not [p for e, p in events if e == "error"]
 
 
+def test_sim_panel_sends_its_knobs_to_a_fresh_simulator_after_reconnecting(qtbot):
+    from app.qt.sim_panel import SimPanel
+    from plant.params import load_params
+
+    devices, runners = [], []
+
+    def opener():  # every connect is a new simulated gimbal at its power-up values
+        devices.append(SimpleNamespace(sim=FakeSim(load_params()), lock=threading.RLock()))
+        runners.append(SimpleNamespace(speed=1.0))
+        client = FakeClient(rate_hz=0)
+        client.transport = SimpleNamespace(device=devices[-1], runner=runners[-1])
+        return client
+    session = Session("sim", opener=opener)
+    bridge = SessionBridge(session)
+    panel = SimPanel(session, bridge)
+    qtbot.addWidget(panel)
+    try:
+        session.connect()
+        qtbot.waitUntil(lambda: session.state == "connected", timeout=3000)
+        assert session.wait_idle()
+        assert session.client.base == {} and devices[0].sim.params.payload is None  # defaults: nothing sent
+        panel.mass_spin.setValue(0.25)
+        panel.noise_spin.setValue(0.0)
+        panel.speed_spin.setValue(3.0)
+        panel.amp_spins["ROLL"].setValue(4.0)
+        assert session.wait_idle()
+        session.disconnect()
+        qtbot.waitUntil(lambda: session.state == "disconnected", timeout=3000)
+        session.connect()
+        qtbot.waitUntil(lambda: len(devices) == 2 and session.state == "connected", timeout=3000)
+        qtbot.waitUntil(lambda: devices[1].sim.noise_scale == 0.0 and runners[1].speed == 3.0, timeout=3000)
+        assert devices[1].sim.params.payload["mass_kg"] == 0.25
+        amp, hz = session.client.base["ROLL"]
+        assert amp == pytest.approx(math.radians(4.0)) and hz == 1.0 and "PITCH" not in session.client.base
+    finally:
+        session.close()
+
+
 def test_sim_panel_on_a_client_without_a_simulator_says_so(qtbot):
     from app.qt.sim_panel import SimPanel
 
