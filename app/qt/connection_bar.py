@@ -83,7 +83,8 @@ class ConnectionBar(QWidget):
             layout.addWidget(w)
         layout.addStretch(1)
         counters.addWidget(self.rx_label)
-        counters.addWidget(QLabel("·"))
+        self._budget_sep = QLabel("·")
+        counters.addWidget(self._budget_sep)
         counters.addWidget(self.budget_label)
         self._gimbal_sep, self._control_sep = QLabel("·"), QLabel("·")
         for w in (self._gimbal_sep, self.gimbal_label, self._control_sep, self.control_label):
@@ -193,6 +194,15 @@ class ConnectionBar(QWidget):
             self._last = (t, frames)
         self.rx_label.setText(f"rx {self.rx_rate_hz:.0f} frames/s · bad {stats.bad_frames + stats.device_rx_bad}"
                               f" · device tx drops {stats.device_tx_drop}")
+        # the budget is the UART's: $T/$R sentences against baud/10 bytes/s; MAVLink frames and
+        # links (UDP, a radio) are another matter, so nothing is claimed there
+        uart_budget = not self.session.link.strip().lower().startswith("mavlink:")
+        self.budget_label.setVisible(uart_budget)
+        self._budget_sep.setVisible(uart_budget)
+        if not uart_budget:
+            self.budget_label.setText("")
+            self.budget_fits = True
+            return
         budget = self.session.budget()
         text = (f"budget {budget.need_bytes_s / 1000:.1f} of {budget.capacity_bytes_s / 1000:.1f} kB/s"
                 f" ({100 * budget.load:.0f} %)")

@@ -38,6 +38,8 @@ def test_ids_and_control_are_shown_and_follow_a_handover(qtbot, mav_window):
     assert "control: primary: 245/190 (this Kardan)" in bar.control_label.text()
     assert CONTROL_COLOURS[True] in bar.control_label.text()
     assert not any("control changed" in m for m in w.messages)  # the first holder is no change
+    bar.update_stats()
+    assert not shown(bar.budget_label) and bar.budget_fits  # no UART budget claimed over MAVLink
     # another ground station takes control: the label, its colour and a message follow
     clients[0].hand_over("primary: 245/191", in_control=False)
     qtbot.waitUntil(lambda: "245/191" in bar.control_label.text(), timeout=3000)
@@ -71,6 +73,7 @@ def test_uart_like_link_shows_no_ids_or_control(qtbot, fake_session):
     w.show()
     bar = w.connection_bar
     assert not shown(bar.gimbal_label) and not shown(bar.control_label)
+    assert shown(bar.budget_label) and "budget" in bar.budget_label.text()
     assert fake_session.control is None
 
 
