@@ -1,7 +1,8 @@
 """``kardan export SESSION --to csv|mat|h5|mcap [-o OUT]``: decoded telemetry with units.
 
-CSV writes ``OUT`` plus ``OUT.events.csv`` and ``OUT.status.csv`` side files; the other
-formats hold everything in one file (see ``app/core/export.py``).
+UART and MAVLink sessions alike (the same column names).  CSV writes ``OUT`` plus
+``OUT.events.csv`` and ``OUT.status.csv`` side files; the other formats hold everything in
+one file (see ``app/core/export.py``).
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ from app.cli import CliError
 
 def register(sub) -> None:
     p = sub.add_parser("export", help="export a recorded session to csv, mat, h5 or mcap",
-                       description="Decoded telemetry as named columns with units (t_s, theta_pitch_rad ...), "
-                                   "plus events and gain changes where the format allows.")
+                       description="Decoded telemetry of a UART or MAVLink session as named columns with units "
+                                   "(t_s, theta_pitch_rad ...), plus events and gain changes where the format "
+                                   "allows.")
     p.add_argument("session", help="session file (.kdlog)")
     p.add_argument("--to", required=True, type=str.lower, choices=("csv", "mat", "h5", "mcap"), help="format")
     p.add_argument("-o", "--output", default=None, help="output file (default: the session name + extension)")

@@ -5,7 +5,9 @@
     kardan replay SESSION                    # the main window in replay mode (replay:SESSION link)
     kardan replay SESSION --headless [--json] [--analyse]
 
-``--headless`` prints duration, frame counts per type, bad frames and gain changes;
+UART and MAVLink sessions alike (a MAVLink one through the MAVLink client, see
+``app/core/replay.py``).  ``--headless`` prints duration, frame counts per type (MAVLink:
+per message type), bad frames and gain changes;
 ``--analyse`` also replays the session through the live decoder and measures every
 recorded test again, reporting whether the numbers equal the live ones.
 """

@@ -431,7 +431,10 @@ def open_session(path: str | os.PathLike) -> Session:
     if data[: len(MAGIC)] != MAGIC:
         if data[:6] == MAGIC[:6]:
             raise SessionFormatError(f"{path}: session format version {data[6]} is not supported (1)")
-        raise SessionFormatError(f"{path}: not a Kardan session file")
+        hint = ""
+        if path.suffix == TLOG_SUFFIX:
+            hint = f" (a MAVLink .tlog; its session is {path.with_suffix(SESSION_SUFFIX).name})"
+        raise SessionFormatError(f"{path}: not a Kardan session file{hint}")
     buf = np.frombuffer(data, np.uint8)
     tables: list[tuple[int, int, int]] = []  # (body start, records, body bytes) of good chunks
     pos = len(MAGIC)

@@ -325,3 +325,32 @@ def test_a_session_of_another_protocol_is_refused_in_one_line(tmp_path, capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "canbus sessions are not supported" in err
+
+
+def test_the_tlog_given_instead_of_the_session_names_it(recorded, capsys):
+    path, *_ = recorded
+    assert main(["export", str(path.with_suffix(".tlog")), "--to", "csv"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"its session is {path.name}" in err
+
+
+@pytest.mark.gui
+def test_the_window_plays_a_mavlink_session(recorded, qtbot):
+    from app.core.session import Session
+    from app.qt.main_window import MainWindow
+
+    path, *_ = recorded
+    n = len(export.load_telemetry(path))
+    session = Session(f"replay:{path}", speed=10.0, paused=True)  # nothing plays before the window listens
+    w = MainWindow(session, None, redraw_ms=50)
+    qtbot.addWidget(w)
+    try:
+        session.connect()
+        qtbot.waitUntil(lambda: session.state == "connected", timeout=20_000)
+        assert w.replay_panel is not None
+        w.replay_panel.play_button.setChecked(True)
+        qtbot.waitUntil(lambda: len(session.store.telemetry) == n, timeout=20_000)
+        assert session.device_info.system_id == GIMBAL_IDS[0]
+        assert session.store.last_t() == export.load_telemetry(path).columns["tick"][-1] * 0.01
+    finally:
+        w.close()
