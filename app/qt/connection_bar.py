@@ -78,6 +78,11 @@ class ConnectionBar(QWidget):
                                       "reports it (green: this Kardan has it, orange: it has not); it changes when "
                                       "another ground station takes control")
         self.control_text: str | None = None
+        self.take_control_button = QToolButton()
+        self.take_control_button.setText("Take control")
+        self.take_control_button.setToolTip("Become the gimbal manager's primary controller again "
+                                            "(DO_GIMBAL_MANAGER_CONFIGURE)")
+        self.take_control_button.clicked.connect(self.take_control)
         for w in (QLabel("Link"), self.link_box, ports, self.baud_box, self.connect_button, self.state_label,
                   QLabel("Telemetry"), self.trate_box):
             layout.addWidget(w)
@@ -87,7 +92,8 @@ class ConnectionBar(QWidget):
         counters.addWidget(self._budget_sep)
         counters.addWidget(self.budget_label)
         self._gimbal_sep, self._control_sep = QLabel("·"), QLabel("·")
-        for w in (self._gimbal_sep, self.gimbal_label, self._control_sep, self.control_label):
+        for w in (self._gimbal_sep, self.gimbal_label, self._control_sep, self.control_label,
+                  self.take_control_button):
             counters.addWidget(w)
         counters.addStretch(1)
         self.show_gimbal(session.device_info)
@@ -174,6 +180,12 @@ class ConnectionBar(QWidget):
             self.control_label.setText("")
         self.control_label.setVisible(shown)
         self._control_sep.setVisible(shown)
+        # offered while someone else (or nobody) has it and the client knows how to take it
+        can_take = callable(getattr(self.session.client, "take_control", None))
+        self.take_control_button.setVisible(shown and can_take and self.session.in_control is not True)
+
+    def take_control(self) -> None:
+        self.session.call("take control", lambda client: client.take_control())
 
     def _show_state(self, state: str, detail: str) -> None:
         colour = STATE_COLOURS.get(state, "#909090")

@@ -220,6 +220,11 @@ class ControlFakeClient(FakeClient):
     def control_text(self) -> str:
         return self._control_text
 
+    def take_control(self) -> None:
+        self._command("CONFIGURE")
+        self._control_text, self.in_control = "primary: 245/190 (this Kardan)", True
+        self._emit("control", self._control_text)
+
     def hand_over(self, text: str, in_control: bool) -> None:
         """Control changes hands: emitted on a thread of its own, as a reader thread would."""
         def run():

@@ -35,6 +35,7 @@ def test_ids_and_control_are_shown_and_follow_a_handover(qtbot, mav_window):
     bar = w.connection_bar
     qtbot.waitUntil(lambda: shown(bar.control_label), timeout=3000)
     assert bar.gimbal_label.text() == "gimbal sysid 1 compid 154" and shown(bar.gimbal_label)
+    assert not shown(bar.take_control_button)  # we have it
     assert "control: primary: 245/190 (this Kardan)" in bar.control_label.text()
     assert CONTROL_COLOURS[True] in bar.control_label.text()
     assert not any("control changed" in m for m in w.messages)  # the first holder is no change
@@ -48,6 +49,11 @@ def test_ids_and_control_are_shown_and_follow_a_handover(qtbot, mav_window):
     qtbot.waitUntil(lambda: any("gimbal control changed: primary: 245/191" in m for m in w.messages),
                     timeout=3000)
     assert w.statusBar().currentMessage().startswith("⚠ gimbal control changed")  # we lost it: a warning
+    # taking it back: offered only now, sent through the session, the label follows the gimbal
+    assert shown(bar.take_control_button)
+    bar.take_control_button.click()
+    qtbot.waitUntil(lambda: "245/190 (this Kardan)" in bar.control_label.text(), timeout=3000)
+    assert ("CONFIGURE",) in clients[0].commands and not shown(bar.take_control_button)
     # disconnected: nothing is known about who has control
     session.disconnect()
     qtbot.waitUntil(lambda: not shown(bar.control_label) and not shown(bar.gimbal_label), timeout=3000)
@@ -147,6 +153,9 @@ def test_mavlink_window_shows_a_real_handover(qtbot, mavlink_gimbal):
             assert any("gimbal control changed: primary: 245/191" in m for m in w.messages)
             other.release_control()
             qtbot.waitUntil(lambda: "control: primary: nobody" in bar.control_label.text(), timeout=10_000)
+            bar.take_control_button.click()  # the window takes it back
+            qtbot.waitUntil(lambda: server.primary == (245, 190)
+                            and "245/190 (this Kardan)" in bar.control_label.text(), timeout=10_000)
         finally:
             other.close()
     finally:
