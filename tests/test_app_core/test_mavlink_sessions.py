@@ -36,7 +36,7 @@ def _free_udp_port() -> int:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """(session path, what the live client saw, the gain key changed, its new gain)."""
+    """(session path, what the live client saw, the gain key changed, its new gain, test results)."""
     from app.core.links import open_client
     from plant.device import SimulatedGimbal
     from plant.mavlink_device import MavlinkGimbalServer
@@ -53,8 +53,9 @@ def recorded(tmp_path_factory):
         client = open_client(f"mavlink:udpout:127.0.0.1:{port}", log_dir=folder)
         client.add_listener(live)
         try:
-            client.set_setpoint("ATT", (0.0, 0.0, -0.3))  # a move, so the columns are not constant
-            client.wait_ticks(60)
+            # a recorded test (a camera attitude step: the columns are not constant)
+            spec = ex.TestSpec("step", axis="pitch", loop="att", amplitude_rad=-0.3, duration_s=1.0, pre_s=0.3)
+            results = ex.TestEngine(client, recorder=client.recorder).run_all([spec])
             old = client.get_gain(key)
             new = Gain(round(old.K * 1.25, 4), old.Ti_s, old.Td_s)
             client.set_gain(key, new)  # one confirmed gain change in the recording
@@ -64,7 +65,7 @@ def recorded(tmp_path_factory):
     finally:
         runner.stop()
         server.close()
-    return client.recorder.path, live, key, new
+    return client.recorder.path, live, key, new, results
 
 
 def _first_live_tick(live) -> int:
@@ -151,7 +152,8 @@ def test_csv_export_reads_back_as_what_the_live_client_saw(recorded, tmp_path):
     assert tuple(cols) == rec.COLUMNS  # the UART column names
     ticks_all = cols["tick"].astype(np.int64)
     np.testing.assert_array_equal(cols["t_s"], (ticks_all - ticks_all[0]) / 100.0)
-    assert np.all(np.diff(ticks_all) == 2)  # KDN_TLM at 50 Hz, none lost on loopback
+    # KDN_TLM at 50 Hz, 100 Hz during the test (the engine asks for it); none lost on loopback
+    assert set(np.diff(ticks_all).tolist()) == {1, 2}
     rows = ticks_all >= _first_live_tick(live)
     cols = {c: v[rows] for c, v in cols.items()}
     ticks = ticks_all[rows]
@@ -195,7 +197,7 @@ def test_every_format_has_the_uart_columns_and_the_same_values(recorded, tmp_pat
 
 
 def test_status_and_events_of_a_mavlink_session(recorded, tmp_path):
-    path, _live, key, new = recorded
+    path, _live, key, new, _results = recorded
     telem = export.load_telemetry(path)
     st = telem.status
     assert st["tick"].size >= 1 and set(st["mode"].tolist()) <= {"ATT", "IDLE"} and "ATT" in st["mode"]
@@ -268,12 +270,12 @@ def test_replay_headless_json_summarises_the_mavlink_session(recorded, capsys):
     assert frames["rx.GIMBAL_DEVICE_ATTITUDE_STATUS"] >= 5 and frames["tx.PARAM_SET"] == 1
     session = rec.open_session(path)
     assert sum(frames.values()) == int(np.isin(session.kind, (rec.KIND_RX, rec.KIND_TX)).sum())
-    assert s["gain_changes"] == 1
+    assert s["gain_changes"] == 1 and s["tests"] == [recorded[4][0].spec.name]
     assert s["duration_s"] == pytest.approx((telem.columns["tick"][-1] - telem.columns["tick"][0]) / 100)
 
 
 def test_replay_client_feeds_the_window_what_the_live_client_saw(recorded):
-    path, live, key, new = recorded
+    path, live, key, new, _results = recorded
     client = rp.open_replay_client(path, speed=None, paused=True)
     got = ex._Collector()
     raws = []
@@ -299,13 +301,26 @@ def test_replay_client_feeds_the_window_what_the_live_client_saw(recorded):
     assert raws and set(raws) == {"rx"}  # the replaying client's own heartbeats are not passed on
 
 
+def test_replay_measures_the_recorded_test_again_exactly(recorded, capsys):
+    path, *_, results = recorded
+    pairs = rp.analyse_session(path)
+    assert len(pairs) == len(results) == 1
+    (stored, again), live = pairs[0], results[0]
+    assert again.metrics == live.metrics and stored == live.as_json()
+    assert 0 < live.metrics["rise_time_s"] < 0.5
+    assert main(["replay", str(path), "--headless", "--json", "--analyse"]) == 0
+    analysis = json.loads(capsys.readouterr().out)["analysis"]
+    assert [t["reproduced"] for t in analysis] == [True]
+
+
 def test_paced_mavlink_replay_follows_device_time(recorded):
     path, *_ = recorded
     client = rp.open_replay_client(path, speed=10.0, paused=True)
     got = ex._Collector()
     client.add_listener(got)
     try:
-        client.seek(client.duration_s - 0.5)  # the last half second of device time at 10x: ~50 ms
+        start = client.duration_s - 0.505  # the last half second of device time at 10x: ~50 ms
+        client.seek(start)
         t0 = time.monotonic()
         client.play()
         assert client.transport.wait_drained(10)
@@ -313,7 +328,8 @@ def test_paced_mavlink_replay_follows_device_time(recorded):
     finally:
         client.close()
     assert 0.03 < elapsed < 2.0
-    assert 20 <= len(got.telemetry) <= 30  # 0.5 s of 50 Hz telemetry
+    t_s = export.load_telemetry(path).columns["t_s"]
+    assert len(got.telemetry) == int((t_s >= start).sum()) >= 25  # all of that half second, no more
 
 
 def test_a_session_of_another_protocol_is_refused_in_one_line(tmp_path, capsys):
