@@ -144,9 +144,10 @@ def test_uart_sessions_get_no_tlog(tmp_path):
 
 
 # -- decoding and export ----------------------------------------------------------------------
-def test_csv_export_reads_back_as_what_the_live_client_saw(recorded, tmp_path):
+def test_csv_export_reads_back_as_what_the_live_client_saw(recorded, tmp_path, capsys):
     path, live, *_ = recorded
-    files = export.export_session(path, "csv", tmp_path / "m.csv")
+    assert main(["export", str(path), "--to", "csv", "-o", str(tmp_path / "m.csv")]) == 0
+    files = [Path(line) for line in capsys.readouterr().out.splitlines()]
     assert [f.name for f in files] == ["m.csv", "m.events.csv", "m.status.csv"]
     cols = export.read_csv(files[0])
     assert tuple(cols) == rec.COLUMNS  # the UART column names
