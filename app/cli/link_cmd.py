@@ -7,6 +7,7 @@ lock-step) and ``--baud`` (default 921600) and opens its client with
 Examples::
 
     kardan ping --link uart:/dev/pts/5
+    kardan ping --link mavlink:udpout:127.0.0.1:14560   # + "gimbal: sysid 1 compid 154", "control: ..."
     kardan gains get --json
     kardan gains set vel pitch + 0.8 0.05 0
     kardan setpoint jpos 30 0 -20 --wait 2
@@ -66,7 +67,8 @@ def _link_args(parser: argparse.ArgumentParser) -> None:
 
 def register(sub) -> None:
     """Add ``ping``, ``gains``, ``setpoint``, ``stop`` and ``monitor``."""
-    p = sub.add_parser("ping", help="check the link and show the device's firmware")
+    p = sub.add_parser("ping", help="check the link and show the device's firmware (on MAVLink also the "
+                                    "gimbal's sysid/compid and who has control, without taking it)")
     _link_args(p)
     p.set_defaults(func=_pipe_safe(cmd_ping))
 
