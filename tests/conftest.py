@@ -10,3 +10,9 @@ os.environ.setdefault("KARDAN_TESTING", "1")
 _tmp = tempfile.mkdtemp(prefix="kardan-tests-")
 os.environ.setdefault("KARDAN_DATA_DIR", os.path.join(_tmp, "data"))
 os.environ.setdefault("KARDAN_CONFIG_DIR", os.path.join(_tmp, "config"))
+
+# property tests explore the same examples every run: a CI failure is reproducible, never luck
+from hypothesis import settings  # noqa: E402
+
+settings.register_profile("kardan", derandomize=True, deadline=None, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "kardan"))

@@ -1,10 +1,12 @@
 """Codec: checksum, frame encoding, number formatting and parsing, tick unwrapping."""
 
 import functools
+import math
 import operator
+from decimal import Decimal
 
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from protocol.errors import FrameError
@@ -106,11 +108,16 @@ def test_six_decimals_read_back_identical(mantissa, decimals):
 
 
 @given(st.floats(min_value=-1e20, max_value=1e20, allow_nan=False))
+@example(-2.4453001052307144e-06)  # 25 characters written out: must be rounded to fit a field
 def test_format_number_round_trips_any_moderate_float(value):
     text = format_number(value)
-    assert codec._NUMBER_RE.fullmatch(text)
+    assert codec._NUMBER_RE.fullmatch(text) and len(text) <= 24
     if abs(value) >= 1e-6 or value == 0:
-        assert float(text) == value
+        exact = codec._plain(Decimal(repr(value)))
+        if len(exact) <= 24:
+            assert float(text) == value
+        else:  # rounded to the field's 24 characters: still 15+ significant digits
+            assert math.isclose(float(text), value, rel_tol=1e-14)
 
 
 @pytest.mark.parametrize("text", ["1e-3", "+1", " 1", "1.", ".5", "inf", "nan", "1_0", "", "-", "0x1", "1,5"])
