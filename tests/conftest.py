@@ -4,6 +4,8 @@ and no test may write into the user's real config or data folders."""
 import os
 import tempfile
 
+import pytest
+
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 os.environ.setdefault("KARDAN_TESTING", "1")
 # sessions are recorded by default: keep the suite's recordings and settings out of $HOME
@@ -16,3 +18,32 @@ from hypothesis import settings  # noqa: E402
 
 settings.register_profile("kardan", derandomize=True, deadline=None, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "kardan"))
+
+
+@pytest.fixture
+def make_mavlink_gimbal():
+    """Factory: ``make(seed)`` serves a real-time simulated gimbal on ``udpin:127.0.0.1:<port>``
+    and returns ``(port, device, server)``; everything started is stopped after the test."""
+    import socket
+
+    started = []
+
+    def make(seed: int = 0):
+        pytest.importorskip("plant.mavlink_device")
+        from plant.device import SimulatedGimbal
+        from plant.mavlink_device import MavlinkGimbalServer
+        from plant.realtime import RealtimeRunner
+
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        device = SimulatedGimbal(seed=seed)
+        server = MavlinkGimbalServer(device, f"udpin:127.0.0.1:{port}").start()
+        runner = RealtimeRunner(device).start()
+        started.append((runner, server))
+        return port, device, server
+
+    yield make
+    for runner, server in started:
+        runner.stop()
+        server.close()

@@ -25,21 +25,6 @@ def fake_session():
 
 
 @pytest.fixture
-def mavlink_gimbal():
+def mavlink_gimbal(make_mavlink_gimbal):
     """The simulated gimbal in real time behind ``udpin:127.0.0.1:<port>``: (port, device, server)."""
-    import socket
-
-    pytest.importorskip("plant.mavlink_device")
-    from plant.device import SimulatedGimbal
-    from plant.mavlink_device import MavlinkGimbalServer
-    from plant.realtime import RealtimeRunner
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    device = SimulatedGimbal(seed=3)
-    server = MavlinkGimbalServer(device, f"udpin:127.0.0.1:{port}").start()
-    runner = RealtimeRunner(device).start()
-    yield port, device, server
-    runner.stop()
-    server.close()
+    return make_mavlink_gimbal(seed=3)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import socket
-
 import pytest
 
 from app.cli import link_cmd, main
@@ -132,21 +130,9 @@ def test_monitor_shows_the_gimbal_and_follows_the_control_holder():
 
 # -- end to end: the simulated gimbal behind a real UDP port -------------------------------------
 @pytest.fixture
-def mavlink_gimbal():
-    pytest.importorskip("plant.mavlink_device")
-    from plant.device import SimulatedGimbal
-    from plant.mavlink_device import MavlinkGimbalServer
-    from plant.realtime import RealtimeRunner
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    device = SimulatedGimbal(seed=4)
-    server = MavlinkGimbalServer(device, f"udpin:127.0.0.1:{port}").start()
-    runner = RealtimeRunner(device).start()
-    yield f"mavlink:udpout:127.0.0.1:{port}", port, server
-    runner.stop()
-    server.close()
+def mavlink_gimbal(make_mavlink_gimbal):
+    port, _, server = make_mavlink_gimbal(seed=4)
+    return f"mavlink:udpout:127.0.0.1:{port}", port, server
 
 
 @pytest.mark.slow
