@@ -51,6 +51,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         result = args.func(args)
+    except BrokenPipeError:
+        # the reader went away (`kardan ... | head`): not an error; keep exit-time flushes quiet
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except CliError as exc:
         print(f"kardan: error: {exc}", file=sys.stderr)
         return exc.code
