@@ -22,7 +22,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
-from protocol.uart.codec import MAX_FRAME_BYTES, MAX_TYPE_CHARS
+from protocol.uart.codec import MAX_FRAME_BYTES, MAX_TYPE_CHARS, checksum
 
 __all__ = ["Frame", "FrameDecoder"]
 
@@ -217,16 +217,8 @@ class FrameDecoder:
         if expected is None:
             self._drop("checksum", line)
             return
-        # XOR fold of the body (see codec.checksum; inlined: this is the hot path).
-        x = int.from_bytes(body, "little")
-        x ^= x >> 512
-        x ^= x >> 256
-        x ^= x >> 128
-        x ^= x >> 64
-        x ^= x >> 32
-        x ^= x >> 16
-        x ^= x >> 8
-        if x & 0xFF != expected:
+        # the slow path (drops, unknown types): the codec's checksum; only feed()'s fast path inlines it
+        if checksum(body) != expected:
             self._drop("checksum", line)
             return
         if body.translate(None, _BODY_DELETE):  # a byte outside printable ASCII, or '*'
