@@ -16,6 +16,8 @@ os.environ.setdefault("KARDAN_CONFIG_DIR", os.path.join(_tmp, "config"))
 # property tests explore the same examples every run: a CI failure is reproducible, never luck
 from hypothesis import settings  # noqa: E402
 
+from tests.support.mavlink import LockStep, free_udp_port  # noqa: E402
+
 settings.register_profile("kardan", derandomize=True, deadline=None, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "kardan"))
 
@@ -29,7 +31,6 @@ def make_mavlink_gimbal():
     started = []
 
     def make(seed: int = 0):
-        pytest.importorskip("plant.mavlink_device")
         from plant.device import SimulatedGimbal
         from plant.mavlink_device import MavlinkGimbalServer
         from plant.realtime import RealtimeRunner
@@ -47,3 +48,32 @@ def make_mavlink_gimbal():
     for runner, server in started:
         runner.stop()
         server.close()
+
+
+@pytest.fixture
+def udp_port() -> int:
+    return free_udp_port()
+
+
+@pytest.fixture
+def lockstep():
+    ls = LockStep()
+    ls.device.advance_ticks(20)  # let the estimator settle a little
+    yield ls
+    ls.close()
+
+
+@pytest.fixture(scope="module")
+def live_gimbal():
+    """A simulated gimbal in real time behind ``udpin:127.0.0.1:<port>``: (port, device, server)."""
+    from plant.device import SimulatedGimbal
+    from plant.mavlink_device import MavlinkGimbalServer
+    from plant.realtime import RealtimeRunner
+
+    port = free_udp_port()
+    device = SimulatedGimbal(seed=2)
+    server = MavlinkGimbalServer(device, f"udpin:127.0.0.1:{port}").start()
+    runner = RealtimeRunner(device).start()
+    yield port, device, server
+    runner.stop()
+    server.close()

@@ -1,11 +1,11 @@
 """Who the gimbal is and who has control (MAVLink), and panels that follow the connected link."""
 
 import pytest
-from fake_client import ControlFakeClient, FakeClient
 
 from app.core.session import Session
 from app.qt.connection_bar import CONTROL_COLOURS
 from app.qt.main_window import MainWindow
+from tests.support.fake_client import ControlFakeClient, FakeClient
 
 pytestmark = pytest.mark.gui
 

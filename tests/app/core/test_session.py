@@ -1,22 +1,14 @@
 """Session against the fake client: state machine, worker queue, gains, reconnect."""
 
-import importlib.util
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
 from app.core.gains import GainState
 from app.core.session import Session, link_budget
 from protocol.types import Gain, GainKey
-
-_spec = importlib.util.spec_from_file_location(
-    "kardan_fake_client", Path(__file__).parents[1] / "test_app_qt" / "fake_client.py")
-fake_client = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(fake_client)
-FakeClient = fake_client.FakeClient
-FakeOpener = fake_client.FakeOpener
+from tests.support.fake_client import FakeOpener
 
 KEY = GainKey("POS", "PITCH", "P")
 

@@ -5,7 +5,6 @@ import os
 
 import numpy as np
 import pytest
-from fake_client import FakeClient, FakeOpener
 from PySide6.QtCore import Qt
 
 from app.core.gains import GainState
@@ -13,6 +12,7 @@ from app.core.session import Session
 from app.core.settings import Settings
 from app.qt.main_window import MainWindow
 from protocol.types import TERMS, Gain, GainKey
+from tests.support.fake_client import FakeClient, FakeOpener
 
 pytestmark = pytest.mark.gui
 KEY = GainKey("POS", "PITCH", "P")
@@ -91,7 +91,6 @@ def test_lost_link_is_shown_and_reconnects(qtbot):
 # -- end to end on the simulated gimbal ----------------------------------------------------
 @pytest.fixture
 def sim_window(qtbot):
-    pytest.importorskip("app.core.links")
     session = Session("sim", telemetry_hz=100, speed=4.0)
     w = MainWindow(session, Settings(), redraw_ms=50)
     qtbot.addWidget(w)

@@ -14,6 +14,7 @@ from protocol.links import open_serial_transport
 from protocol.types import Gain, GainKey
 from protocol.uart.codec import encode_frame
 from protocol.uart.framing import FrameDecoder
+from tests.support.paths import REPO_ROOT
 
 pytestmark = pytest.mark.slow
 
@@ -21,8 +22,7 @@ pytestmark = pytest.mark.slow
 def start_sim(*args):
     """Start ``kardan sim`` and return (process, the link path from its first stdout line)."""
     proc = subprocess.Popen([sys.executable, "-m", "app", "sim", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, cwd=os.path.dirname(os.path.dirname(os.path.dirname(
-                                os.path.abspath(__file__)))))
+                            stderr=subprocess.PIPE, cwd=REPO_ROOT)
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)
     line = b""

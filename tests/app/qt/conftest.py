@@ -1,9 +1,9 @@
 """Fixtures of the Qt tests: isolated settings, sessions on the fake client."""
 
 import pytest
-from fake_client import FakeOpener
 
 from app.core.session import Session
+from tests.support.fake_client import FakeOpener
 
 
 @pytest.fixture(autouse=True)

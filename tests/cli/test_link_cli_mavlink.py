@@ -4,14 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from app.cli import link_cmd, main
+from app.cli import link_cmd
 from protocol.types import DeviceInfo, TelemetrySample
-
-
-def run(capsys, *argv):
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
+from tests.support.cli import run
 
 
 class ScriptedClient:

@@ -11,6 +11,7 @@ from app.core import experiments as ex
 from protocol.client import GimbalClient
 from protocol.errors import Unsupported
 from protocol.types import DeviceInfo, Gain, ReferenceSample, TelemetrySample
+from tests.support.paths import REPO_ROOT
 
 DT = 0.01
 
@@ -218,7 +219,7 @@ def test_limits_semantics():
 def seed_run():
     from app.core.links import open_client
 
-    _meta, specs = ex.load_test_file(ex.Path(__file__).resolve().parents[2] / "assets/tests/seed.toml")
+    _meta, specs = ex.load_test_file(REPO_ROOT / "assets/tests/seed.toml")
 
     def run():
         client = open_client("sim", seed=0, record=False)

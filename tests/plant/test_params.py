@@ -3,14 +3,14 @@
 import subprocess
 import sys
 import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from plant.params import ParamsError, load_params, params_from_dict
+from tests.support.paths import REPO_ROOT
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = REPO_ROOT
 SHARED = ROOT.parent / "shared" / "seed" / "proposed-params.toml"
 
 

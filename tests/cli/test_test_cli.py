@@ -12,21 +12,17 @@ from pathlib import Path
 
 import pytest
 
-from app.cli import main
 from app.core import recording as rec
+from tests.support.cli import run
+from tests.support.paths import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = REPO_ROOT
 
 
 @pytest.fixture(autouse=True)
 def _data_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("KARDAN_DATA_DIR", str(tmp_path / "data"))
 
-
-def run(capsys, *argv):
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_step_json_is_one_object_and_writes_session_metrics_and_plot(capsys, tmp_path):

@@ -1,11 +1,9 @@
-"""Fixtures for the MAVLink tests: free loopback ports, a lock-step server, a live gimbal."""
+"""MAVLink test helpers: free loopback ports, a capturing transport, a lock-step server."""
 
 from __future__ import annotations
 
 import socket
 import threading
-
-import pytest
 
 from protocol.mavlink import codec
 
@@ -74,32 +72,3 @@ class LockStep:
 
     def close(self) -> None:
         self.server.close()
-
-
-@pytest.fixture
-def udp_port() -> int:
-    return free_udp_port()
-
-
-@pytest.fixture
-def lockstep():
-    ls = LockStep()
-    ls.device.advance_ticks(20)  # let the estimator settle a little
-    yield ls
-    ls.close()
-
-
-@pytest.fixture(scope="module")
-def live_gimbal():
-    """A simulated gimbal in real time behind ``udpin:127.0.0.1:<port>``: (port, device, server)."""
-    from plant.device import SimulatedGimbal
-    from plant.mavlink_device import MavlinkGimbalServer
-    from plant.realtime import RealtimeRunner
-
-    port = free_udp_port()
-    device = SimulatedGimbal(seed=2)
-    server = MavlinkGimbalServer(device, f"udpin:127.0.0.1:{port}").start()
-    runner = RealtimeRunner(device).start()
-    yield port, device, server
-    runner.stop()
-    server.close()

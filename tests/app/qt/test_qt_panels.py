@@ -6,7 +6,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from fake_client import FakeClient
 
 from app.core.session import Session
 from app.core.telemetry_store import TelemetryStore
@@ -14,6 +13,7 @@ from app.qt import connection_bar as cb
 from app.qt.bridge import SessionBridge
 from app.qt.connection_bar import ConnectionBar
 from protocol.types import ReferenceSample, TelemetrySample
+from tests.support.fake_client import FakeClient
 
 pytestmark = pytest.mark.gui
 

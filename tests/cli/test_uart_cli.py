@@ -6,17 +6,13 @@ import threading
 
 import pytest
 
-from app.cli import link_cmd, main
+from app.cli import link_cmd
 from protocol.links import pipe_pair
 from protocol.uart import FrameDecoder
 from protocol.uart import messages as m
 from protocol.uart.client import UartClient
-
-
-def run(capsys, *argv):
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
+from tests.support.cli import run
+from tests.support.paths import REPO_ROOT
 
 
 def test_ping_on_sim(capsys):
@@ -148,9 +144,8 @@ def test_monitor_ctrl_c_exits_cleanly():
     import signal
     import subprocess
     import sys
-    from pathlib import Path
 
-    root = Path(__file__).resolve().parents[2]
+    root = REPO_ROOT
     proc = subprocess.Popen(
         [sys.executable, "-m", "app", "monitor", "--refresh", "0.05"], cwd=root, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
