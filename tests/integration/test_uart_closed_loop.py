@@ -110,14 +110,37 @@ def test_stop_zeroes_the_motors_within_one_sample(client):
     assert after[0].motor_permille == (0.0, 0.0, 0.0) or list(after[0].motor_permille) == [0, 0, 0]
 
 
-def test_pitch_base_sine_5hz_is_attenuated(client):
+#: seed Table 3.1, hardware column (K, Ti s), Td = 0; position K = 40 (README, docs/firmware.md).
+#: Set explicitly: this test is about the ATT loop's gyro feedback, not about the factory set.
+TABLE_3_1_HARDWARE = {("YAW", "P"): (1.5, 0.05), ("YAW", "N"): (1.5, 0.05), ("ROLL", "P"): (0.8, 0.05),
+                      ("ROLL", "N"): (0.4, 0.05), ("PITCH", "P"): (0.08, 0.01), ("PITCH", "N"): (0.07, 0.01)}
+
+
+def sine_amplitude(x, freq_hz, ts_s=0.01):
+    """Amplitude of the ``freq_hz`` component of ``x`` (least-squares sine + offset fit)."""
+    t = np.arange(len(x)) * ts_s
+    basis = np.column_stack([np.sin(2 * math.pi * freq_hz * t), np.cos(2 * math.pi * freq_hz * t), np.ones_like(t)])
+    (a, b, _), *_ = np.linalg.lstsq(basis, x, rcond=None)
+    return math.hypot(a, b)
+
+
+# With the gyro feedback the ATT loop attenuates the seed's 10 deg base sines by 10.5 / 18.0 /
+# 31.3 dB (pitch 5 Hz / roll 2 Hz / yaw 1.215 Hz, true camera attitude, seeds 0-11 within
+# 0.1 dB); without it (encoder-only velocity loop) 8.9 / 16.2 / 14.9 dB.
+@pytest.mark.parametrize("axis,index,freq_hz,min_db", [("PITCH", 2, 5.0, 9.8), ("ROLL", 1, 2.0, 17.3),
+                                                       ("YAW", 0, 1.215, 30.0)])
+def test_att_hold_attenuates_base_sines_by_the_gyro_feedback(client, axis, index, freq_hz, min_db):
+    for (ax, d), (k, ti) in TABLE_3_1_HARDWARE.items():
+        client.set_gain(GainKey("VEL", ax, d), Gain(k, ti, 0.0))
+        client.set_gain(GainKey("POS", ax, d), Gain(40.0, 0.0, 0.0))
     client.calibrate()
     client.set_setpoint("ATT", (0.0, 0.0, 0.0))
     client.wait_ticks(100)
-    client.sim_base("PITCH", math.radians(10.0), 5.0)
-    data = run(client, 300, lambda d: np.concatenate([d.sim.camera_attitude_rad(), d.sim.base_attitude_rad()]))
-    tail = data[100:]
-    cam_pitch_err = np.degrees(np.abs(tail[:, 2])).max()
-    base_pitch = np.degrees(np.abs(tail[:, 5])).max()
-    assert base_pitch == pytest.approx(10.0, abs=0.2)
-    assert cam_pitch_err < 0.75 * base_pitch, (cam_pitch_err, base_pitch)
+    client.sim_base(axis, math.radians(10.0), freq_hz)
+    client.wait_ticks(150)  # the base ramps in over one period; let the loop settle
+    data = run(client, 400, lambda d: (d.sim.camera_attitude_rad()[index], d.sim.base_attitude_rad()[index]))
+    base_amp = sine_amplitude(data[:, 1], freq_hz)
+    cam_amp = sine_amplitude(data[:, 0], freq_hz)
+    assert math.degrees(base_amp) == pytest.approx(10.0, abs=0.1)
+    attenuation_db = 20 * math.log10(base_amp / cam_amp)
+    assert attenuation_db > min_db, (axis, attenuation_db)

@@ -6,8 +6,6 @@ import pytest
 
 from plant.device import SimulatedGimbal
 from plant.firmware import (
-    CAL_TICKS,
-    EXPIRY_TICKS,
     Firmware,
     NvStore,
     factory_gains,
@@ -18,6 +16,11 @@ from protocol.errors import CommandRejected
 from protocol.types import Gain, GainKey
 from protocol.uart.codec import encode_frame, encode_frame_unchecked
 from protocol.uart.framing import FrameDecoder
+
+# Expected values from the spec, written here (not imported from the firmware), so a wrong
+# constant in the implementation fails: uart-v1.md, docs/firmware.md and seed Table 3.1.
+EXPIRY_TICKS_SPEC = 50     # JVEL/RATE/DUTY setpoints expire 0.5 s after the last $SP (100 Hz)
+CAL_TICKS_SPEC = 100       # $CAL averages 100 gyro samples (about 1 s), then ACKs
 
 
 @pytest.fixture()
@@ -124,8 +127,10 @@ def test_cal_busy_rules_and_deferred_ack(dev):
     assert ask(dev, "MODE", "JPOS") == [("NAK", ("MODE", "BUSY"))]
     assert ask(dev, "PING") == [("PONG", ("1", "kardan-sim-1.0"))]
     assert ask(dev, "STOP") == [("ACK", ("STOP",))]
-    replies = ask(dev, "PING", ticks=CAL_TICKS)
-    assert replies == [("PONG", ("1", "kardan-sim-1.0")), ("ACK", ("CAL",))]
+    # five ticks have run since $CAL: the ACK comes after the 100th sample, not one earlier
+    assert ask(dev, "PING", ticks=CAL_TICKS_SPEC - 6) == [("PONG", ("1", "kardan-sim-1.0"))]
+    assert dev.firmware.calibrating
+    assert ask(dev, "PING", ticks=1) == [("PONG", ("1", "kardan-sim-1.0")), ("ACK", ("CAL",))]
     assert not dev.firmware.calibrating
     bias = dev.firmware.gyro_bias_rad_s
     assert any(abs(b) > 1e-4 for b in bias)  # the simulated gyros have Table 2.2 biases
@@ -155,7 +160,7 @@ def test_mode_switch_starts_from_the_present_state(dev):
 def test_setpoint_expiry_jvel_and_duty(dev):
     fw = dev.firmware
     fw.set_setpoint("JVEL", (0.5, 0.0, 0.0))
-    dev.advance_ticks(EXPIRY_TICKS - 1)
+    dev.advance_ticks(EXPIRY_TICKS_SPEC - 1)
     assert fw._rate_active and fw.omega_ref_rad_s[0] == pytest.approx(0.5)
     dev.advance_ticks(1)
     assert not fw._rate_active  # expired exactly 0.5 s after the setpoint: hold
@@ -164,7 +169,7 @@ def test_setpoint_expiry_jvel_and_duty(dev):
     assert fw.theta_ref_rad[0] == hold
     assert fw.joint_angles_rad[0] == pytest.approx(hold, abs=0.03)
     fw.set_setpoint("DUTY", (300, 0, 0))
-    dev.advance_ticks(EXPIRY_TICKS - 1)
+    dev.advance_ticks(EXPIRY_TICKS_SPEC - 1)
     assert fw.motor_permille == [300, 0, 0]
     dev.advance_ticks(1)
     assert fw.motor_permille == [0, 0, 0]
@@ -210,10 +215,20 @@ def test_telemetry_at_trate_and_tx_drop_at_low_baud():
         slow.advance_ticks(40)
     slow.uart_write(encode_frame("PING"))
     slow.advance_ticks(20)
-    frames = FrameDecoder().feed(slow.uart_read())
+    slow.uart_write(encode_frame("TRATE", ("0",)))  # let the transmit buffer drain: no pair half-sent
+    slow.advance_ticks(30)
+    host = FrameDecoder()
+    frames = host.feed(slow.uart_read())
     assert slow.firmware.tx_drop >= 10          # 100 Hz does not fit 11.5 kB/s
-    assert ("PONG" in [f.type for f in frames])  # replies are never dropped
-    assert sum(len(f.raw) for f in frames) <= 115200 / 10 * 2.2 + 1  # never above the baud budget
+    assert host.dropped_total == 0 and host.frames == len(frames)  # whole sentences dropped, none torn
+    assert "PONG" in [f.type for f in frames]   # replies are never dropped
+    tr = [(f.type, f.fields[0]) for f in frames if f.type in ("T", "R")]
+    assert len(tr) >= 100
+    assert [t for t, _ in tr] == ["T", "R"] * (len(tr) // 2)  # $T and $R always as a pair...
+    assert all(tr[i][1] == tr[i + 1][1] for i in range(0, len(tr), 2))  # ...of the same tick
+    ticks = [int(tick) for t, tick in tr if t == "T"]
+    assert max(b - a for a, b in zip(ticks, ticks[1:], strict=False)) > 1  # and some pairs were dropped
+    assert sum(len(f.raw) for f in frames) <= 115200 / 10 * slow.t_s + 1  # never above the baud budget
 
 
 def test_gains_save_load_defaults_with_a_file_backed_store(tmp_path):
@@ -235,12 +250,36 @@ def test_gains_save_load_defaults_with_a_file_backed_store(tmp_path):
     assert Firmware(nv_store=NvStore(path)).get_gain(key) == factory_gains()[key]
 
 
+#: seed Table 3.1, hardware column: VEL (K, Ti s) per axis and direction; Td = 0, position K 40
+TABLE_3_1_HARDWARE = {("YAW", "P"): (1.5, 0.05), ("YAW", "N"): (1.5, 0.05), ("ROLL", "P"): (0.8, 0.05),
+                      ("ROLL", "N"): (0.4, 0.05), ("PITCH", "P"): (0.08, 0.01), ("PITCH", "N"): (0.07, 0.01)}
+
+
 def test_factory_gains_are_table_3_1_hardware_with_pos_40():
     g = factory_gains()
-    assert g[GainKey("VEL", "YAW", "N")] == Gain(1.5, 0.05, 0.0)
-    assert g[GainKey("VEL", "ROLL", "N")] == Gain(0.4, 0.05, 0.0)
-    assert g[GainKey("VEL", "PITCH", "P")] == Gain(0.08, 0.01, 0.0)
-    assert all(g[GainKey("POS", a, d)] == Gain(40.0, 0.0, 0.0) for a in ("YAW", "ROLL", "PITCH") for d in "PN")
+    assert len(g) == 12
+    for (axis, d), (k, ti) in TABLE_3_1_HARDWARE.items():
+        assert g[GainKey("VEL", axis, d)] == Gain(k, ti, 0.0), (axis, d)
+        assert g[GainKey("POS", axis, d)] == Gain(40.0, 0.0, 0.0), (axis, d)
+    dev = SimulatedGimbal(seed=0)  # and the device reads them back over the UART
+    for (axis, d), (k, ti) in TABLE_3_1_HARDWARE.items():
+        (reply,) = ask(dev, "GAIN?", "VEL", axis, d)
+        assert [float(x) for x in reply[1][3:]] == [k, ti, 0.0]
+
+
+@pytest.mark.parametrize("term,ok,bad", [(0, ("0", "1000"), ("1000.000001", "-0.000001")),
+                                          (1, ("0", "100"), ("100.000001", "-0.000001")),
+                                          (2, ("0", "10"), ("10.000001", "-0.000001"))])
+def test_gain_ranges_are_the_specs(dev, term, ok, bad):
+    # uart-v1.md: 0 <= K <= 1000, 0 <= Ti <= 100 s, 0 <= Td <= 10 s, both ends included
+    def gain(value):
+        fields = ["1", "0.05", "0"]
+        fields[term] = value
+        return ask(dev, "GAIN", "VEL", "YAW", "P", *fields)
+    for value in ok:
+        assert gain(value) == [("ACK", ("GAIN",))], value
+    for value in bad:
+        assert gain(value) == [("NAK", ("GAIN", "RANGE"))], value
 
 
 def test_same_seed_same_bytes():
@@ -256,15 +295,19 @@ def test_same_seed_same_bytes():
 def test_fixed_point_firmware_runs_the_loop_and_quantises():
     fl, fx = SimulatedGimbal(seed=2), SimulatedGimbal(seed=2, fixed_point=True)
     assert fx.firmware.firmware_id.endswith("-iq24")
+    duty = {}
     for d in (fl, fx):
         d.firmware.set_setpoint("JPOS", (0.4, 0.3, 0.0))
-        d.advance_ticks(200)
+        duty[d] = []
+        for _ in range(200):
+            d.advance_ticks(1)
+            duty[d].append(list(d.firmware.motor_permille))
     assert fx.firmware.joint_angles_rad[0] == pytest.approx(0.4, abs=0.03)
     assert fx.firmware.joint_angles_rad[1] == pytest.approx(0.3, abs=0.03)
     # the encoder angle in IQ24 is an exact multiple of 2^-24
     assert all(float(th * 2**24).is_integer() for th in fx.firmware.joint_angles_rad)
-    assert fl.firmware.motor_permille != fx.firmware.motor_permille or \
-        fl.firmware.joint_angles_rad != fx.firmware.joint_angles_rad
+    # same seed, same commands: only the arithmetic differs, and it shows in most samples
+    assert sum(a != b for a, b in zip(duty[fl], duty[fx], strict=True)) > 100
     assert math.isfinite(fx.firmware.omega_ref_rad_s[0])
 
 

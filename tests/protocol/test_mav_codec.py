@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
 from protocol.mavlink import codec, params
 from protocol.types import GAIN_RANGES, Gain, GainKey, all_gain_keys
@@ -76,7 +77,10 @@ def test_orders_differ_when_rolled():
     # ZXY and ZYX give different triples once roll and pitch are both non-zero
     alpha = (0.2, 0.4, 0.5)
     roll, pitch, yaw = codec.euler321_from_quat(codec.quat_from_alpha(alpha))
-    assert abs(pitch - 0.5) > 1e-3 or abs(roll - 0.4) > 1e-3
+    # independent: scipy's intrinsic Z-X-Y rotation, read back as intrinsic Z-Y-X
+    expected_yaw, expected_pitch, expected_roll = Rotation.from_euler("ZXY", alpha).as_euler("ZYX")
+    assert (roll, pitch, yaw) == pytest.approx((expected_roll, expected_pitch, expected_yaw), abs=1e-12)
+    assert abs(pitch - 0.5) > 0.04 and abs(roll - 0.4) > 0.04  # both differ from the Z-X-Y triple
 
 
 def test_quaternion_sign_and_scale_do_not_matter():
@@ -122,7 +126,9 @@ def test_bad_param_names(name):
 
 def test_param_ranges_follow_gain_ranges():
     spec = params.lookup("vel_yaw_n_td")
-    assert spec is not None and (spec.min_value, spec.max_value) == GAIN_RANGES["Td"]
+    assert spec is not None and (spec.min_value, spec.max_value) == (0.0, 10.0)  # uart-v1.md: 0 <= Td <= 10 s
+    assert GAIN_RANGES == {"K": (0.0, 1000.0), "Ti": (0.0, 100.0), "Td": (0.0, 10.0)}
+    assert [(p.min_value, p.max_value) for p in params.PARAMS[:3]] == [(0.0, 1000.0), (0.0, 100.0), (0.0, 10.0)]
     spec.check(0.0)
     spec.check(10.0)
     for bad in (-0.001, 10.001, float("nan"), float("inf")):

@@ -1,7 +1,10 @@
 """A fake GimbalClient for GUI and session tests: no plant, no protocol, real threads.
 
 A reader thread emits synthetic (seeded) telemetry and reference samples on its own
-thread, like a real client; gains live in a dict and out-of-range values get NAK RANGE.
+thread, like a real client.  Gains live in a :class:`FakeDevice` that keeps what a
+uart-v1 device would: the value as its ``$GAIN`` reply carries it, out-of-range values
+refused with NAK RANGE (or clamped, for a device that clamps), so a test can tell "the
+device's value" from "the value that was sent".
 """
 
 from __future__ import annotations
@@ -27,6 +30,57 @@ from protocol.types import (
 FACTORY = {key: Gain(10.0 if key.loop == "POS" else 1.0, 0.0 if key.loop == "POS" else 0.05, 0.0)
            for key in all_gain_keys()}
 
+#: uart-v1.md "Rules": 0 <= K <= 1000, 0 <= Ti <= 100 s, 0 <= Td <= 10 s (from the spec, not
+#: imported from protocol.types, so a wrong range there is caught)
+SPEC_RANGES = {"K": (0.0, 1000.0), "Ti": (0.0, 100.0), "Td": (0.0, 10.0)}
+
+
+def reply_value(x: float) -> float:
+    """What a device reads back for ``x``: uart-v1 clarification 2, decimal text without
+    exponent with at least 6 significant digits (6 decimals for |x| >= 1)."""
+    if x == 0.0:
+        return 0.0
+    decimals = max(6, 5 - math.floor(math.log10(abs(x))))
+    return float(f"{x:.{decimals}f}")
+
+
+class FakeDevice:
+    """The gain memory of a uart-v1 device: RAM, flash and the factory set.
+
+    ``set_gain`` stores each term as the ``$GAIN`` reply would carry it
+    (:func:`reply_value`), so 33.1234567 reads back as 33.123457.  Out-of-range terms are
+    refused with NAK RANGE and change nothing (the spec's rule); ``clamp=True`` makes a
+    device that clamps them into range instead and ACKs, as some firmwares do.
+    """
+
+    def __init__(self, clamp: bool = False) -> None:
+        self.clamp = clamp
+        self.gains = dict(FACTORY)
+        self.flash = dict(FACTORY)
+
+    def set_gain(self, key: GainKey, gain: Gain) -> None:
+        terms = []
+        for term, value in (("K", gain.K), ("Ti", gain.Ti_s), ("Td", gain.Td_s)):
+            lo, hi = SPEC_RANGES[term]
+            if not (lo <= value <= hi):
+                if not self.clamp:
+                    raise CommandRejected("GAIN", "RANGE", f"{term}={value} outside {lo}..{hi}")
+                value = min(hi, max(lo, value))
+            terms.append(reply_value(value))
+        self.gains[key] = Gain(*terms)
+
+    def get_gain(self, key: GainKey) -> Gain:
+        return self.gains[key]
+
+    def save(self) -> None:
+        self.flash = dict(self.gains)
+
+    def load(self) -> None:
+        self.gains = dict(self.flash)
+
+    def defaults(self) -> None:
+        self.gains = dict(FACTORY)
+
 
 class FakeClient(GimbalClient):
     """Synthetic device.
@@ -40,18 +94,19 @@ class FakeClient(GimbalClient):
         Time every command takes (a slow device).
     seed : int
         Noise seed.
+    clamp : bool
+        The device clamps out-of-range gains instead of refusing them (:class:`FakeDevice`).
     """
 
     protocol_name = "fake"
 
     def __init__(self, rate_hz: float = 100.0, reply_delay_s: float = 0.0, seed: int = 0,
-                 caps: dict | None = None) -> None:
+                 caps: dict | None = None, clamp: bool = False) -> None:
         super().__init__()
+        self.device = FakeDevice(clamp=clamp)
         self.rate_hz = rate_hz
         self.reply_delay_s = reply_delay_s
         self.rng = np.random.default_rng(seed)
-        self.gains = dict(FACTORY)
-        self.flash = dict(FACTORY)
         self.mode = "IDLE"
         self.setpoint: tuple | None = None
         self.commands: list[tuple] = []
@@ -67,6 +122,15 @@ class FakeClient(GimbalClient):
         if rate_hz > 0:
             self._thread = threading.Thread(target=self._run, daemon=True, name="fake-reader")
             self._thread.start()
+
+    @property
+    def gains(self) -> dict[GainKey, Gain]:
+        """What the device holds in RAM (its read-back values)."""
+        return self.device.gains
+
+    @property
+    def flash(self) -> dict[GainKey, Gain]:
+        return self.device.flash
 
     # -- synthetic telemetry ---------------------------------------------------------
     def emit_ticks(self, n: int) -> None:
@@ -143,27 +207,23 @@ class FakeClient(GimbalClient):
 
     def get_gain(self, key: GainKey) -> Gain:
         self._command("GAIN?", key)
-        return self.gains[key]
+        return self.device.get_gain(key)
 
     def set_gain(self, key: GainKey, gain: Gain) -> None:
         self._command("GAIN", key, gain)
-        try:
-            gain.check()
-        except ValueError as exc:
-            raise CommandRejected("GAIN", "RANGE", str(exc)) from None
-        self.gains[key] = gain
+        self.device.set_gain(key, gain)
 
     def save_gains(self) -> None:
         self._command("SAVE")
-        self.flash = dict(self.gains)
+        self.device.save()
 
     def load_gains(self) -> None:
         self._command("LOAD")
-        self.gains = dict(self.flash)
+        self.device.load()
 
     def default_gains(self) -> None:
         self._command("DEFAULTS")
-        self.gains = dict(FACTORY)
+        self.device.defaults()
 
     def set_telemetry_rate(self, hz: int) -> None:
         self._command("TRATE", hz)

@@ -75,6 +75,25 @@ def test_gain_edit_confirmed_by_read_back_and_rejected_keeps_old(events):
         s.close()
 
 
+def test_confirmed_is_the_value_the_device_reads_back_not_the_one_sent(events):
+    s, clients = make(events)
+    try:
+        s.connect()
+        assert s.wait_idle()
+        s.set_gain(KEY, Gain(33.1234567, 0.0123456789, 0.0))  # more digits than a $GAIN reply carries
+        assert s.wait_idle()
+        entry = s.gains.entry(KEY)
+        assert entry.state is GainState.CONFIRMED
+        assert entry.confirmed == Gain(33.123457, 0.0123457, 0.0) == clients[0].gains[KEY]
+        clients[0].device.clamp = True  # a device that clamps instead of refusing
+        s.set_gain(KEY, Gain(5000.0, 500.0, 0.0))
+        assert s.wait_idle()
+        entry = s.gains.entry(KEY)
+        assert entry.state is GainState.CONFIRMED and entry.confirmed == Gain(1000.0, 100.0, 0.0)
+    finally:
+        s.close()
+
+
 def test_calls_never_block_the_caller_on_a_slow_device(events):
     s, clients = make(events, reply_delay_s=0.05)
     try:

@@ -49,6 +49,18 @@ def test_rejected_value_shows_reason_and_old_value_stays(qtbot, panel):
     assert session.fake.gains[KEY].Ti_s == 0.0
 
 
+def test_cell_shows_the_devices_value_not_the_typed_one(qtbot, panel):
+    session, p = panel
+    session.fake.device.clamp = True  # this device clamps out-of-range gains instead of NAKing
+    type_into(p, KEY, "Ti", "500")
+    qtbot.waitUntil(lambda: p.cell_state(KEY) is GainState.CONFIRMED and p.cell_text(KEY, "Ti") == "100 •",
+                    timeout=3000)
+    assert session.gains.entry(KEY).confirmed == Gain(10.0, 100.0, 0.0) == session.fake.gains[KEY]
+    type_into(p, KEY, "K", "25.1234567")  # the device keeps what its $GAIN reply carries
+    qtbot.waitUntil(lambda: session.gains.entry(KEY).confirmed.K == 25.123457, timeout=3000)
+    qtbot.waitUntil(lambda: p.cell_text(KEY, "K") == "25.1235 •", timeout=3000)
+
+
 def test_not_a_number_is_a_message_and_nothing_is_sent(qtbot, panel):
     session, p = panel
     sent_before = len(session.fake.commands)
