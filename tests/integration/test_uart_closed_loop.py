@@ -125,7 +125,7 @@ def sine_amplitude(x, freq_hz, ts_s=0.01):
 
 
 # With the gyro feedback the ATT loop attenuates the seed's 10 deg base sines by 10.5 / 18.0 /
-# 31.3 dB (pitch 5 Hz / roll 2 Hz / yaw 1.215 Hz, true camera attitude, seeds 0-11 within
+# 31.3 dB (pitch 5 Hz / roll 2 Hz / yaw 1.215 Hz, true camera attitude, seeds 0, 3, 7, 11 within
 # 0.1 dB); without it (encoder-only velocity loop) 8.9 / 16.2 / 14.9 dB.
 @pytest.mark.parametrize("axis,index,freq_hz,min_db", [("PITCH", 2, 5.0, 9.8), ("ROLL", 1, 2.0, 17.3),
                                                        ("YAW", 0, 1.215, 30.0)])
