@@ -10,9 +10,10 @@
 * G from (2.53) with the sign of the corrected (2.50): G_i = -sum_{r>=i} m_r gbar^T dT_r/dtheta_i rbar_r.
 
 This is the numpy *reference* (clear, slow).  :func:`rnea` is an independent Newton-Euler
-formulation used to cross-check it; ``plant.fastmodel`` holds the compiled kernels the
-simulator runs.  Vectors ordered (yaw, roll, pitch); SI units; ``g_base`` is the gravity
-acceleration vector in frame 0 (z down: (0, 0, +9.81) with a level base).
+formulation used to cross-check it; :func:`end_stop_torque` is the mechanical end stops;
+``plant.fastmodel`` holds the compiled kernels the simulator runs.  Vectors ordered (yaw,
+roll, pitch); SI units; ``g_base`` is the gravity acceleration vector in frame 0 (z down:
+(0, 0, +9.81) with a level base).
 """
 
 from __future__ import annotations
@@ -116,6 +117,22 @@ def gravity_vector(params, theta, g_base) -> np.ndarray:
             rbar = np.append(body.com, 1.0)
             g[i] -= body.mass_kg * gbar @ d_t[r][i] @ rbar
     return g
+
+
+def end_stop_torque(params, theta, omega) -> np.ndarray:
+    """Torque (3,), N m, of the mechanical end stops: a spring-damper beyond a stop that only pushes.
+
+    Beyond ``max_rad``: -max(0, k (theta - max) + c omega); below ``min_rad``: max(0, k (min - theta) - c omega).
+    """
+    tau = np.zeros(3)
+    for i, stop in enumerate(params.end_stops):
+        th, om = float(theta[i]), float(omega[i])
+        k, c = stop.stiffness_nm_rad, stop.damping_nm_s_rad
+        if th > stop.max_rad:
+            tau[i] = -max(0.0, k * (th - stop.max_rad) + c * om)
+        elif th < stop.min_rad:
+            tau[i] = max(0.0, k * (stop.min_rad - th) - c * om)
+    return tau
 
 
 def forward_dynamics(params, theta, omega, tau, g_base) -> np.ndarray:

@@ -36,6 +36,10 @@ from __future__ import annotations
 import math
 
 from plant import iq24
+from plant.kinematics import ik_zxy, rot_zxy
+
+__all__ = ["AttitudeEstimator", "EncoderChannel", "ik_zxy", "jinv_apply", "joint_target_from_attitude", "matmul",
+           "rot_zxy", "transpose", "wrap"]
 
 TWO_PI = 2.0 * math.pi
 GATE_COUNTS = 1
@@ -51,16 +55,6 @@ def wrap(a: float) -> float:
 
 
 # -- scalar kinematics (fast twins of plant.kinematics, tested equal) --------------------------
-def rot_zxy(a: float, b: float, c: float) -> tuple[float, ...]:
-    """Rz(a) Rx(b) Ry(c) as a row-major 9-tuple (0R3 of (2.22), gR3 of (2.24))."""
-    ca, sa, cb, sb, cc, sc = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(c), math.sin(c)
-    return (
-        ca * cc - sa * sb * sc, -sa * cb, ca * sc + sa * sb * cc,
-        sa * cc + ca * sb * sc, ca * cb, sa * sc - ca * sb * cc,
-        -cb * sc, sb, cb * cc,
-    )
-
-
 def matmul(m: tuple[float, ...], n: tuple[float, ...]) -> tuple[float, ...]:
     """Product of two row-major 3x3 9-tuples."""
     m0, m1, m2, m3, m4, m5, m6, m7, m8 = m
@@ -75,13 +69,6 @@ def matmul(m: tuple[float, ...], n: tuple[float, ...]) -> tuple[float, ...]:
 def transpose(m: tuple[float, ...]) -> tuple[float, ...]:
     """Transpose of a row-major 3x3 9-tuple."""
     return (m[0], m[3], m[6], m[1], m[4], m[7], m[2], m[5], m[8])
-
-
-def ik_zxy(r: tuple[float, ...]) -> tuple[float, float, float]:
-    """(2.30) with the (2.29) fix: yaw, roll, pitch of a row-major rotation 9-tuple."""
-    s2 = r[7]
-    s2 = 1.0 if s2 > 1.0 else -1.0 if s2 < -1.0 else s2
-    return math.atan2(-r[1], r[4]), math.asin(s2), math.atan2(-r[6], r[8])
 
 
 def joint_target_from_attitude(theta, alpha, alpha_des, r_des=None) -> tuple[float, float, float]:

@@ -2,9 +2,9 @@
 
 The simulator's hot loop lives here: rigid-body dynamics (D from body Jacobians, H + G and
 base-motion terms from a Newton-Euler pass), quasi-static DC motors through the gears,
-direction-dependent Coulomb + viscous friction with coupled stiction, fixed-step RK4, and
-the sensor model.  The numpy reference in :mod:`plant.dynamics` is the specification; the
-tests check that these kernels agree with it to round-off.
+direction-dependent Coulomb + viscous friction with coupled stiction, mechanical end stops,
+fixed-step RK4, and the sensor model.  The numpy reference in :mod:`plant.dynamics` is the
+specification; the tests check that these kernels agree with it to round-off.
 
 Everything is scalar or works in preallocated buffers: a numpy call per step costs more than
 the whole step (TOOLCHAIN.md: plain numpy ~1x real time, numba several hundred x).
@@ -17,6 +17,7 @@ Parameter vector ``P`` (float64), built by :func:`pack_params`:
   59-63 Kt, Ke, R, L, gear efficiency
   64-66 gear ratios
   67    V_batt
+  68-79 end stops per axis: min_rad, max_rad, stiffness (N m/rad), damping (N m s/rad)
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import math
 import numpy as np
 from numba import njit
 
-N_PARAMS = 68
+N_PARAMS = 80
 
 # State vector ``S`` (float64):
 S_THETA = 0      # 0-2 joint angles (rad)
@@ -43,8 +44,7 @@ S_HIST_N = 34    # how many history entries are valid (0..3)
 S_KINEMATIC = 35  # 1.0: base motion kinematic only (seed imusim): no inertial coupling
 S_GRAVITY = 36   # gravity magnitude (m/s^2)
 S_STUCK = 37     # 37-39 1.0 where a joint is held by stiction
-S_MOTOR_TAU = 40  # 40-42 motor torque at the joint during the last step (N m)
-N_STATE = 43
+N_STATE = 40
 
 WORK_ROWS = 30  # rows of the (WORK_ROWS, 3) scratch buffer the kernels share (see dyn_terms)
 
@@ -65,6 +65,8 @@ def pack_params(params) -> np.ndarray:
     p[59:64] = [m.Kt, m.Ke, m.R, m.L, m.gear_efficiency]
     p[64:67] = m.gear_ratio
     p[67] = params.V_batt
+    for a, stop in enumerate(params.end_stops):
+        p[68 + 4 * a:72 + 4 * a] = [stop.min_rad, stop.max_rad, stop.stiffness_nm_rad, stop.damping_nm_s_rad]
     return p
 
 
@@ -333,6 +335,26 @@ def _motor_torque(P, S, om, k):
     return P[59] * a * P[63] * i
 
 
+@njit(cache=True, fastmath=True, inline="always")
+def _stop_torque(P, th, om, k):
+    """End-stop contact torque on joint k: spring + damper beyond a stop, never pulling (0 inside)."""
+    lo, hi, stiff = P[68 + 4 * k], P[69 + 4 * k], P[70 + 4 * k]
+    x = th[k]
+    if x > hi:
+        push = stiff * (x - hi) + P[71 + 4 * k] * om[k]
+        return -push if push > 0.0 else 0.0
+    if x < lo:
+        push = stiff * (lo - x) - P[71 + 4 * k] * om[k]
+        return push if push > 0.0 else 0.0
+    return 0.0
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _joint_torque(P, S, th, om, k):
+    """Applied torque on joint k besides friction: motor plus end stop."""
+    return _motor_torque(P, S, om, k) + _stop_torque(P, th, om, k)
+
+
 @njit(cache=True, fastmath=True)
 def _accel(P, S, th, om, t, free, fsign, out, D, h, W, R, O, IW, rhs, friction_on):
     """omega_dot for the free joints (stuck ones 0) at (th, om, t); friction sign fixed per step."""
@@ -342,7 +364,7 @@ def _accel(P, S, th, om, t, free, fsign, out, D, h, W, R, O, IW, rhs, friction_o
     else:
         dyn_terms(P, th, om, b[3], b[4], b[5], b[6], b[7], b[8], b[9], b[10], b[11], D, h, W, R, O, IW)
     for k in range(3):
-        tau = _motor_torque(P, S, om, k) - h[k]
+        tau = _joint_torque(P, S, th, om, k) - h[k]
         if friction_on and free[k]:
             s = fsign[k]
             if s > 0:
@@ -383,7 +405,7 @@ def _stiction(P, S, th, om, t, free, fsign, D, h, W, R, O, IW, rhs):
             if free[k]:
                 continue
             # torque the joint would need from friction to stay at rest
-            need = h[k] - _motor_torque(P, S, om, k)
+            need = h[k] - _joint_torque(P, S, th, om, k)
             for j in range(3):
                 need += D[k, j] * acc[j]
             drive = -need  # what pushes the joint, friction aside
@@ -474,7 +496,6 @@ def simulate(P, S, n, dt, friction_on):
             # every joint held by stiction: nothing moves this step
             for k in range(3):
                 S[S_OMEGA + k] = 0.0
-                S[S_MOTOR_TAU + k] = _motor_torque(P, S, om, k)
             S[S_T] = t + dt
             _finish_base_stop(S, t + dt)
             _push_imu_history(P, S, th, t + dt, pos, R, O)
@@ -512,7 +533,6 @@ def simulate(P, S, n, dt, friction_on):
                 new_th = th[k]
             S[S_THETA + k] = new_th
             S[S_OMEGA + k] = new_om
-            S[S_MOTOR_TAU + k] = _motor_torque(P, S, om, k)
         S[S_T] = t + dt
         _finish_base_stop(S, t + dt)
         for k in range(3):

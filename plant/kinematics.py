@@ -67,24 +67,60 @@ def joint_pivots(params, theta) -> np.ndarray:
     return np.array([[0.0, 0.0, 0.0], t01[:3, 3], t02[:3, 3]])
 
 
+# -- the Z-X-Y rotation (the joint chain's order and the attitude's Euler order) --------------
+def _zxy_entries(ca, sa, cb, sb, cc, sc) -> tuple:
+    """The nine entries (row-major) of Rz(a) Rx(b) Ry(c) from the cosines and sines; floats or arrays."""
+    return (
+        ca * cc - sa * sb * sc, -sa * cb, ca * sc + sa * sb * cc,
+        sa * cc + ca * sb * sc, ca * cb, sa * sc - ca * sb * cc,
+        -cb * sc, sb, cb * cc,
+    )
+
+
+def rot_zxy(a: float, b: float, c: float) -> tuple[float, ...]:
+    """Rz(a) Rx(b) Ry(c) as a row-major 9-tuple of floats (the firmware's scalar form, no numpy)."""
+    return _zxy_entries(math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(c), math.sin(c))
+
+
+def ik_zxy(r: tuple[float, ...]) -> tuple[float, float, float]:
+    """Inverse of :func:`rot_zxy` on a row-major 9-tuple: (2.30) with the (2.29) fix."""
+    s2 = r[7]
+    s2 = 1.0 if s2 > 1.0 else -1.0 if s2 < -1.0 else s2
+    return math.atan2(-r[1], r[4]), math.asin(s2), math.atan2(-r[6], r[8])
+
+
+def rotation_zxy(angles_rad) -> np.ndarray:
+    """``Rz(a1) Rx(a2) Ry(a3)`` for (yaw, roll, pitch) of shape (..., 3) -> (..., 3, 3).
+
+    This is both 0R3(theta) (2.22) and gR3(alpha) (2.24): the gimbal's joint order is the
+    attitude's Euler order.
+    """
+    a = np.asarray(angles_rad, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    m = np.stack(np.broadcast_arrays(*_zxy_entries(c[..., 0], s[..., 0], c[..., 1], s[..., 1], c[..., 2], s[..., 2])),
+                 -1)
+    return m.reshape(a.shape[:-1] + (3, 3))
+
+
 def camera_rotation(theta) -> np.ndarray:
     """0R3 = Rz(theta1) Rx(theta2) Ry(theta3) (2.22)."""
-    return rot_z(theta[0]) @ rot_x(theta[1]) @ rot_y(theta[2])
+    return rotation_zxy(theta)
 
 
 def attitude_rotation(alpha) -> np.ndarray:
     """gR3 = Rz(alpha1) Rx(alpha2) Ry(alpha3) (2.24): yaw, roll, pitch of a frame w.r.t. ground."""
-    return rot_z(alpha[0]) @ rot_x(alpha[1]) @ rot_y(alpha[2])
+    return rotation_zxy(alpha)
 
 
-def euler_zxy_from_rotation(r: np.ndarray) -> np.ndarray:
-    """Inverse of Rz Rx Ry (2.30): (yaw, roll, pitch).  Valid for cos(roll) > 0.
+def euler_zxy_from_rotation(r) -> np.ndarray:
+    """Inverse of :func:`rotation_zxy` (2.30): (yaw, roll, pitch), shape (..., 3, 3) -> (..., 3).
 
     theta1 = atan2(-r12, r22), theta2 = asin(r32), theta3 = atan2(-r31, r33)
-    (with the (2.29) fix: the (3,3) entry is r33).
+    (with the (2.29) fix: the (3,3) entry is r33).  Valid for cos(roll) > 0.
     """
-    s2 = min(1.0, max(-1.0, float(r[2, 1])))
-    return np.array([math.atan2(-r[0, 1], r[1, 1]), math.asin(s2), math.atan2(-r[2, 0], r[2, 2])])
+    r = np.asarray(r, dtype=float)
+    return np.stack([np.arctan2(-r[..., 0, 1], r[..., 1, 1]), np.arcsin(np.clip(r[..., 2, 1], -1.0, 1.0)),
+                     np.arctan2(-r[..., 2, 0], r[..., 2, 2])], -1)
 
 
 def inverse_kinematics(r03: np.ndarray) -> np.ndarray:
@@ -102,9 +138,16 @@ def joint_target_from_attitude(theta, alpha, alpha_des) -> np.ndarray:
     return inverse_kinematics(camera_rotation(theta) @ r_err)
 
 
-def base_attitude(theta, alpha) -> np.ndarray:
-    """Platform (body 0) attitude w.r.t. ground from camera attitude and joints: gR0 = gR3 0R3^T."""
-    return euler_zxy_from_rotation(attitude_rotation(alpha) @ camera_rotation(theta).T)
+def base_attitude_from_imu(attitude_rad, theta_rad) -> np.ndarray:
+    """Base (body 0) attitude from the camera attitude and the joints: gR0 = gR3(alpha) 0R3(theta)^T.
+
+    The camera's attitude in the ground frame times the inverse of the joint chain gives the
+    platform's, so hardware needs no second IMU.  ``attitude_rad`` and ``theta_rad`` are
+    (yaw, roll, pitch) of shape (3,) or (n, 3); the result has the same shape, in rad.
+    """
+    g_r3 = rotation_zxy(attitude_rad)
+    o_r3 = rotation_zxy(theta_rad)
+    return euler_zxy_from_rotation(g_r3 @ np.swapaxes(o_r3, -1, -2))
 
 
 def camera_jacobian(theta) -> np.ndarray:

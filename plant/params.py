@@ -1,9 +1,20 @@
 """Physical and firmware parameters of the simulated gimbal, loaded from TOML.
 
-The schema is exactly that of ``shared/seed/proposed-params.toml`` (same tables and keys), so
-a tool that reads one reads the other.  Every key is required and checked; a bad file raises
-:class:`ParamsError` naming the file, the key and the reason.  SI units throughout; frames as
-seed (2.14)/(2.17)/(2.20) with z pointing down (ERRATA section 1).
+The schema is that of ``shared/seed/proposed-params.toml`` (same tables and keys) plus one
+optional Kardan table, ``[end_stops.<axis>]``, so a tool that reads the shared file reads
+ours.  Every other key is required and checked; a bad file raises :class:`ParamsError` naming
+the file, the key and the reason.  SI units throughout; frames as seed (2.14)/(2.17)/(2.20)
+with z pointing down (ERRATA section 1).
+
+Mechanical end stops (``[end_stops.yaw]``, ``.roll``, ``.pitch``; the seed has none): a stiff,
+damped, one-sided contact at ``min_rad`` / ``max_rad``, a little beyond the power-up software
+limits of uart-v1.md, so open-loop (DUTY) drive stops against metal as on hardware.  Keys:
+``min_rad``, ``max_rad`` (min < 0 < max), ``stiffness_nm_rad`` (>= 0; 0 = no stop on that
+axis) and ``damping_nm_s_rad`` (>= 0).  An axis table left out takes :data:`DEFAULT_END_STOPS`:
+the software limit widened by :data:`END_STOP_MARGIN_RAD` (0.03 rad, 1.7 deg), 500 N m/rad and
+1.0 N m s/rad (a full-duty pitch drive, 0.85 N m at stall, hits it at ~8 rad/s, goes 0.3 deg in
+and rests pressed 0.1 deg in).  The contact only pushes:
+``tau = -min(0, k (theta - max) + c omega)`` beyond ``max_rad`` and the mirror below ``min_rad``.
 """
 
 from __future__ import annotations
@@ -16,12 +27,35 @@ from typing import Any
 
 import numpy as np
 
+from protocol.types import DEFAULT_JOINT_LIMITS_RAD
+
 ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
 DEFAULT_PARAMS_PATH = ASSETS_DIR / "gimbal.toml"
 SEED_FAITHFUL_PARAMS_PATH = ASSETS_DIR / "gimbal-seed-faithful.toml"
 PRESETS: dict[str, Path] = {"physical": DEFAULT_PARAMS_PATH, "seed-faithful": SEED_FAITHFUL_PARAMS_PATH}
 
 AXIS_NAMES = ("yaw", "roll", "pitch")
+
+
+@dataclass(frozen=True)
+class EndStop:
+    """A joint's mechanical end stops: contact at min_rad / max_rad, stiffness and damping of the contact."""
+
+    min_rad: float
+    max_rad: float
+    stiffness_nm_rad: float
+    damping_nm_s_rad: float
+
+
+#: How far beyond the software joint limits the mechanical stops sit by default.
+END_STOP_MARGIN_RAD = 0.03
+END_STOP_STIFFNESS_NM_RAD = 500.0
+END_STOP_DAMPING_NM_S_RAD = 1.0
+DEFAULT_END_STOPS: tuple[EndStop, EndStop, EndStop] = tuple(  # type: ignore[assignment]
+    EndStop(round(lo - END_STOP_MARGIN_RAD, 9), round(hi + END_STOP_MARGIN_RAD, 9),
+            END_STOP_STIFFNESS_NM_RAD, END_STOP_DAMPING_NM_S_RAD)
+    for lo, hi in (DEFAULT_JOINT_LIMITS_RAD[a.upper()] for a in AXIS_NAMES)
+)
 
 
 class ParamsError(ValueError):
@@ -129,6 +163,7 @@ class GimbalParams:
     tests: dict[str, Any] = field(default_factory=dict)
     source: str = "<built-in>"
     payload: dict[str, Any] | None = None
+    end_stops: tuple[EndStop, EndStop, EndStop] = DEFAULT_END_STOPS  # yaw, roll, pitch
 
     def with_payload(
         self,
@@ -147,7 +182,7 @@ class GimbalParams:
         """
         if not (math.isfinite(mass_kg) and mass_kg >= 0.0):
             raise ParamsError(self.source, "payload.mass", f"must be >= 0 kg, got {mass_kg}")
-        base = self if self.payload is None else self._without_payload()
+        base = self.without_payload()
         if mass_kg == 0.0:
             return base
         cp = np.asarray(com_m, dtype=float).reshape(3)
@@ -171,8 +206,10 @@ class GimbalParams:
                    "body3_without": b3}
         return replace(base, bodies=(base.bodies[0], base.bodies[1], new_b3), payload=payload)
 
-    def _without_payload(self) -> GimbalParams:
-        assert self.payload is not None
+    def without_payload(self) -> GimbalParams:
+        """The parameters without the payload :meth:`with_payload` added (``self`` when there is none)."""
+        if self.payload is None:
+            return self
         return replace(self, bodies=(self.bodies[0], self.bodies[1], self.payload["body3_without"]),
                        payload=None)
 
@@ -303,6 +340,27 @@ def _gain_table(r: _Reader, dotted: str) -> dict[str, tuple[float, float]]:
     return out
 
 
+def _end_stops(r: _Reader) -> tuple[EndStop, EndStop, EndStop]:
+    """``[end_stops.<axis>]`` tables; an axis left out takes its entry of :data:`DEFAULT_END_STOPS`."""
+    present = r.doc.get("end_stops")
+    if present is None:
+        return DEFAULT_END_STOPS
+    if not isinstance(present, dict):
+        raise ParamsError(r.path, "end_stops", "must be a table")
+    out = []
+    for i, ax in enumerate(AXIS_NAMES):
+        t = f"end_stops.{ax}"
+        if ax not in present:
+            out.append(DEFAULT_END_STOPS[i])
+            continue
+        lo = r.num(f"{t}.min_rad", -100.0, 0.0)
+        hi = r.num(f"{t}.max_rad", 0.0, 100.0)
+        if not lo < 0.0 < hi:
+            raise ParamsError(r.path, t, f"needs min_rad < 0 < max_rad, got {lo}..{hi}")
+        out.append(EndStop(lo, hi, r.num(f"{t}.stiffness_nm_rad", 0.0, 1e6), r.num(f"{t}.damping_nm_s_rad", 0.0, 1e4)))
+    return tuple(out)  # type: ignore[return-value]
+
+
 def params_from_dict(doc: dict[str, Any], source: str | Path = "<dict>") -> GimbalParams:
     """Validate a parsed parameter document and build :class:`GimbalParams`."""
     r = _Reader(source, doc)
@@ -372,7 +430,10 @@ def params_from_dict(doc: dict[str, Any], source: str | Path = "<dict>") -> Gimb
     if not isinstance(steps, dict) or set(steps) != set(AXIS_NAMES):
         raise ParamsError(source, "tests.step_voltage", "must map yaw, roll, pitch to [from_V, to_V]")
 
-    r.check_unknown([
+    end_stops = _end_stops(r)
+    stop_tables = ["end_stops", *(f"end_stops.{ax}" for ax in AXIS_NAMES if ax in doc["end_stops"])] \
+        if "end_stops" in doc else []
+    r.check_unknown([*stop_tables,
         "meta", "geometry", "body1", "body2", "body3", "friction.yaw", "friction.roll", "friction.pitch",
         "armature", "motor.common", "motor.yaw", "motor.roll", "motor.pitch", "supply", "control",
         "sensors", "tests",
@@ -380,7 +441,7 @@ def params_from_dict(doc: dict[str, Any], source: str | Path = "<dict>") -> Gimb
     return GimbalParams(
         name=name, gravity_default_base=gravity, bodies=tuple(bodies), friction=friction,  # type: ignore[arg-type]
         armature_kg_m2=armature, motor=motor, V_batt=v_batt, control=control, sensors=sensors,
-        tests=dict(tests), source=str(source), **geom,
+        tests=dict(tests), source=str(source), end_stops=end_stops, **geom,
     )
 
 
@@ -402,6 +463,8 @@ def load_params(path: str | Path | None = None) -> GimbalParams:
         raise ParamsError(path, "-", "file not found") from None
     except OSError as exc:
         raise ParamsError(path, "-", f"cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ParamsError(path, "-", f"not UTF-8 text (a binary or UTF-16 file?), byte {exc.start}") from None
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

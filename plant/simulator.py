@@ -134,6 +134,8 @@ class Simulator:
         Whether base motion drives the bodies (default) or only the sensors and gravity.
     motors : bool
         False leaves the motor terminals open: no torque and no back-EMF braking (energy checks).
+    end_stops : bool
+        The mechanical end stops of ``params.end_stops`` (default) or free joints (energy checks).
     """
 
     def __init__(
@@ -147,6 +149,7 @@ class Simulator:
         base_coupling: str = "inertial",
         gravity_m_s2: float = GRAVITY_M_S2,
         motors: bool = True,
+        end_stops: bool = True,
     ) -> None:
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
@@ -156,6 +159,7 @@ class Simulator:
         self.dt_s = float(dt_s)
         self.friction = bool(friction)
         self.motors = bool(motors)
+        self.end_stops = bool(end_stops)
         self._P = self._pack(self.params)
         self._S = np.zeros(fm.N_STATE)
         self._S[fm.S_KINEMATIC] = 1.0 if base_coupling == "kinematic" else 0.0
@@ -172,6 +176,9 @@ class Simulator:
         p = fm.pack_params(params)
         if not self.motors:
             p[59] = 0.0  # Kt = 0: an open circuit carries no current
+        if not self.end_stops:
+            p[70:80:4] = 0.0  # zero contact stiffness and damping: free joints
+            p[71:80:4] = 0.0
         return p
 
     # -- state ------------------------------------------------------------------------
@@ -198,11 +205,6 @@ class Simulator:
     @property
     def duty_permille(self) -> np.ndarray:
         return self._S[fm.S_DUTY:fm.S_DUTY + 3].copy()
-
-    @property
-    def motor_torque_nm(self) -> np.ndarray:
-        """Joint-side motor torque during the last step."""
-        return self._S[fm.S_MOTOR_TAU:fm.S_MOTOR_TAU + 3].copy()
 
     @property
     def stuck(self) -> np.ndarray:

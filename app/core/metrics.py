@@ -26,6 +26,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+# the Z-X-Y rotation lives once, in plant.kinematics; re-exported here for the analyses
+from plant.kinematics import base_attitude_from_imu, rotation_zxy
+from plant.kinematics import euler_zxy_from_rotation as euler_zxy_from_matrix
+
 __all__ = [
     "SineFit",
     "StabiliseMetrics",
@@ -256,62 +260,3 @@ def stabilise_metrics(
         attenuation_db=float(att),
         phase_rad=_wrap_pi(fc.phase_rad - fb.phase_rad),
     )
-
-
-# -- rotations (vectorised over samples) ---------------------------------------------------
-def _rz(a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
-
-
-def _rx(a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
-
-
-def _ry(a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
-
-
-def rotation_zxy(angles_rad: np.ndarray) -> np.ndarray:
-    """``Rz(a1) Rx(a2) Ry(a3)`` for (yaw, roll, pitch) rows of shape (..., 3) -> (..., 3, 3).
-
-    This is both 0R3(theta) (2.21) and gR3(alpha) (2.24): the gimbal's joint order is
-    the attitude's Euler order.
-    """
-    a = np.asarray(angles_rad, dtype=float)
-    return _rz(a[..., 0]) @ _rx(a[..., 1]) @ _ry(a[..., 2])
-
-
-def euler_zxy_from_matrix(r: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`rotation_zxy` (2.30): yaw atan2(-r12, r22), roll asin r32, pitch atan2(-r31, r33)."""
-    r = np.asarray(r, dtype=float)
-    yaw = np.arctan2(-r[..., 0, 1], r[..., 1, 1])
-    roll = np.arcsin(np.clip(r[..., 2, 1], -1.0, 1.0))
-    pitch = np.arctan2(-r[..., 2, 0], r[..., 2, 2])
-    return np.stack([yaw, roll, pitch], -1)
-
-
-def base_attitude_from_imu(attitude_rad: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
-    """Base (body 0) attitude from the camera IMU attitude and the joint encoders.
-
-    ``gR0 = gR3(alpha) 0R3(theta)^T``: the camera's attitude in the ground frame times
-    the inverse of the joint chain gives the platform's, so hardware needs no second IMU.
-
-    Parameters
-    ----------
-    attitude_rad, theta_rad
-        Arrays (n, 3) of camera attitude alpha and joint angles theta, (yaw, roll, pitch).
-
-    Returns
-    -------
-    numpy.ndarray
-        (n, 3) base attitude (yaw, roll, pitch) in rad.
-    """
-    g_r3 = rotation_zxy(attitude_rad)
-    o_r3 = rotation_zxy(theta_rad)
-    return euler_zxy_from_matrix(g_r3 @ np.swapaxes(o_r3, -1, -2))

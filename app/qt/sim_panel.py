@@ -144,7 +144,7 @@ class SimPanel(QWidget):
     def _base(self, device):
         if self._base_params is None:
             params = device.sim.params
-            self._base_params = params._without_payload() if params.payload is not None else params
+            self._base_params = params.without_payload()
         return self._base_params
 
     def apply_payload(self, mass_kg: float) -> None:

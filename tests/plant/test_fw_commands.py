@@ -12,6 +12,7 @@ from plant.firmware import (
     format_reply_number,
     nearest_trate,
 )
+from plant.simulator import Simulator
 from protocol.errors import CommandRejected
 from protocol.types import Gain, GainKey
 from protocol.uart.codec import encode_frame, encode_frame_unchecked
@@ -208,9 +209,10 @@ def test_telemetry_at_trate_and_tx_drop_at_low_baud():
     assert sum(f.type == "T" for f in frames) == 50 and sum(f.type == "R" for f in frames) == 50
     t = next(f for f in frames if f.type == "T")
     assert len(t.fields) == 16 and int(t.fields[0]) % 2 == 0
-    slow = SimulatedGimbal(seed=1, baud=115200)
+    # free joints (no end stops) keep moving: long numbers, ~150-byte $T/$R pairs
+    slow = SimulatedGimbal(baud=115200, simulator=Simulator(seed=1, end_stops=False))
     slow.uart_write(encode_frame("TRATE", ("100",)))
-    for _ in range(5):  # moving joints: long numbers, ~150-byte $T/$R pairs
+    for _ in range(5):
         slow.uart_write(encode_frame("SP", ("DUTY", "-900", "900", "-900")))
         slow.advance_ticks(40)
     slow.uart_write(encode_frame("PING"))

@@ -7,7 +7,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from plant.params import ParamsError, load_params, params_from_dict
+from plant.params import DEFAULT_END_STOPS, EndStop, ParamsError, load_params, params_from_dict
 from tests.support.paths import REPO_ROOT
 
 ROOT = REPO_ROOT
@@ -29,10 +29,12 @@ def _keys(doc, prefix=""):
 
 def test_default_file_has_the_shared_schema_and_values():
     ours = _doc()
+    stops = ours.pop("end_stops")  # Kardan's one table beyond the shared schema
+    assert set(stops) == {"yaw", "roll", "pitch"}
     if SHARED.exists():
         assert ours == tomllib.loads(SHARED.read_text())
     faithful = tomllib.loads((ROOT / "assets" / "gimbal-seed-faithful.toml").read_text())
-    assert _keys(faithful) == _keys(ours)
+    assert _keys(faithful) == _keys(ours) | _keys({"end_stops": stops})
     assert faithful["armature"] == {"yaw": 0.0, "roll": 0.0, "pitch": 0.0}
 
 
@@ -56,6 +58,12 @@ def test_presets_load():
         (lambda d: d["motor"]["pitch"].__setitem__("gear_ratio", 0), "motor.pitch.gear_ratio", "out of range"),
         (lambda d: d["sensors"].__setitem__("encoder_bits", 10.5), "sensors.encoder_bits", "integer"),
         (lambda d: d.pop("supply"), "supply", "missing table"),
+        (lambda d: d["end_stops"]["pitch"].__setitem__("min_rad", 0.2), "end_stops.pitch.min_rad", "out of range"),
+        (lambda d: d["end_stops"]["roll"].pop("damping_nm_s_rad"), "end_stops.roll.damping_nm_s_rad", "missing key"),
+        (lambda d: d["end_stops"]["yaw"].__setitem__("stiffness_nm_rad", -5), "end_stops.yaw.stiffness_nm_rad",
+         "out of range"),
+        (lambda d: d["end_stops"].__setitem__("tilt", {"min_rad": -1}), "end_stops.tilt", "unknown key"),
+        (lambda d: d["end_stops"]["yaw"].__setitem__("max_deg", 180), "end_stops.yaw.max_deg", "unknown key"),
     ],
 )
 def test_bad_values_name_the_key(mutate, key, reason):
@@ -108,3 +116,39 @@ def test_payload_parallel_axis():
     assert loaded.with_payload(0.0).bodies[2] == b3
     with pytest.raises(ParamsError, match="payload.mass"):
         p.with_payload(-1)
+
+
+def test_end_stops_load_and_default_when_the_table_is_left_out():
+    p = load_params()
+    assert p.end_stops[2] == EndStop(-1.63, 1.03, 500.0, 1.0)
+    assert load_params("seed-faithful").end_stops == p.end_stops
+    # the files carry the documented defaults: software limit widened by 0.03 rad
+    assert p.end_stops == DEFAULT_END_STOPS
+    doc = _doc()
+    del doc["end_stops"]["roll"]
+    assert params_from_dict(doc).end_stops[1] == DEFAULT_END_STOPS[1]
+    del doc["end_stops"]
+    assert params_from_dict(doc).end_stops == DEFAULT_END_STOPS
+    if SHARED.exists():  # the shared seed file (no end stops table) still loads
+        assert load_params(SHARED).end_stops == DEFAULT_END_STOPS
+
+
+@pytest.mark.parametrize("data", [
+    "# utf-16 with BOM\n[meta]\n".encode("utf-16"),
+    bytes(range(256)),
+])
+def test_binary_or_utf16_file_is_a_one_line_error_naming_the_file(tmp_path, data):
+    path = tmp_path / "gimbal.toml"
+    path.write_bytes(data)
+    with pytest.raises(ParamsError) as info:
+        load_params(path)
+    msg = str(info.value)
+    assert msg.startswith(str(path)) and "UTF-8" in msg and "\n" not in msg
+
+
+def test_without_payload_is_public_and_restores_the_bare_gimbal():
+    p = load_params()
+    assert p.without_payload() is p
+    loaded = p.with_payload(0.3, box_m=(0.1, 0.06, 0.05))
+    bare = loaded.without_payload()
+    assert bare.payload is None and bare.bodies == p.bodies and bare == p

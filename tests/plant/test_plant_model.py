@@ -109,7 +109,8 @@ def test_pseudo_inertia_uses_second_moments_about_frame_origin(params):
 # -- energy -----------------------------------------------------------------------------
 
 def _drift(params, theta0, omega0, dt, duration_s=10.0):
-    sim = Simulator(params, dt_s=dt, friction=False, noise_scale=0.0, motors=False)
+    # free joints: the end stops' spring energy is not in energy(), and their damping is a loss
+    sim = Simulator(params, dt_s=dt, friction=False, noise_scale=0.0, motors=False, end_stops=False)
     sim.set_state(theta0, omega0)
     energies = []
     n = int(round(duration_s / dt))
@@ -183,8 +184,9 @@ def test_friction_direction_dependent_speeds(params):
 
 @pytest.mark.parametrize("axis, duty", [(0, 800), (1, -1000), (2, 500), (2, -500)])
 def test_voltage_step_steady_speed_is_analytic(params, axis, duty):
-    # without gravity the steady speed solves Kt a (u - Ke a w) / R = tau_f + mu w (seed 2.65-2.70)
-    sim = Simulator(params, noise_scale=0.0, gravity_m_s2=0.0)
+    # without gravity the steady speed solves Kt a (u - Ke a w) / R = tau_f + mu w (seed 2.65-2.70);
+    # pitch at that speed would reach its end stop within the 0.8 s, so the joints are free
+    sim = Simulator(params, noise_scale=0.0, gravity_m_s2=0.0, end_stops=False)
     d = [0, 0, 0]
     d[axis] = duty
     sim.set_duty_permille(d)
@@ -269,3 +271,71 @@ def test_gravity_from_attitude_matches_2_55():
     alpha = kin.euler_zxy_from_rotation(kin.attitude_rotation(base) @ kin.camera_rotation(theta))
     assert np.allclose(kin.gravity_base_from_attitude(theta, alpha), kin.gravity_base_from_base_attitude(base))
     assert np.allclose(kin.gravity_base_from_attitude(np.zeros(3), np.zeros(3)), G_LEVEL)
+
+
+# -- end stops --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("axis, duty", [(2, 1000), (2, -1000), (1, 1000), (1, -1000), (0, 1000)])
+def test_full_duty_stops_at_the_end_stop_a_little_beyond_the_limit(params, axis, duty):
+    # DUTY mode drives the motor open loop: the metal stop, not the firmware, ends the travel
+    lo, hi = ((-3.1, 3.1), (-0.9, 0.9), (-1.6, 1.0))[axis]
+    sim = Simulator(params, noise_scale=0.0)
+    d = [0, 0, 0]
+    d[axis] = duty
+    sim.set_duty_permille(d)
+    peak = 0.0
+    for _ in range(500):  # 5 s
+        sim.step(10)
+        th = sim.theta_rad[axis]
+        peak = max(peak, th - hi if duty > 0 else lo - th)
+    assert 0.0 < peak < math.radians(3.0)  # reached the stop, overshot it by at most a few degrees
+    stop = params.end_stops[axis]
+    rest = sim.theta_rad[axis]
+    assert abs(sim.omega_rad_s[axis]) < 1e-3  # pressed against it, not bouncing
+    assert (rest > stop.max_rad if duty > 0 else rest < stop.min_rad)  # a stiff contact: a little way in
+    assert abs(rest - (stop.max_rad if duty > 0 else stop.min_rad)) < math.radians(1.0)
+
+
+def test_without_end_stops_full_duty_pitch_runs_past_the_limit(params):
+    sim = Simulator(params, noise_scale=0.0, end_stops=False)
+    sim.set_duty_permille((0, 0, 1000))
+    sim.step(1000)
+    assert sim.theta_rad[2] > 2.0
+
+
+def test_end_stop_kernel_matches_reference(params):
+    p = fm.pack_params(params)
+    p[59] = 0.0  # no motor torque: the applied torque is the end stops' alone
+    s = np.zeros(fm.N_STATE)
+    s[fm.S_GRAVITY] = 9.81
+    bufs = [np.empty((3, 3)), np.empty(3), np.empty((fm.WORK_ROWS, 3)), np.empty((3, 3, 3)), np.empty((3, 3)),
+            np.empty((3, 3, 3)), np.empty(3)]
+    free = np.ones(3, dtype=np.bool_)
+    rng = np.random.default_rng(3)
+    n_pushing = 0
+    for _ in range(40):
+        # each joint inside, just beyond its upper stop, or just beyond its lower one
+        side = rng.integers(-1, 2, 3)
+        depth = rng.uniform(0.0, 0.05, 3)
+        theta = np.array([st.max_rad + d if sd > 0 else st.min_rad - d if sd < 0 else 0.0
+                          for st, sd, d in zip(params.end_stops, side, depth, strict=True)])
+        omega = rng.normal(size=3) * 3.0
+        tau = dyn.end_stop_torque(params, theta, omega)
+        n_pushing += int(np.count_nonzero(tau))
+        acc = np.empty(3)
+        fm._accel(p, s, theta, omega, 0.0, free, np.zeros(3), acc, *bufs, False)
+        assert np.allclose(acc, dyn.forward_dynamics(params, theta, omega, tau, G_LEVEL), rtol=1e-9, atol=1e-9)
+    assert n_pushing > 20
+
+
+def test_end_stop_reference_is_one_sided_spring_damper(params):
+    stop = params.end_stops[2]
+    k, c = stop.stiffness_nm_rad, stop.damping_nm_s_rad
+    inside = dyn.end_stop_torque(params, (0, 0, stop.max_rad - 1e-3), (0, 0, 5.0))
+    assert inside[2] == 0.0
+    pressed = dyn.end_stop_torque(params, (0, 0, stop.max_rad + 0.01), (0, 0, 0.5))
+    assert pressed[2] == pytest.approx(-(k * 0.01 + c * 0.5))
+    # leaving fast: the damper would pull, the contact does not
+    assert dyn.end_stop_torque(params, (0, 0, stop.max_rad + 1e-4), (0, 0, -2.0))[2] == 0.0
+    below = dyn.end_stop_torque(params, (0, 0, stop.min_rad - 0.02), (0, 0, -1.0))
+    assert below[2] == pytest.approx(k * 0.02 + c * 1.0)
