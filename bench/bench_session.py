@@ -57,11 +57,12 @@ def bench_session(minutes: float) -> None:
     import numpy as np
 
     from app.core import export, recording
+    from tests.support.synthetic import write_synthetic_session  # the tests' generator, same data
 
     n = int(minutes * 60 * 100)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "hour.kdlog"
-        t_gen, _ = _t(lambda: recording.write_synthetic_session(path, n))
+        t_gen, _ = _t(lambda: write_synthetic_session(path, n))
         size_mb = path.stat().st_size / 1e6
         print(f"synthetic session: {minutes:g} min at 100 Hz, {2 * n} $T/$R frames, {size_mb:.1f} MB "
               f"(generated in {t_gen:.1f} s)")

@@ -9,11 +9,12 @@ import pytest
 
 from app.core import export as ex
 from app.core import recording as rec
+from tests.support.synthetic import synthetic_frames
 
 
 @pytest.fixture
 def session_path(tmp_path):
-    frames = rec.synthetic_frames(700, seed=5)
+    frames = synthetic_frames(700, seed=5)
     # drop a few $R frames so some rows carry NaN references
     frames = [f for i, f in enumerate(frames) if not (f[2].startswith(b"$R,") and 100 <= i <= 120)]
     r = rec.SessionRecorder(tmp_path / "s.kdlog", meta={"link": "sim", "protocol": "uart"})

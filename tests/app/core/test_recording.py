@@ -16,6 +16,7 @@ from app.core import recording as rec
 from protocol.types import Gain, GainKey
 from protocol.uart.codec import encode_frame_unchecked
 from tests.support.paths import REPO_ROOT
+from tests.support.synthetic import synthetic_frames, write_synthetic_session
 
 REPO = REPO_ROOT
 
@@ -43,7 +44,7 @@ def _slow_decode(frames):
 
 
 def test_recorder_round_trip_and_vectorised_decode(tmp_path):
-    frames = rec.synthetic_frames(1234, seed=3)
+    frames = synthetic_frames(1234, seed=3)
     # a corrupted checksum and a frame with a letter in a field must both be dropped
     bad_ck = bytearray(frames[10][2])
     bad_ck[5] ^= 0x01
@@ -82,7 +83,7 @@ def test_recorder_round_trip_and_vectorised_decode(tmp_path):
 
 
 def test_tick_wrap_is_unwrapped(tmp_path):
-    path = rec.write_synthetic_session(tmp_path / "w.kdlog", 300, tick0=2**32 - 100)
+    path = write_synthetic_session(tmp_path / "w.kdlog", 300, tick0=2**32 - 100)
     tel = rec.decode_telemetry(rec.open_session(path))
     assert np.all(np.diff(tel.columns["tick"]) == 1)
     assert tel.columns["tick"][-1] == 2**32 + 199
@@ -90,7 +91,7 @@ def test_tick_wrap_is_unwrapped(tmp_path):
 
 
 def test_torn_tail_and_corrupt_chunk_are_reported_not_fatal(tmp_path):
-    path = rec.write_synthetic_session(tmp_path / "t.kdlog", 500)
+    path = write_synthetic_session(tmp_path / "t.kdlog", 500)
     full = rec.open_session(path)
     data = path.read_bytes()
     torn = tmp_path / "torn.kdlog"
@@ -141,8 +142,9 @@ CHILD = textwrap.dedent(
     """
     import sys, time
     from app.core import recording as rec
+    from tests.support.synthetic import synthetic_frames
     r = rec.SessionRecorder(sys.argv[1], meta={"link": "child"})
-    frames = rec.synthetic_frames(100000)
+    frames = synthetic_frames(100000)
     for i, (_t, _k, raw) in enumerate(frames):
         now = time.monotonic()
         r.write_frame("rx", raw, now)

@@ -13,6 +13,7 @@ from app.core import recording as rec
 from app.core import replay as rp
 from protocol.errors import Unsupported
 from protocol.types import GainKey
+from tests.support.synthetic import write_synthetic_session
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +102,7 @@ def test_gain_changes_are_counted(tmp_path):
 
 
 def test_pacing_pause_seek_and_speed(tmp_path):
-    path = rec.write_synthetic_session(tmp_path / "p.kdlog", 200)  # 2 s of device time
+    path = write_synthetic_session(tmp_path / "p.kdlog", 200)  # 2 s of device time
     client = rp.open_replay_client(path, speed=10.0, paused=True)
     got = ex._Collector()
     events = []
@@ -129,7 +130,7 @@ def test_pacing_pause_seek_and_speed(tmp_path):
 
 
 def test_seek_replays_from_there(tmp_path):
-    path = rec.write_synthetic_session(tmp_path / "s.kdlog", 300)
+    path = write_synthetic_session(tmp_path / "s.kdlog", 300)
     client = rp.open_replay_client(path, speed=None, paused=True)
     got = ex._Collector()
     client.add_listener(got)
@@ -144,7 +145,7 @@ def test_seek_replays_from_there(tmp_path):
 
 
 def test_a_session_without_gains_cannot_answer_gain_reads(tmp_path):
-    client = rp.open_replay_client(rec.write_synthetic_session(tmp_path / "n.kdlog", 10), speed=None)
+    client = rp.open_replay_client(write_synthetic_session(tmp_path / "n.kdlog", 10), speed=None)
     try:
         with pytest.raises(Unsupported):
             client.get_gain(GainKey.parse("POS.YAW.P"))
