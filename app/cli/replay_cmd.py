@@ -6,8 +6,9 @@
     kardan replay SESSION --headless [--json] [--analyse]
 
 UART and MAVLink sessions alike (a MAVLink one through the MAVLink client, see
-``app/core/replay.py``).  ``--headless`` prints duration, frame counts per type (MAVLink:
-per message type), bad frames and gain changes;
+``app/core/replay.py``).  ``--headless`` prints duration, samples recovered and the gaps where
+data is missing, frame counts per type (MAVLink: per message type), bad frames and gain
+changes, and each problem of a damaged file as one warning line naming it;
 ``--analyse`` also replays the session through the live decoder and measures every
 recorded test again, reporting whether the numbers equal the live ones.
 """
@@ -69,19 +70,27 @@ def run(args) -> int:
             summary["analysis"] = tests
     except SessionFormatError as exc:
         raise CliError(str(exc)) from None
+    for w in summary["warnings"]:  # a damaged file is summarised, and said so
+        print(f"kardan: warning: {path}: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(_clean(summary)))
         return 0
     print(f"session:      {summary['path']}")
     print(f"link:         {summary['link']} ({summary['protocol']}), app {summary['app_version']}")
     print(f"duration:     {summary['duration_s']:.2f} s device time ({summary['wall_duration_s']:.2f} s wall)")
+    gaps = summary["gaps"]
+    line = f"samples:      {summary['samples']}"
+    if gaps:
+        line += (f" recovered, {summary['samples_lost']} lost in {len(gaps)} gap(s) "
+                 f"({summary['recovered_s']:.2f} s of data): "
+                 + ", ".join(f"{g['duration_s']:.2f} s at {g['t_s']:.2f} s" for g in gaps[:5])
+                 + (" ..." if len(gaps) > 5 else ""))
+    print(line)
     print("frames:       " + ", ".join(f"{k} {v}" for k, v in summary["frames"].items()))
     print(f"bad frames:   {summary['bad_frames']}")
     print(f"gain changes: {summary['gain_changes']}")
     if summary["tests"]:
         print(f"tests:        {len(summary['tests'])}: " + "; ".join(summary["tests"]))
-    for w in summary["warnings"]:
-        print(f"warning:      {w}")
     for t in summary.get("analysis", []):
         print(f"  {'same' if t['reproduced'] else 'DIFFERS'}  {'PASS' if t['passed'] else 'FAIL'}  {t['name']}")
     return 0

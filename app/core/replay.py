@@ -404,11 +404,32 @@ def _gain_timeline(session: Session, transport: ReplayTransport) -> list[tuple[f
         # device time of an event: that of the nearest received frame before it
         i = max(0, int(np.searchsorted(rx_t, ev["t_s"], side="right")) - 1)
         t_dev = float(transport.t_dev[i]) if transport.t_dev.size else 0.0
-        if ev.get("type") == "gain_set":
-            for k, g in (ev.get("gains") or {}).items():
-                out.append((t_dev, k, (g["K"], g["Ti_s"], g["Td_s"])))
-        elif ev.get("type") == "gain" and "key" in ev:
-            out.append((t_dev, ev["key"], (ev["K"], ev["Ti_s"], ev["Td_s"])))
+        out += [(t_dev, k, g) for k, g in recorded_gains(ev)]
+    return out
+
+
+def _gain_value(g: Any) -> tuple[float, float, float] | None:
+    try:
+        value = (float(g["K"]), float(g["Ti_s"]), float(g["Td_s"]))
+    except (TypeError, KeyError, ValueError):
+        return None
+    return value
+
+
+def recorded_gains(ev: dict) -> list[tuple[str, tuple[float, float, float]]]:
+    """``(key, (K, Ti_s, Td_s))`` of a ``gain_set`` or ``gain`` event; malformed entries are
+    left out (a damaged file)."""
+    if ev.get("type") == "gain_set" and isinstance(ev.get("gains"), dict):
+        pairs = list(ev["gains"].items())
+    elif ev.get("type") == "gain" and isinstance(ev.get("key"), str):
+        pairs = [(ev["key"], ev)]
+    else:
+        return []
+    out = []
+    for k, g in pairs:
+        value = _gain_value(g)
+        if value is not None:
+            out.append((str(k), value))
     return out
 
 
@@ -430,10 +451,14 @@ def open_replay_client(path: str | os.PathLike, speed: float | None = 1.0, *, pa
 def summarise(path: str | os.PathLike) -> dict[str, Any]:
     """Counts of a session through the live frame decoder: a JSON-ready dict.
 
-    Keys: ``path``, ``link``, ``protocol``, ``duration_s`` (device time), ``wall_duration_s``,
-    ``frames`` (count per direction and TYPE, e.g. ``rx.T``), ``bad_frames`` (dropped by the
-    decoder, by reason), ``gain_changes`` (gain events whose value differs from the one
-    known before), ``tests`` (names of recorded tests), ``torn_tail_bytes``, ``clean_end``.
+    Keys: ``path``, ``link``, ``protocol``, ``duration_s`` (device time from the first
+    sample to the last), ``wall_duration_s``, ``samples`` (telemetry samples recovered),
+    ``samples_lost`` and ``gaps`` (where samples are missing: ``t_s``, ``duration_s``,
+    ``samples_lost`` each; see :meth:`app.core.recording.Telemetry.gaps`), ``recovered_s``
+    (``duration_s`` less the gaps), ``frames`` (count per direction and TYPE, e.g. ``rx.T``),
+    ``bad_frames`` (dropped by the decoder, by reason), ``gain_changes`` (gain events whose
+    value differs from the one known before), ``tests`` (names of recorded tests),
+    ``torn_tail_bytes``, ``corrupt_chunks``, ``corrupt_bytes``, ``clean_end``, ``warnings``.
     A MAVLink session counts its frames by message type (``rx.HEARTBEAT``, ``tx.COMMAND_LONG``;
     Kardan's arrays as ``rx.KDN_TLM`` and ``rx.KDN_STS``), decoded by the MAVLink codec.
     """
@@ -445,17 +470,14 @@ def summarise(path: str | os.PathLike) -> dict[str, Any]:
     changes = 0
     tests = []
     for ev in session.events():
-        if ev.get("type") == "gain_set":
-            for k, g in (ev.get("gains") or {}).items():
-                gains[k] = (g["K"], g["Ti_s"], g["Td_s"])
-        elif ev.get("type") == "gain":
-            value = (ev.get("K"), ev.get("Ti_s"), ev.get("Td_s"))
-            if ev.get("key") in gains and gains[ev["key"]] != value:
+        for k, value in recorded_gains(ev):
+            if ev["type"] == "gain" and k in gains and gains[k] != value:
                 changes += 1
-            gains[ev.get("key")] = value
-        elif ev.get("type") == "test_end":
+            gains[k] = value
+        if ev.get("type") == "test_end":
             tests.append(ev.get("name"))
     duration = float(telem.columns["t_s"][-1]) if len(telem) else 0.0
+    gaps = telem.gaps()
     return {
         "path": str(path),
         "link": session.meta.get("link"),
@@ -463,6 +485,10 @@ def summarise(path: str | os.PathLike) -> dict[str, Any]:
         "app_version": session.meta.get("app_version"),
         "duration_s": duration,
         "wall_duration_s": session.duration_s,
+        "samples": len(telem),
+        "samples_lost": sum(g.samples_lost for g in gaps),
+        "recovered_s": duration - sum(g.duration_s for g in gaps),
+        "gaps": [g.as_json() for g in gaps],
         "frames": dict(sorted(counts.items())),
         "bad_frames": sum(drops.values()),
         "bad_frame_reasons": drops,
@@ -470,6 +496,7 @@ def summarise(path: str | os.PathLike) -> dict[str, Any]:
         "tests": tests,
         "torn_tail_bytes": session.torn_tail_bytes,
         "corrupt_chunks": session.bad_chunks,
+        "corrupt_bytes": session.bad_bytes,
         "clean_end": session.end_clean,
         "warnings": session.warnings,
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -179,3 +180,154 @@ def test_sigkill_keeps_everything_but_the_last_half_second(tmp_path):
     must = max(i for i, t in seen if t < kill_t - 0.5)
     assert n_rx >= must + 1
     assert s.t_s[-1] <= kill_t
+
+
+# -- damaged files (issue 13 item 3) --------------------------------------------------------
+def _chunked(path, records):
+    """A session of one chunk per record (each crafted record is damage of its own)."""
+    with open(path, "wb") as f:
+        f.write(rec.MAGIC)
+        for r in records:
+            f.write(rec.chunk_bytes([r]))
+    return path
+
+
+_META = (0.0, rec.KIND_META, b'{"type":"session","protocol":"uart","link":"crafted"}')
+CRAFTED = {
+    "metadata is a JSON list": ([(0.0, rec.KIND_META, b"[1,2,3]")], "metadata record 0 is not a JSON object"),
+    "event is not an object": ([_META, (9.0, rec.KIND_EVENT, b"[1]"), (9.1, rec.KIND_EVENT, b'"x"')],
+                               "2 event record(s) not a JSON object"),
+    "tick of 1e20": ([_META, (9.0, rec.KIND_RX, encode_frame_unchecked("T,1" + "0" * 20 + ",1" * 15))], None),
+    "zero-length rx record": ([_META, (9.0, rec.KIND_RX, b"")], None),
+}
+
+
+@pytest.mark.parametrize("case", list(CRAFTED))
+def test_crafted_records_cost_only_themselves(tmp_path, capsys, case):
+    from app.core import replay as rp
+    from tests.support.cli import run
+
+    extra, warning = CRAFTED[case]
+    good = synthetic_frames(50)
+    head = [r for r in extra if r[1] == rec.KIND_META]
+    path = _chunked(tmp_path / "c.kdlog", head + good + [r for r in extra if r[1] != rec.KIND_META])
+    s = rec.open_session(path)
+    assert isinstance(s.meta, dict) and all(isinstance(e, dict) for e in s.events())
+    if warning:
+        assert any(w.startswith(warning) for w in s.warnings), s.warnings
+    tel = rec.decode_telemetry(s)
+    assert len(tel) == 50 and tel.columns["tick"].tolist() == list(range(50))  # every good sample
+    assert tel.bad_frames == (1 if "tick" in case else 0)
+    assert all(isinstance(e, dict) and "t_s" in e for e in tel.events)
+    assert rp.summarise(path)["samples"] == 50
+    code, out, err = run(capsys, "export", str(path), "--to", "csv", "-o", str(tmp_path / "o.csv"))
+    assert code == 0 and "Traceback" not in err
+    assert (tmp_path / "o.csv").read_text().count("\n") == 51
+    if warning:  # one line, naming the file
+        assert err.count("\n") == 1 and str(path) in err and warning in err
+    code, out, err = run(capsys, "replay", str(path), "--headless", "--json")
+    assert code == 0 and json.loads(out)["samples"] == 50
+    client = rp.open_replay_client(path, speed=None)
+    try:
+        assert client.transport.wait_drained(10.0) and client.ping().firmware_id == "replay"
+    finally:
+        client.close()
+
+
+@pytest.mark.parametrize("content", [
+    "a text file\n".encode("utf-16"), bytes(range(256)) * 4, b"KDLOG garbage \xff\xfe", b"",
+    "KDLOG\x00\x01\n".encode("utf-16-le"),
+], ids=["utf16", "binary", "garbage", "empty", "utf16-magic"])
+def test_non_session_files_give_one_line_naming_the_file(tmp_path, capsys, content):
+    from app.core import replay as rp
+    from tests.support.cli import run
+
+    path = _write(tmp_path / "not-a-session.kdlog", content)
+    for argv in (("export", str(path), "--to", "csv"), ("replay", str(path), "--headless")):
+        code, out, err = run(capsys, *argv)
+        assert code == 2 and out == ""
+        assert err.startswith("kardan: error:") and str(path) in err and err.count("\n") == 1
+    with pytest.raises(rec.SessionFormatError, match="not a Kardan session"):
+        rp.open_replay_client(path)
+
+
+def test_chunks_are_closed_by_record_count_too(tmp_path):
+    # a lock-step simulation hands over thousands of frames per wall second: the time limit
+    # alone would put seconds of device time into one chunk
+    r = rec.SessionRecorder(tmp_path / "n.kdlog", max_chunk_records=64)
+    frames = synthetic_frames(1000)
+    for t, _kind, raw in frames:
+        r.write_frame("rx", raw, t)
+    r.close()
+    data = r.path.read_bytes()
+    sizes = []
+    pos = len(rec.MAGIC)
+    while pos < len(data):
+        _m, n, body, _crc = rec.CHUNK_HEADER.unpack_from(data, pos)
+        sizes.append(n)
+        pos += rec.CHUNK_HEADER.size + body
+    assert max(sizes) == 64 and sum(sizes) == len(frames) + 2  # + meta and end
+    assert len(rec.open_session(r.path)) == len(frames) + 2
+    assert rec.MAX_CHUNK_RECORDS / 2 / 100 <= 1.0  # the default chunk: at most ~1 s of 100 Hz $T/$R
+
+
+def _lockstep_recording(tmp_path, ticks=460):
+    from app.core.links import open_client
+
+    client = open_client("sim", log_dir=tmp_path)
+    try:
+        client.set_telemetry_rate(100)  # ~460 samples, as in the issue's example
+        client.wait_ticks(ticks)
+    finally:
+        client.close()
+    (path,) = tmp_path.glob("*.kdlog")
+    return path
+
+
+@pytest.mark.parametrize("where", ["data", "header"])
+def test_a_flipped_bit_costs_at_most_about_a_second(tmp_path, where):
+    from app.core import replay as rp
+
+    path = _lockstep_recording(tmp_path)
+    full = rec.decode_telemetry(rec.open_session(path))
+    assert len(full) > 400 and not full.gaps()
+    data = bytearray(path.read_bytes())
+    if where == "data":
+        at = len(data) // 2
+    else:  # the body length of the chunk header nearest the middle: resynchronised, not "torn"
+        at = data.rfind(rec.CHUNK_MAGIC, 0, len(data) // 2) + 8 + 2
+    data[at] ^= 0x10
+    bad = tmp_path / "flipped.kdlog"
+    bad.write_bytes(bytes(data))
+    s = rec.open_session(bad)
+    assert s.bad_chunks == 1 and s.torn_tail_bytes == 0 and s.end_clean
+    tel = rec.decode_telemetry(s)
+    assert len(tel) >= 0.8 * len(full)  # most samples survive
+    (gap,) = tel.gaps()
+    assert 0 < gap.duration_s <= 1.1 and gap.samples_lost == len(full) - len(tel)
+    summary = rp.summarise(bad)
+    assert summary["duration_s"] == pytest.approx(full.columns["t_s"][-1])  # the span stays ...
+    # ... and the summary says what is lost
+    assert summary["samples"] == len(tel) and summary["samples_lost"] == len(full) - len(tel)
+    assert summary["gaps"] == [gap.as_json()] and summary["corrupt_chunks"] == 1
+    assert summary["recovered_s"] == pytest.approx(summary["duration_s"] - gap.duration_s)
+    assert any("corrupt chunk" in w for w in summary["warnings"])
+
+
+def test_summary_reports_the_gap_of_a_lost_chunk(tmp_path, capsys):
+    from app.core import replay as rp
+    from tests.support.cli import run
+
+    path = write_synthetic_session(tmp_path / "g.kdlog", 1000)  # 0.25 s (25 samples) a chunk
+    data = bytearray(path.read_bytes())
+    third = -1
+    for _ in range(8):  # the 7th data chunk: samples 149..173 (a $S record shifts them by one)
+        third = data.index(rec.CHUNK_MAGIC, third + 1)
+    data[third + 100] ^= 0x01
+    path.write_bytes(bytes(data))
+    s = rp.summarise(path)
+    assert s["samples"] == 975 and s["samples_lost"] == 25 and s["duration_s"] == pytest.approx(9.99)
+    assert s["gaps"] == [{"t_s": pytest.approx(1.48), "duration_s": pytest.approx(0.26), "samples_lost": 25}]
+    code, out, err = run(capsys, "replay", str(path), "--headless")
+    assert code == 0 and "samples:      975 recovered, 25 lost in 1 gap(s)" in out
+    assert err.count("\n") == 1 and str(path) in err and "corrupt chunk" in err
