@@ -1,20 +1,15 @@
-"""Export a recorded session's decoded telemetry to CSV, MATLAB .mat, HDF5 or MCAP.
+"""Export a recorded session's decoded telemetry: one registry of formats.
 
 Every format carries the same columns (:data:`app.core.recording.COLUMNS`, units in the
 names: ``t_s``, ``tick``, ``theta_pitch_rad``, ``omega_ref_yaw_rad_s``, ``motor_roll_permille``
 ...) plus, where the format allows, the events (gain changes, test marks, commands and
-replies) and the ``$S`` status rows:
+replies) and the ``$S`` status rows.
 
-=======  =====================================================================================
-csv      ``OUT`` one plain header row then numbers (PlotJuggler, spreadsheets); events in
-         ``OUT.events.csv``, status in ``OUT.status.csv`` (side files, same stem)
-mat      ``scipy.io.savemat`` v5: struct ``telemetry`` (one field per column), ``status``,
-         ``events_json`` (char rows), ``meta_json``; ``scipy.io.loadmat`` / Octave ``load``
-h5       groups ``telemetry`` and ``status`` (a dataset per column, ``unit`` attribute),
-         dataset ``events`` (JSON strings), file attribute ``meta_json``
-mcap     JSON-schema channels ``/kardan/telemetry``, ``/kardan/status``, ``/kardan/events``;
-         log time = device time (Foxglove, PlotJuggler)
-=======  =====================================================================================
+:data:`EXPORT_FORMATS` is the one list of formats (name, file extension, writer, one-line
+description): ``kardan export --to`` takes its names, the window's export menu lists
+them, and the table in ``docs/log-format.md`` is :func:`format_table` (a test checks
+it).  A new format is a ``writer(telem, out, meta) -> [files written]`` (here or in a
+module of its own) plus one :class:`ExportFormat` entry.
 
 UART and MAVLink sessions export alike (same columns; a MAVLink session's telemetry comes
 from ``KDN_TLM``, its status from ``KDN_STS``, its events include every other MAVLink
@@ -31,6 +26,8 @@ from __future__ import annotations
 import io
 import json
 import os
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,8 +42,6 @@ from app.core.recording import (
     open_session,
     session_protocol,
 )
-
-FORMATS = ("csv", "mat", "h5", "mcap")
 
 # decimals each column is written with in CSV (its resolution on the wire)
 _DECIMALS: dict[str, int] = {"t_s": 2, "tick": 0, "t_rx_s": 6}
@@ -88,16 +83,13 @@ def export_session(session_path: str | os.PathLike, fmt: str, out: str | os.Path
     OSError
         The output cannot be written.
     """
-    fmt = fmt.lower()
-    if fmt not in FORMATS:
-        raise ValueError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    spec = export_format(fmt)
     telem = load_telemetry(session_path)
     out = Path(out)
     if out.parent and not out.parent.exists():
         raise OSError(f"output folder {out.parent} does not exist")
     meta = {"source": str(session_path), "columns": {c: unit_of(c) for c in COLUMNS}}
-    writer = {"csv": write_csv, "mat": write_mat, "h5": write_h5, "mcap": write_mcap}[fmt]
-    return writer(telem, out, meta)
+    return spec.writer(telem, out, meta)
 
 
 # -- CSV -------------------------------------------------------------------------------------
@@ -308,3 +300,56 @@ def read_mcap_telemetry(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if not rows:
         return {c: np.zeros(0) for c in COLUMNS}
     return {c: np.array([np.nan if r[c] is None else r[c] for r in rows], float) for c in rows[0]}
+
+
+# -- the registry ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ExportFormat:
+    """One export format: ``name`` (``kardan export --to NAME``), ``extension`` (with the dot),
+    ``writer(telem, out, meta) -> [files written]`` and a one-line ``description`` (CLI help,
+    menu tooltip, docs table)."""
+
+    name: str
+    extension: str
+    writer: Callable[[Telemetry, Path, dict], list[Path]]
+    description: str
+
+
+#: every export format, in menu order
+EXPORT_FORMATS: tuple[ExportFormat, ...] = (
+    ExportFormat("csv", ".csv", write_csv,
+                 "one plain header row then numbers (PlotJuggler, spreadsheets); events in `OUT.events.csv`, "
+                 "status in `OUT.status.csv` (side files, same stem)"),
+    ExportFormat("mat", ".mat", write_mat,
+                 "MATLAB v5 (`scipy.io.savemat`): struct `telemetry` (a field per column), `status`, `events_json` "
+                 "(char rows), `meta_json`; `scipy.io.loadmat` / Octave `load`"),
+    ExportFormat("h5", ".h5", write_h5,
+                 "HDF5: groups `telemetry` and `status` (a dataset per column, `unit` attribute), dataset `events` "
+                 "(JSON strings), file attribute `meta_json`"),
+    ExportFormat("mcap", ".mcap", write_mcap,
+                 "MCAP with JSON-schema channels `/kardan/telemetry`, `/kardan/status`, `/kardan/events`; "
+                 "log time = device time (Foxglove, PlotJuggler)"),
+)
+#: the format names, in registry order
+FORMATS: tuple[str, ...] = tuple(f.name for f in EXPORT_FORMATS)
+
+
+def export_format(name: str) -> ExportFormat:
+    """The registry entry of ``name`` (case-insensitive).
+
+    Raises
+    ------
+    ValueError
+        No such format (the message lists the known ones).
+    """
+    for spec in EXPORT_FORMATS:
+        if spec.name == str(name).lower():
+            return spec
+    raise ValueError(f"unknown export format {name!r}; choose one of {', '.join(FORMATS)}")
+
+
+def format_table() -> str:
+    """The Markdown table of :data:`EXPORT_FORMATS` (as ``docs/log-format.md`` shows it)."""
+    rows = ["| `--to` | file | what is in it |", "|---|---|---|"]
+    rows += [f"| `{f.name}` | `OUT{f.extension}` | {f.description} |" for f in EXPORT_FORMATS]
+    return "\n".join(rows) + "\n"

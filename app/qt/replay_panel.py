@@ -80,6 +80,10 @@ class ReplayPanel(QWidget):
         self.speed_combo.setCurrentIndex(SPEEDS.index(1.0))
         self.speed_combo.currentIndexChanged.connect(self._on_speed)
         row.addWidget(self.speed_combo)
+        from app.qt.export_menu import ExportButton  # the export formats' registry as a menu
+
+        self.export_button = ExportButton(lambda: self.client().session.path if self.client() else None)
+        row.addWidget(self.export_button)
         layout.addLayout(row)
 
         box = QGroupBox("Measure a span with the test metrics")

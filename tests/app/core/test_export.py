@@ -106,3 +106,43 @@ def test_bad_format_and_bad_file(session_path, tmp_path):
     junk.write_bytes(b"not a session")
     with pytest.raises(ValueError, match="not a Kardan session"):
         ex.export_session(junk, "csv", tmp_path / "o.csv")
+
+
+# -- one registry of formats: CLI, window and docs come from it ------------------------------
+def test_registry_is_the_cli_choices_and_the_docs_table(session_path, tmp_path, capsys):
+    from app.cli import build_parser
+    from tests.support.cli import run
+    from tests.support.paths import REPO_ROOT
+
+    names = [f.name for f in ex.EXPORT_FORMATS]
+    assert names == list(ex.FORMATS) == ["csv", "mat", "h5", "mcap"]
+    assert len(set(names)) == len(names) and all(f.extension.startswith(".") for f in ex.EXPORT_FORMATS)
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    to = next(a for a in sub.choices["export"]._actions if a.dest == "to")
+    assert list(to.choices) == names
+    # the docs table is exactly the registry's, row for row
+    docs = (REPO_ROOT / "docs" / "log-format.md").read_text(encoding="utf-8")
+    assert ex.format_table() in docs
+    rows = [line for line in docs.splitlines() if line.startswith("| `") and "| `OUT." in line]
+    assert [r.split("`")[1] for r in rows] == names
+    # every entry exports, to the default name with its extension
+    for spec in ex.EXPORT_FORMATS:
+        code, out, err = run(capsys, "export", str(session_path), "--to", spec.name.upper())
+        assert code == 0, err
+        assert out.splitlines()[0] == str(session_path.with_suffix(spec.extension))
+    assert ex.export_format("MCAP").writer is ex.write_mcap
+    with pytest.raises(ValueError, match="choose one of csv, mat, h5, mcap"):
+        ex.export_format("xls")
+
+
+def test_a_new_format_is_one_entry(session_path, tmp_path, monkeypatch):
+    def write_json(telem, out, meta):
+        out.write_text(json.dumps({"rows": len(telem), **meta}))
+        return [out]
+
+    extra = ex.ExportFormat("json", ".json", write_json, "rows and metadata as JSON")
+    monkeypatch.setattr(ex, "EXPORT_FORMATS", (*ex.EXPORT_FORMATS, extra))
+    (out,) = ex.export_session(session_path, "json", tmp_path / "o.json")
+    assert json.loads(out.read_text())["rows"] == 700
+    assert "| `json` | `OUT.json` | rows and metadata as JSON |" in ex.format_table()
+
