@@ -27,9 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from assets import asset_path
 from protocol.types import DEFAULT_JOINT_LIMITS_RAD
 
-ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
+ASSETS_DIR = asset_path()
 DEFAULT_PARAMS_PATH = ASSETS_DIR / "gimbal.toml"
 SEED_FAITHFUL_PARAMS_PATH = ASSETS_DIR / "gimbal-seed-faithful.toml"
 PRESETS: dict[str, Path] = {"physical": DEFAULT_PARAMS_PATH, "seed-faithful": SEED_FAITHFUL_PARAMS_PATH}

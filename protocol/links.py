@@ -6,6 +6,9 @@ A :class:`Transport` moves bytes and nothing else::
     read(max_bytes, timeout_s) -> bytes      b"" on timeout; LinkLost when the link is gone
     close() -> None                          idempotent; a blocked read() returns soon after
 
+A :class:`LockstepTransport` (the in-process simulator without a pacing thread) also has
+``advance_ticks(n) -> int`` and ``produced_bytes() -> int``.
+
 URL format of :func:`open_serial_transport` (anything ``serial.serial_for_url`` takes):
 
 * a device path: ``/dev/ttyUSB0``, ``/dev/pts/5``, ``COM3``;
@@ -27,7 +30,8 @@ from typing import Protocol, runtime_checkable
 
 from protocol.errors import LinkError, LinkLost
 
-__all__ = ["PipeTransport", "SerialTransport", "Transport", "open_serial_transport", "pipe_pair"]
+__all__ = ["LockstepTransport", "PipeTransport", "SerialTransport", "Transport", "open_serial_transport",
+           "pipe_pair"]
 
 
 @runtime_checkable
@@ -39,6 +43,23 @@ class Transport(Protocol):
     def read(self, max_bytes: int, timeout_s: float) -> bytes: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class LockstepTransport(Transport, Protocol):
+    """A :class:`Transport` on a device that advances only when asked (the in-process simulator).
+
+    ``isinstance(transport, LockstepTransport)`` is how a client tells lock-step from wall-clock
+    pacing; a transport paced by the wall clock simply does not implement these two methods.
+    """
+
+    def advance_ticks(self, n: int) -> int:
+        """Run ``n`` control ticks now and queue their output for ``read``; return the device's 32-bit tick."""
+        ...
+
+    def produced_bytes(self) -> int:
+        """Total bytes ever made readable on this transport (the client's drain handshake)."""
+        ...
 
 
 class SerialTransport:

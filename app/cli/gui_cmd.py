@@ -18,13 +18,18 @@ def register(sub) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="simulation speed on sim (default 1.0 = real time)")
     p.add_argument("--trate", type=int, default=None, metavar="HZ",
                    help="telemetry rate to ask for (default: last used; 100 on sim, 50 otherwise)")
+    p.add_argument("--log-dir", default=None, metavar="DIR",
+                   help="folder of the recorded sessions (default: the data dir, $KARDAN_DATA_DIR/sessions)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from app.cli.link_cmd import parse_link_arg
+
+    link = parse_link_arg(args.link)
     if args.baud is not None and args.baud <= 0:
         raise CliError(f"--baud must be positive, got {args.baud}")
-    if not 0.0 < args.speed <= 100.0:
+    if not 0.0 < args.speed <= 100.0:  # also refuses nan
         raise CliError(f"--speed must be in (0, 100], got {args.speed}")
     if args.trate is not None and not 0 <= args.trate <= 100:
         raise CliError(f"--trate must be 0..100 Hz, got {args.trate}")
@@ -37,4 +42,4 @@ def run(args) -> int:
         from app.qt.app import run as run_gui
     except ImportError as exc:
         raise CliError(f"the GUI needs PySide6 and pyqtgraph: {exc}") from None
-    return run_gui(args.link, baud=args.baud, speed=args.speed, telemetry_hz=args.trate)
+    return run_gui(str(link), baud=args.baud, speed=args.speed, telemetry_hz=args.trate, log_dir=args.log_dir)

@@ -1,8 +1,9 @@
 """Link commands: ``kardan ping | setpoint | stop | monitor`` (``gains`` is in gains_cmd).
 
 Every command takes ``--link`` (default ``sim``: a fresh in-process simulated gimbal,
-lock-step) and ``--baud`` (default 921600) and opens its client with
-``app.core.links.open_client``.  Angles are in degrees at this edge unless ``--rad``.
+lock-step), ``--baud`` (default 921600) and ``--log-dir`` (where its session is recorded)
+and opens its client with ``app.core.links.open_client``.  Angles are in degrees at this
+edge unless ``--rad``.
 
 Examples::
 
@@ -26,6 +27,15 @@ DEFAULT_BAUD = 921600
 TICK_HZ = 100
 
 
+#: wait/sleep of the monitor (tests replace them with a simulated clock)
+_monotonic = time.monotonic
+_sleep = time.sleep
+#: without a frame for this long the monitor calls the link silent
+SILENT_AFTER_S = 1.0
+#: the longest ``setpoint --wait`` (device time; on the lock-step sim it is simulated flat out)
+MAX_WAIT_S = 3600.0
+
+
 def _open_client(link: str, baud: int, **kwargs):
     """The one place this module gets a client (tests replace it)."""
     from app.core.links import open_client
@@ -33,8 +43,24 @@ def _open_client(link: str, baud: int, **kwargs):
     return open_client(link, baud=baud, **kwargs)
 
 
-def _is_mavlink(link: str) -> bool:
-    return link.strip().lower().startswith("mavlink:")
+def parse_link_arg(text: str):
+    """``--link`` as an ``app.core.links.Link`` (CliError naming the flag and the known links)."""
+    from app.core.links import Link
+
+    try:
+        return Link.parse(text)
+    except ValueError as exc:
+        raise CliError(f"--link: {exc}") from None
+
+
+def seconds_arg(value: float, flag: str, *, low: float = 0.0, high: float | None = None,
+                low_open: bool = False) -> float:
+    """A duration flag checked: finite, >= ``low`` (> if ``low_open``), <= ``high`` (CliError naming it)."""
+    ok = math.isfinite(value) and (value > low if low_open else value >= low) and (high is None or value <= high)
+    if not ok:
+        bound = f"{'>' if low_open else '>='} {low:g}" + (f" and <= {high:g}" if high is not None else "")
+        raise CliError(f"{flag} must be a number of seconds {bound}, got {value:g}")
+    return value
 
 
 def _pipe_safe(func):
@@ -60,6 +86,8 @@ def _link_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--link", default=DEFAULT_LINK,
                         help="sim (default), uart:<pyserial URL or device path>, mavlink:<connection>")
     parser.add_argument("--baud", type=int, default=DEFAULT_BAUD, help="UART baud rate (default 921600)")
+    parser.add_argument("--log-dir", default=None, metavar="DIR",
+                        help="folder of the recorded session (default: the data dir, $KARDAN_DATA_DIR/sessions)")
 
 
 def register(sub) -> None:
@@ -102,11 +130,14 @@ class _Client:
         self.take_control = take_control
 
     def __enter__(self):
-        if not self.take_control and _is_mavlink(self.args.link):
+        link = parse_link_arg(self.args.link)
+        kwargs = {}
+        if getattr(self.args, "log_dir", None) is not None:
+            kwargs["log_dir"] = self.args.log_dir
+        if not self.take_control and link.traits.mavlink_ids:
             # a command that only looks must not take gimbal-manager control from whoever has it
-            self.client = _open_client(self.args.link, self.args.baud, take_control=False)
-        else:
-            self.client = _open_client(self.args.link, self.args.baud)
+            kwargs["take_control"] = False
+        self.client = _open_client(self.args.link, self.args.baud, **kwargs)
         return self.client
 
     def __exit__(self, *exc) -> None:
@@ -152,18 +183,12 @@ def gimbal_ids_text(info) -> str | None:
     return f"sysid {info.system_id} compid {info.component_id}"
 
 
-def control_text(client) -> str | None:
-    """Who has gimbal-manager control, if the client knows such a thing (MAVLink), else None."""
-    text = getattr(client, "control_text", None)
-    return text() if callable(text) else None
-
-
 def cmd_ping(args) -> int:
     with _Client(args, take_control=False) as client:
         t0 = time.perf_counter()
         info = client.ping()
         dt_ms = (time.perf_counter() - t0) * 1000.0
-        control = control_text(client)
+        control = client.control_text()
     print(f"{args.link}: protocol {info.protocol_version}, firmware {info.firmware_id} ({dt_ms:.1f} ms)")
     ids = gimbal_ids_text(info)
     if ids is not None:
@@ -175,8 +200,7 @@ def cmd_ping(args) -> int:
 
 def cmd_setpoint(args) -> int:
     mode, values = setpoint_si(args.mode, args.values, rad=args.rad)
-    if args.wait < 0:
-        raise CliError("--wait must be >= 0")
+    seconds_arg(args.wait, "--wait", high=MAX_WAIT_S)
     unit = "permille" if mode == "DUTY" else ("rad" if args.rad else "deg") + ("/s" if mode in ("JVEL", "RATE")
                                                                                  else "")
     shown = values if mode == "DUTY" or args.rad else tuple(math.degrees(v) for v in values)
@@ -217,9 +241,13 @@ def cmd_stop(args) -> int:
 
 # -- monitor -------------------------------------------------------------------------------
 class MonitorState:
-    """What the monitor shows, filled by the client's listener (reader thread)."""
+    """What the monitor shows, filled by the client's listener (reader thread).
 
-    def __init__(self) -> None:
+    ``clock`` stamps every frame heard (``last_frame_s``), which tells a silent link.
+    """
+
+    def __init__(self, clock=time.monotonic) -> None:
+        self.clock = clock
         self.telemetry = None
         self.reference = None
         self.status = None
@@ -228,23 +256,29 @@ class MonitorState:
         self.lost: str | None = None
         self.gimbal: str | None = None   # "sysid 1 compid 154" (MAVLink)
         self.control: str | None = None  # who has gimbal-manager control (MAVLink), live
+        self.last_frame_s = clock()      # since the monitor started, until a first frame
+        self.silent_s: float | None = None  # how long it has been silent, when it is
+        self.longest_silence_s = 0.0
 
     def __call__(self, event: str, payload) -> None:
-        if event == "telemetry":
-            self.telemetry = payload
+        if event in ("telemetry", "reference", "status"):
+            setattr(self, event, payload)
             self.frames += 1
-        elif event == "reference":
-            self.reference = payload
-            self.frames += 1
-        elif event == "status":
-            self.status = payload
-            self.frames += 1
+            self.last_frame_s = self.clock()
         elif event == "bad_frame":
             self.bad += 1
         elif event == "link_lost":
             self.lost = payload
         elif event == "control":
             self.control = str(payload)
+
+    def check_silence(self, now_s: float) -> float | None:
+        """Seconds without a frame when that is more than ``SILENT_AFTER_S``, else None."""
+        quiet_s = now_s - self.last_frame_s
+        self.silent_s = quiet_s if quiet_s > SILENT_AFTER_S else None
+        if self.silent_s is not None:
+            self.longest_silence_s = max(self.longest_silence_s, quiet_s)
+        return self.silent_s
 
 
 def render_monitor(state: MonitorState, *, link: str, frame_rate_hz: float, stats: dict,
@@ -283,44 +317,46 @@ def render_monitor(state: MonitorState, *, link: str, frame_rate_hz: float, stat
         parts = ([f"gimbal {state.gimbal}"] if state.gimbal is not None else []) + (
             [f"control: {state.control}"] if state.control is not None else [])
         lines.append("  ".join(parts))
+    if state.silent_s is not None:
+        lines.append(f"LINK SILENT: no telemetry for {state.silent_s:.1f} s")
     if state.lost:
         lines.append(f"LINK LOST: {state.lost}")
     return "\n".join(lines)
 
 
 def cmd_monitor(args) -> int:
-    if args.refresh <= 0:
-        raise CliError("--refresh must be > 0")
-    if args.duration is not None and args.duration < 0:
-        raise CliError("--duration must be >= 0")
+    """The live table; exit 1 at the end if the link fell silent (no frame for over 1 s) meanwhile."""
+    seconds_arg(args.refresh, "--refresh", low=0.0, low_open=True, high=60.0)
+    if args.duration is not None:
+        seconds_arg(args.duration, "--duration")
     tty = sys.stdout.isatty()
-    state = MonitorState()
+    state = MonitorState(clock=_monotonic)
     with _Client(args, take_control=False) as client:
         client.add_listener(state)
-        state.gimbal = gimbal_ids_text(getattr(client, "device_info", None))
+        state.gimbal = gimbal_ids_text(client.device_info)
         # the client heard the holder while it connected, before this listener; newer changes
         # arrive as control events
-        state.control = control_text(client)
-        lockstep = hasattr(getattr(client, "transport", None), "advance_ticks")
-        t_start = time.monotonic()
+        state.control = client.control_text()
+        t_start = state.last_frame_s = _monotonic()
         t_prev, frames_prev = t_start, 0
-        bytes_prev = client.stats().get("rx_bytes", 0) if hasattr(client, "stats") else 0
+        bytes_prev = client.stats().get("rx_bytes", 0)
         try:
             while True:
-                if lockstep:
+                if client.lockstep:
                     # The lock-step simulator runs only when asked: grant one refresh of ticks,
                     # then sleep the rest of it, so the monitor shows it in real time.
                     client.wait_ticks(max(1, round(args.refresh * TICK_HZ)))
-                    remaining = args.refresh - (time.monotonic() - t_prev)
+                    remaining = args.refresh - (_monotonic() - t_prev)
                     if remaining > 0:
-                        time.sleep(remaining)
+                        _sleep(remaining)
                 else:
-                    time.sleep(args.refresh)
-                now = time.monotonic()
+                    _sleep(args.refresh)
+                now = _monotonic()
                 dt_s = max(now - t_prev, 1e-9)
                 rate = (state.frames - frames_prev) / dt_s
                 t_prev, frames_prev = now, state.frames
-                stats = client.stats() if hasattr(client, "stats") else {}
+                state.check_silence(now)
+                stats = client.stats()
                 rx_bytes_s = None
                 if "rx_bytes" in stats:
                     rx_bytes_s = (stats["rx_bytes"] - bytes_prev) / dt_s
@@ -338,4 +374,7 @@ def cmd_monitor(args) -> int:
                     break
         except KeyboardInterrupt:
             print()  # leave the table intact and the prompt on a fresh line
+    if state.longest_silence_s > 0:
+        raise CliError(f"link {args.link} was silent: no telemetry for {state.longest_silence_s:.1f} s",
+                       code=1)
     return 0

@@ -155,10 +155,10 @@ class Session:
         self._worker.start()
 
     def _default_opener(self):
-        from app.core.links import open_client
+        from app.core.links import Link, open_client
 
         kwargs = dict(self.open_kwargs)
-        if self.link.startswith("uart:"):
+        if Link.parse(self.link).traits.baud:
             kwargs.setdefault("baud", self.baud)
         return open_client(self.link, **kwargs)
 
@@ -321,9 +321,9 @@ class Session:
             self.device_info = client.ping()
             self.capabilities = dict(client.capabilities())
             # a MAVLink client took control while it opened, before this session listened
-            text = getattr(client, "control_text", None)
-            self.control = str(text()) if callable(text) else None
-            self.in_control = getattr(client, "in_control", None)
+            text = client.control_text()  # None on a link without gimbal-manager control
+            self.control = None if text is None else str(text)
+            self.in_control = client.in_control
             if self.telemetry_hz is not None and self.capabilities.get("TRATE", None) is None:
                 client.set_telemetry_rate(int(self.telemetry_hz))
         except BaseException:

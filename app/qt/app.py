@@ -11,25 +11,31 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
 
 from PySide6.QtCore import QTimer
 from PySide6.QtGui import QIcon
 from PySide6.QtWidgets import QApplication
 
+from app.core.links import Link
 from app.core.session import Session
 from app.core.settings import Settings
 from app.qt.main_window import MainWindow
+from assets import asset_path
 
-ICON = Path(__file__).resolve().parents[2] / "assets" / "icons" / "kardan.svg"
+ICON = asset_path("icons", "kardan.svg")
 
 
-def run(link: str = "sim", baud: int | None = None, speed: float = 1.0, telemetry_hz: int | None = None) -> int:
+def run(link: str = "sim", baud: int | None = None, speed: float = 1.0, telemetry_hz: int | None = None,
+        log_dir: str | None = None) -> int:
     """Open the main window on ``link`` and run the Qt event loop; returns the exit code.
+
+    ``log_dir``: where the sessions of this window are recorded (default: the data dir).
 
     ``baud`` and ``telemetry_hz`` default to the last ones used (settings), else 921600 and
     100 Hz on sim / 50 Hz (the device's power-up rate) elsewhere.
     """
+    link = Link.parse(link)
+    traits = link.traits
     app = QApplication.instance() or QApplication(sys.argv[:1])
     app.setApplicationName("Kardan")
     app.setStyle("Fusion")
@@ -38,10 +44,12 @@ def run(link: str = "sim", baud: int | None = None, speed: float = 1.0, telemetr
     if baud is None:
         baud = int(settings.get("baud", 921600))
     if telemetry_hz is None:
-        telemetry_hz = int(settings.get("telemetry_hz", 100 if link == "sim" else 50))
+        telemetry_hz = int(settings.get("telemetry_hz", 100 if traits.simulator else 50))
     # sim and replay links are paced by the wall clock times this speed
-    open_kwargs = {"speed": speed} if link == "sim" or link.startswith("replay:") else {}
-    session = Session(link, baud=baud, telemetry_hz=telemetry_hz, **open_kwargs)
+    open_kwargs = {"speed": speed} if traits.takes_speed else {}
+    if log_dir is not None:
+        open_kwargs["log_dir"] = log_dir
+    session = Session(str(link), baud=baud, telemetry_hz=telemetry_hz, **open_kwargs)
     window = MainWindow(session, settings)
     window.show()
     session.connect()

@@ -6,6 +6,7 @@ from __future__ import annotations
 from PySide6.QtCore import QTimer
 from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QPushButton, QToolButton, QVBoxLayout, QWidget
 
+from app.core.links import traits_of
 from app.core.session import now_s
 
 BAUDS = (115200, 230400, 460800, 921600)
@@ -124,7 +125,8 @@ class ConnectionBar(QWidget):
         self.link_box.blockSignals(False)
 
     def _link_edited(self, text: str) -> None:
-        self.baud_box.setEnabled(text.strip().startswith("uart:"))
+        traits = traits_of(text)
+        self.baud_box.setEnabled(traits is not None and traits.baud)
 
     def _baud_chosen(self) -> None:
         self.session.baud = int(self.baud_box.currentData())
@@ -208,7 +210,8 @@ class ConnectionBar(QWidget):
                               f" · device tx drops {stats.device_tx_drop}")
         # the budget is the UART's: $T/$R sentences against baud/10 bytes/s; MAVLink frames and
         # links (UDP, a radio) are another matter, so nothing is claimed there
-        uart_budget = not self.session.link.strip().lower().startswith("mavlink:")
+        traits = traits_of(self.session.link)
+        uart_budget = traits is None or traits.uart_budget
         self.budget_label.setVisible(uart_budget)
         self._budget_sep.setVisible(uart_budget)
         if not uart_budget:

@@ -19,6 +19,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from app.core.links import traits_of
 from app.qt.bridge import SessionBridge
 from app.qt.connection_bar import ConnectionBar
 from app.qt.gains_panel import GainsPanel
@@ -159,7 +160,8 @@ class MainWindow(QMainWindow):
     def _follow_link_kind(self) -> None:
         """The Simulator panel only while the link is the built-in ``sim`` (its knobs reach
         into the in-process device); made on first need, hidden on any other link."""
-        on_sim = self.session.link == "sim"
+        traits = traits_of(self.session.link)
+        on_sim = traits is not None and traits.simulator
         if on_sim and self.sim_panel is None:
             try:
                 from app.qt.sim_panel import SimPanel
@@ -213,7 +215,8 @@ class MainWindow(QMainWindow):
             self.setpoint_panel.show_device_mode(payload.mode, payload.motors_on)
 
     def _driving_hint(self) -> str:
-        if self.session.link.startswith("replay:"):
+        traits = traits_of(self.session.link)
+        if traits is not None and traits.replay:
             return ""
         caps = self.session.capabilities
         mode = next((m for m in ("JPOS", "ATT") if caps.get(m) is None), None)

@@ -128,7 +128,10 @@ class ReplayPanel(QWidget):
     @staticmethod
     def applies_to(link: str) -> bool:
         """True for ``replay:`` links: the only ones this panel controls."""
-        return str(link).lower().startswith("replay:")
+        from app.core.links import traits_of
+
+        traits = traits_of(link)
+        return traits is not None and traits.replay
 
     # -- the client ----------------------------------------------------------------------
     def client(self):

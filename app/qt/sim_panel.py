@@ -1,15 +1,14 @@
-"""Simulator panel (``sim`` link only): base disturbance, payload, noise, preset, speed.
+"""Simulator panel (links whose traits say ``simulator``): base disturbance, payload, noise,
+preset, speed.
 
-Base motion goes through the protocol (``$SIM,BASE`` via ``client.sim_base``), like a
-test script would; the rest reaches into the in-process device
-(``client.transport.device``, a ``plant.device.SimulatedGimbal``) on the session worker,
-under the device lock, because no real gimbal has those knobs.
+Every knob goes through ``app.core.sim_control.SimControl`` on the session worker (never on
+the GUI thread): base motion as ``$SIM,BASE`` through the protocol, the rest on the
+in-process device, because no real gimbal has those knobs.
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 from PySide6.QtCore import Signal
 from PySide6.QtWidgets import (
@@ -24,21 +23,18 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from protocol.errors import LinkError
+from app.core.links import traits_of
+from app.core.sim_control import SimControl
+from plant.params import DEFAULT_PARAMS_PATH, SEED_FAITHFUL_PARAMS_PATH
 from protocol.types import AXES
 
 DEG = 180.0 / math.pi
-ASSETS = Path(__file__).resolve().parents[2] / "assets"
-PRESETS = {"default (gimbal.toml)": ASSETS / "gimbal.toml",
-           "seed-faithful": ASSETS / "gimbal-seed-faithful.toml"}
+PRESETS = {"default (gimbal.toml)": DEFAULT_PARAMS_PATH, "seed-faithful": SEED_FAITHFUL_PARAMS_PATH}
 
 
-def sim_device(client):
-    """The ``SimulatedGimbal`` behind a sim client, or LinkError naming why there is none."""
-    device = getattr(getattr(client, "transport", None), "device", None)
-    if device is None or not hasattr(device, "sim"):
-        raise LinkError("not an in-process simulated gimbal")
-    return device
+def _on_simulator(link: str) -> bool:
+    traits = traits_of(link)
+    return traits is not None and traits.simulator
 
 
 class SimPanel(QWidget):
@@ -50,7 +46,6 @@ class SimPanel(QWidget):
         super().__init__(parent)
         self.session = session
         self.applied: dict[str, object] = {}   # last value asked per knob (inspection, tests)
-        self._base_params = None                # preset without payload, read from the device
         layout = QVBoxLayout(self)
         layout.setContentsMargins(2, 2, 2, 2)
 
@@ -101,13 +96,12 @@ class SimPanel(QWidget):
             reason = payload.get("SIM")
             self.setEnabled(reason is None)
             self.setToolTip(reason or "")
-        elif event == "state" and payload[0] == "connected" and self.session.link == "sim":
+        elif event == "state" and payload[0] == "connected" and _on_simulator(self.session.link):
             self.reapply()
 
     def reapply(self) -> None:
         """A new connection is a fresh simulated gimbal: send it every knob that is not at its
         power-up value, so the panel shows what the device runs."""
-        self._base_params = None  # read the new device's preset again
         for axis in AXES:
             if self.amp_spins[axis].value() > 0:
                 self.apply_base(axis)
@@ -121,11 +115,15 @@ class SimPanel(QWidget):
             self.apply_speed(self.speed_spin.value())
 
     # -- knobs ---------------------------------------------------------------------------
+    def _sim(self, name: str, fn) -> None:
+        """``fn(SimControl)`` on the session worker; the newest of a knob replaces an unsent older one."""
+        self.session.call(name, lambda client: fn(SimControl.of(client)), coalesce=name)
+
     def apply_base(self, axis: str) -> None:
         amp_rad = self.amp_spins[axis].value() / DEG
         hz = self.freq_spins[axis].value()
         self.applied[f"base.{axis}"] = (amp_rad, hz)
-        self.session.sim_base(axis, amp_rad, hz)
+        self._sim(f"SIM BASE {axis}", lambda sim: sim.set_base_motion(axis, amp_rad, hz))
 
     def stop_base(self) -> None:
         for axis in AXES:
@@ -134,52 +132,24 @@ class SimPanel(QWidget):
             self.amp_spins[axis].blockSignals(False)
             self.apply_base(axis)
 
-    def _with_device(self, name: str, fn) -> None:
-        def run(client):
-            device = sim_device(client)
-            with device.lock:  # the real-time runner ticks the device on its own thread
-                fn(device)
-        self.session.call(name, run, coalesce=name)
-
-    def _base(self, device):
-        if self._base_params is None:
-            params = device.sim.params
-            self._base_params = params.without_payload()
-        return self._base_params
-
     def apply_payload(self, mass_kg: float) -> None:
         self.applied["payload_kg"] = mass_kg
-        self._with_device("payload", lambda d: d.sim.set_params(self._base(d).with_payload(float(mass_kg))))
+        self._sim("payload", lambda sim: sim.set_payload(float(mass_kg)))
 
     def apply_noise(self, scale: float) -> None:
         self.applied["noise_scale"] = scale
-
-        def run(device):
-            device.sim.noise_scale = float(scale)
-        self._with_device("noise", run)
+        self._sim("noise", lambda sim: sim.set_noise(float(scale)))
 
     def apply_preset(self, path: str) -> None:
-        from plant.params import load_params
-
         self.applied["preset"] = path
         mass = self.mass_spin.value()
-
-        def run(device):
-            params = load_params(path)  # ParamsError is a ValueError: shown as a message
-            self._base_params = params
-            device.sim.set_params(params.with_payload(mass) if mass > 0 else params)
-        self._with_device("preset", run)
+        # ParamsError is a ValueError: shown as a message
+        self._sim("preset", lambda sim: sim.set_preset(path, payload_kg=mass))
 
     def apply_speed(self, speed: float) -> None:
         self.applied["speed"] = speed
         self.speed_changed.emit(float(speed))
-
-        def run(client):
-            runner = getattr(getattr(client, "transport", None), "runner", None)
-            if runner is None:
-                raise LinkError("this simulator is not paced by the wall clock")
-            runner.speed = float(speed)
-        self.session.call("speed", run, coalesce="speed")
+        self._sim("speed", lambda sim: sim.set_speed(float(speed)))
 
 
 def _spin(lo: float, hi: float, value: float, step: float, suffix: str, tip: str, slot,

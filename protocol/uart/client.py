@@ -26,22 +26,14 @@ Ticks
     unwrapped value.  ``last_tick`` is the newest tick of any ``$T``/``$R``/``$S``.
 
 Lock-step handshake (``wait_ticks`` on an in-process simulator)
-    If the transport has ``advance_ticks(n)``, ``wait_ticks(n)`` calls it (the device runs
-    n ticks synchronously and queues its output for ``read``; if it returns the device's
-    32-bit tick, that tick updates ``last_tick`` too), then waits until the
-    reader has decoded and delivered every byte produced so far.  It knows "every byte"
-    from the transport, which must offer one of:
+    If the transport is a :class:`protocol.links.LockstepTransport`, ``wait_ticks(n)`` calls
+    its ``advance_ticks(n)`` (the device runs n ticks synchronously and queues its output for
+    ``read``; the device's 32-bit tick it returns updates ``last_tick`` too), then waits until
+    the reader has decoded and delivered every byte produced so far: it returns once its own
+    count of bytes read *and processed* reaches the transport's ``produced_bytes()``.  Exact,
+    no wall-clock waits.
 
-    * ``produced_bytes() -> int`` (preferred), or an int attribute/property ``tx_total``
-      (what ``app.core.links.SimTransport`` offers): total bytes ever made readable on
-      this transport.  The client returns once its own count of bytes read *and
-      processed* reaches that number.  Exact, no wall-clock waits.
-    * ``pending_bytes() -> int``: bytes made readable but not yet returned by ``read``.
-      The client waits until it is 0 and then for one more reader cycle to finish, so
-      that a chunk already taken by ``read`` is processed too; ``read`` should therefore
-      return promptly (a short ``timeout_s`` is passed: ``lockstep_read_timeout_s``).
-
-    Without ``advance_ticks`` it waits for telemetry ticks with a wall-clock timeout.
+    Any other transport: it waits for telemetry ticks with a wall-clock timeout.
 """
 
 from __future__ import annotations
@@ -56,6 +48,7 @@ from typing import Any
 
 from protocol.client import GimbalClient
 from protocol.errors import CommandRejected, LinkError, LinkLost, ProtocolError, ReplyTimeout, Unsupported
+from protocol.links import LockstepTransport
 from protocol.types import (
     AXES,
     MODES,
@@ -105,8 +98,8 @@ class UartClient(GimbalClient):
     read_timeout_s
         How long one ``read`` may block; bounds how fast ``close()`` returns.
     lockstep_read_timeout_s
-        The same on a lock-step transport (``advance_ticks``), kept short so the
-        ``pending_bytes`` handshake's extra reader cycle is quick.
+        The same on a lock-step transport (:class:`protocol.links.LockstepTransport`), kept
+        short so that the reader sees a ``close()`` at once there too.
     name
         For messages and the reader thread's name (default: the transport's ``name``).
     """
@@ -128,7 +121,7 @@ class UartClient(GimbalClient):
         self.name = name or getattr(transport, "name", "uart")
         self.timeout_s = timeout_s
         self.retries = retries
-        self._lockstep = hasattr(transport, "advance_ticks")
+        self._lockstep = isinstance(transport, LockstepTransport)
         self._read_timeout_s = lockstep_read_timeout_s if self._lockstep else read_timeout_s
         self._decoder = FrameDecoder(on_drop=self._on_drop)
         # One command in flight, plus STOP, which never waits behind another command.
@@ -138,7 +131,6 @@ class UartClient(GimbalClient):
         self._tx_events: collections.deque[tuple[str, bytes, float]] = collections.deque()
         self._last_tick: int | None = None
         self._rx_done_bytes = 0
-        self._reader_cycles = 0
         self._connected = True
         self._closing = False
         self._lost_reason: str | None = None
@@ -150,6 +142,11 @@ class UartClient(GimbalClient):
         self._reader.start()
 
     # -- lifecycle ------------------------------------------------------------------------
+    @property
+    def lockstep(self) -> bool:
+        """The transport is a :class:`protocol.links.LockstepTransport` (``wait_ticks`` grants ticks)."""
+        return self._lockstep
+
     @property
     def connected(self) -> bool:
         return self._connected
@@ -219,7 +216,6 @@ class UartClient(GimbalClient):
                             log.exception("handling %r failed", frame.raw)
                 with self._state:
                     self._rx_done_bytes += len(data)
-                    self._reader_cycles += 1
                     self._state.notify_all()
         except (LinkError, OSError) as exc:
             self._link_lost(str(exc) or type(exc).__name__)
@@ -428,10 +424,9 @@ class UartClient(GimbalClient):
         if self._lockstep:
             device_tick = self.transport.advance_ticks(n)
             self._drain(timeout_s)
-            if isinstance(device_tick, int):
-                # The device's own tick also moves time on when telemetry is off (TRATE,0).
-                with self._state:
-                    self._set_tick(device_tick)
+            # The device's own tick also moves time on when telemetry is off (TRATE,0).
+            with self._state:
+                self._set_tick(device_tick)
             return self._last_tick if self._last_tick is not None else 0
         deadline = time.monotonic() + timeout_s
         with self._state:
@@ -454,28 +449,10 @@ class UartClient(GimbalClient):
     def _drain(self, timeout_s: float) -> None:
         """Return once every byte the lock-step transport produced has been delivered."""
         deadline = time.monotonic() + timeout_s
-        transport = self.transport
-        produced = getattr(transport, "produced_bytes", None)
-        if produced is None and hasattr(transport, "tx_total"):
-            def produced() -> int:
-                return transport.tx_total
+        target = self.transport.produced_bytes()
         with self._state:
-            if produced is not None:
-                target = produced()
-                while self._rx_done_bytes < target:
-                    self._wait_state(deadline, "telemetry of the granted ticks")
-                return
-            pending = getattr(transport, "pending_bytes", None)
-            if pending is None:
-                raise TypeError("a transport with advance_ticks() needs produced_bytes(), tx_total or "
-                                "pending_bytes()")
-            while pending() > 0:
+            while self._rx_done_bytes < target:
                 self._wait_state(deadline, "telemetry of the granted ticks")
-            # A chunk may have been taken by read() but not processed yet: one more cycle.
-            cycle = self._reader_cycles
-            while self._reader_cycles <= cycle:
-                self._wait_state(deadline, "telemetry of the granted ticks")
-
 
 def _axis(axis: str) -> str:
     name = axis.upper()

@@ -20,8 +20,13 @@ class ScriptedClient:
         self.last_tick = 100
         self.on_wait = None   # called at the start of wait_ticks (to look at stdout then)
         self.closed = False
-        if control is not None:
-            self.control_text = lambda: self._control
+        self.lockstep = False
+
+    def control_text(self) -> str | None:
+        return self._control  # None: a link without gimbal-manager control (UART)
+
+    def stats(self) -> dict:
+        return {}
 
     def add_listener(self, fn) -> None:
         self.listeners.append(fn)

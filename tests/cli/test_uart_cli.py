@@ -179,3 +179,82 @@ def test_render_monitor_in_degrees_with_budget():
     yaw = lines[4].split()
     assert yaw[0] == "YAW" and float(yaw[1]) == 90.0 and float(yaw[3]) == 180.0 and yaw[-1] == "500"
     assert float(lines[6].split()[1]) == -45.0
+
+
+# -- issue 13 item 4: bad numbers and links end as one line, exit 2, never a hang or traceback --
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (("setpoint", "jpos", "0", "0", "0", "--wait", "1e9"), "--wait"),
+        (("setpoint", "jpos", "0", "0", "0", "--wait", "nan"), "--wait"),
+        (("monitor", "--duration", "nan"), "--duration"),
+        (("monitor", "--duration", "-1"), "--duration"),
+        (("monitor", "--refresh", "inf"), "--refresh"),
+        (("ping", "--link", "mavlink:udpout:127.0.0.1:99999"), "99999"),
+        (("ping", "--link", "mavlink:udpin:127.0.0.1"), "HOST:PORT"),
+    ],
+)
+def test_bad_numbers_and_links_are_one_line_errors(capsys, argv, flag):
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and out == ""
+    assert err.startswith("kardan: error:") and flag in err and err.count("\n") == 1, err
+
+
+# -- issue 13 item 5: a silent device is reported, and the monitor exits non-zero ----------------
+class SimulatedClock:
+    """``link_cmd._monotonic`` / ``_sleep`` without waiting on the wall clock."""
+
+    def __init__(self):
+        self.t = 1000.0
+
+    def monotonic(self):
+        return self.t
+
+    def sleep(self, s):
+        self.t += s
+
+
+def test_monitor_on_a_silent_device_says_so_and_fails(capsys, monkeypatch):
+    clock = SimulatedClock()
+    monkeypatch.setattr(link_cmd, "_monotonic", clock.monotonic)
+    monkeypatch.setattr(link_cmd, "_sleep", clock.sleep)
+    host, dev = pipe_pair()  # a device that never sends anything (frozen, e.g. SIGSTOP)
+    monkeypatch.setattr(link_cmd, "_open_client", lambda link, baud: UartClient(host))
+    code, out, err = run(capsys, "monitor", "--link", "uart:frozen", "--refresh", "0.5", "--duration", "3")
+    tables = out.strip().split("\n\n")
+    assert len(tables) == 6  # every refresh of the 3 s was shown
+    assert ["LINK SILENT" in t for t in tables] == [False, False, True, True, True, True]  # after 1 s
+    assert "no telemetry for 3.0 s" in tables[-1]
+    assert code == 1 and err.count("\n") == 1 and "silent" in err and "3.0 s" in err
+
+
+def test_monitor_on_a_talking_device_is_not_silent(capsys, monkeypatch):
+    clock = SimulatedClock()
+    monkeypatch.setattr(link_cmd, "_monotonic", clock.monotonic)
+    host, dev = pipe_pair()
+    client = UartClient(host)
+    seen = threading.Event()
+    client.add_listener(lambda e, p: seen.set() if e == "telemetry" else None)
+
+    def sleep(s):  # the device answers during every refresh
+        seen.clear()
+        dev.write(m.encode_telemetry_t(int(clock.t), (0.1, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0)))
+        assert seen.wait(5.0)
+        clock.sleep(s)
+
+    monkeypatch.setattr(link_cmd, "_sleep", sleep)
+    monkeypatch.setattr(link_cmd, "_open_client", lambda link, baud: client)
+    code, out, err = run(capsys, "monitor", "--link", "uart:fake", "--refresh", "0.5", "--duration", "3")
+    assert code == 0 and err == "" and "LINK SILENT" not in out
+
+
+# -- issue 9 item 10: every command that records a session takes --log-dir -------------------------
+@pytest.mark.parametrize("argv", [("ping",), ("stop",), ("gains", "get", "--json"),
+                                  ("setpoint", "jpos", "0", "0", "0"),
+                                  ("monitor", "--duration", "0.1", "--refresh", "0.05")])
+def test_recording_commands_take_log_dir(capsys, tmp_path, argv):
+    code, out, err = run(capsys, *argv, "--log-dir", str(tmp_path / "logs"))
+    assert code == 0, err
+    sessions = list((tmp_path / "logs").glob("*.kdlog"))
+    assert len(sessions) == 1 and sessions[0].name.endswith("-sim.kdlog")

@@ -6,7 +6,7 @@ import time
 import pytest
 
 from protocol.errors import CommandRejected, LinkLost, ReplyTimeout, Unsupported
-from protocol.links import PipeTransport, pipe_pair
+from protocol.links import LockstepTransport, PipeTransport, pipe_pair
 from protocol.types import Gain, GainKey, TelemetrySample
 from protocol.uart import FrameDecoder
 from protocol.uart import messages as m
@@ -339,11 +339,8 @@ def test_wait_ticks_on_hardware_waits_for_telemetry(pair):
         client.wait_ticks(100, timeout_s=0.1)
 
 
-class PendingLockstepTransport(PipeTransport):
-    """A lock-step device: ``advance_ticks`` queues n ticks of telemetry for the reader.
-
-    Offers only ``pending_bytes()`` (inherited) as the handshake.
-    """
+class LockstepPipeTransport(PipeTransport):
+    """A lock-step device: ``advance_ticks`` queues n ticks of telemetry for the reader."""
 
     def __init__(self):
         super().__init__("lockstep")
@@ -359,22 +356,19 @@ class PendingLockstepTransport(PipeTransport):
         self.produced += len(data)
         self._deliver(data)
 
-    def advance_ticks(self, n: int) -> None:
+    def advance_ticks(self, n: int) -> int:
         for _ in range(n):
             self.tick += 1
             self._out(telemetry(self.tick) + m.encode_telemetry_r(self.tick, (0, 0, 0), (0, 0, 0)))
+        return self.tick
 
-
-
-class ProducedLockstepTransport(PendingLockstepTransport):
     def produced_bytes(self) -> int:
         return self.produced
 
 
-@pytest.mark.parametrize("handshake", ["produced", "pending"])
-def test_wait_ticks_lockstep_delivers_every_sample_before_returning(handshake):
-    transport = ProducedLockstepTransport() if handshake == "produced" else PendingLockstepTransport()
-    assert hasattr(transport, "produced_bytes") == (handshake == "produced")
+def test_wait_ticks_lockstep_delivers_every_sample_before_returning():
+    transport = LockstepPipeTransport()
+    assert isinstance(transport, LockstepTransport) and not isinstance(PipeTransport(), LockstepTransport)
     client = UartClient(transport)
     seen = []
     client.add_listener(lambda e, p: seen.append(p.tick) if e == "telemetry" else None)

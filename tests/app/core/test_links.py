@@ -1,10 +1,11 @@
-"""``open_client`` link strings, the SimTransport pacings and the real-time runner."""
+"""``open_client`` link strings, the Link registry, the sim transports' pacings and the real-time runner."""
 
 import pytest
 
-from app.core.links import SimTransport, open_client
+from app.core.links import LockstepSimTransport, open_client
 from plant.device import SimulatedGimbal
 from plant.realtime import RealtimeRunner
+from protocol.links import LockstepTransport
 
 
 def test_unknown_link_lists_the_known_ones():
@@ -20,7 +21,7 @@ def test_lockstep_sim_is_deterministic_and_exposes_the_device():
     for _ in range(2):
         c = open_client("sim", seed=4, record=False)
         try:
-            assert hasattr(c.transport, "advance_ticks")
+            assert isinstance(c.transport, LockstepTransport) and c.lockstep
             assert isinstance(c.transport.device, SimulatedGimbal)
             samples = []
             c.add_listener(lambda ev, p, s=samples: s.append(p) if ev == "telemetry" else None)
@@ -35,7 +36,7 @@ def test_lockstep_sim_is_deterministic_and_exposes_the_device():
 
 def test_write_runs_the_device_until_the_reply_in_lockstep():
     dev = SimulatedGimbal(seed=1)
-    tr = SimTransport(dev)
+    tr = LockstepSimTransport(dev)
     tr.write(b"$PING*10\r\n")
     assert dev.ticks == 1 and b"$PONG" in tr.read(4096, 0.0)
     tr.write(b"$CAL*4E\r\n")
@@ -47,7 +48,7 @@ def test_write_runs_the_device_until_the_reply_in_lockstep():
 def test_realtime_sim_link_runs_without_being_asked():
     c = open_client("sim", speed=20.0, record=False)
     try:
-        assert not hasattr(c.transport, "advance_ticks")
+        assert not isinstance(c.transport, LockstepTransport) and not c.lockstep
         assert c.ping().protocol_version == 1
         first = c.wait_ticks(10, timeout_s=5.0)
         later = c.wait_ticks(50, timeout_s=5.0)

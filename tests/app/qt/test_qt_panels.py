@@ -7,6 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from app.core.links import SimTransport
 from app.core.session import Session
 from app.core.telemetry_store import TelemetryStore
 from app.qt import connection_bar as cb
@@ -70,6 +71,14 @@ def test_connect_disconnect_and_link_choice(qtbot, bar, monkeypatch):
 
 
 # -- simulator panel -----------------------------------------------------------------------
+class FakeSimTransport(SimTransport):
+    """The simulator's transport on a fake device: what ``SimControl.of`` recognises."""
+
+    def __init__(self, device, runner):
+        super().__init__(device)
+        self.runner = runner
+
+
 class FakeSim:
     def __init__(self, params):
         self.params = params
@@ -89,7 +98,7 @@ def sim_panel(qtbot):
 
     def opener():
         client = FakeClient(rate_hz=0)
-        client.transport = SimpleNamespace(device=device, runner=runner)
+        client.transport = FakeSimTransport(device, runner)
         return client
     session = Session("sim", opener=opener)
     events = []
@@ -139,7 +148,7 @@ def test_sim_panel_sends_its_knobs_to_a_fresh_simulator_after_reconnecting(qtbot
         devices.append(SimpleNamespace(sim=FakeSim(load_params()), lock=threading.RLock()))
         runners.append(SimpleNamespace(speed=1.0))
         client = FakeClient(rate_hz=0)
-        client.transport = SimpleNamespace(device=devices[-1], runner=runners[-1])
+        client.transport = FakeSimTransport(devices[-1], runners[-1])
         return client
     session = Session("sim", opener=opener)
     bridge = SessionBridge(session)
