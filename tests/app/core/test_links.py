@@ -2,10 +2,26 @@
 
 import pytest
 
-from app.core.links import LockstepSimTransport, open_client
+from app.core import recording as rec
+from app.core.links import (
+    SCHEMES,
+    Link,
+    LinkScheme,
+    LinkTraits,
+    LockstepSimTransport,
+    RecordingClient,
+    known_links,
+    open_client,
+    traits_of,
+)
+from app.core.sim_control import SimControl
 from plant.device import SimulatedGimbal
+from plant.params import SEED_FAITHFUL_PARAMS_PATH
 from plant.realtime import RealtimeRunner
-from protocol.links import LockstepTransport
+from protocol.client import GimbalClient
+from protocol.errors import LinkError
+from protocol.links import LockstepTransport, pipe_pair
+from protocol.uart.client import UartClient
 
 
 def test_unknown_link_lists_the_known_ones():
@@ -81,3 +97,112 @@ def test_runner_speed_pause_and_errors():
     finally:
         r.stop()
     assert not r.running
+
+
+# -- the Link value and the scheme registry --------------------------------------------------------
+@pytest.mark.parametrize(
+    ("text", "scheme", "target"),
+    [("sim", "sim", ""), (" SIM ", "sim", ""), ("uart:/dev/ttyUSB0", "uart", "/dev/ttyUSB0"),
+     ("uart:socket://127.0.0.1:5760", "uart", "socket://127.0.0.1:5760"),
+     ("mavlink:udpin:0.0.0.0:14550", "mavlink", "udpin:0.0.0.0:14550"),
+     ("mavlink:/dev/ttyACM0,57600", "mavlink", "/dev/ttyACM0,57600"),
+     ("replay:runs/a b.kdlog", "replay", "runs/a b.kdlog")],
+)
+def test_link_strings_parse_into_scheme_and_target(text, scheme, target):
+    link = Link.parse(text)
+    assert (link.scheme, link.target) == (scheme, target)
+    assert str(link) == text.strip().lower() if scheme == "sim" else str(link) == text
+    assert Link.parse(str(link)) == link and hash(link) == hash(Link.parse(str(link)))
+
+
+def test_traits_say_what_each_kind_of_link_is():
+    sim, uart, mav, replay = (Link.parse(t).traits for t in ("sim", "uart:x", "mavlink:udpin:0.0.0.0:1", "replay:f"))
+    assert sim.simulator and sim.pacing == "lock-step" and sim.takes_speed and sim.uart_budget and sim.recordable
+    assert not uart.simulator and uart.baud and uart.uart_budget and not uart.takes_speed and not uart.mavlink_ids
+    assert mav.mavlink_ids and not mav.uart_budget and not mav.baud and mav.recordable
+    assert replay.replay and not replay.recordable and replay.takes_speed
+    assert traits_of("uart:") is None and traits_of("bogus") is None
+
+
+@pytest.mark.parametrize(("text", "why"), [("sim:fast", "takes no target"), ("replay:", "needs a target"),
+                                           ("mavlink:udpout:127.0.0.1:99999", "not 0..65535"),
+                                           ("mavlink:tcp:localhost", "HOST:PORT")])
+def test_bad_link_strings_name_what_is_wrong(text, why):
+    with pytest.raises(ValueError, match=why):
+        Link.parse(text)
+
+
+def test_a_new_scheme_is_one_module_and_one_entry(monkeypatch, tmp_path):
+    monkeypatch.setitem(SCHEMES, "echo", LinkScheme("echo", "tests.support.echo_scheme", LinkTraits(), "echo:<name>"))
+    assert "echo:<name>" in known_links()
+    with pytest.raises(ValueError, match="identifier"):
+        open_client("echo:not a name")
+    client = open_client("echo:hello", log_dir=tmp_path)
+    try:
+        assert client.ping().firmware_id == "hello"
+    finally:
+        client.close()
+    (path,) = tmp_path.glob("*-echo*.kdlog")
+    assert rec.open_session(path).meta["echo"] == "hello"
+
+
+def test_a_recorded_client_is_wrapped_not_patched(tmp_path):
+    client = open_client("sim", log_dir=tmp_path)
+    inner = client.inner
+    assert isinstance(client, RecordingClient) and isinstance(client, GimbalClient)
+    assert "close" not in vars(inner) and "recorder" not in vars(inner)  # the live client is untouched
+    assert client.transport is inner.transport and client.lockstep and client.protocol_name == "uart"
+    seen = []
+    client.add_listener(lambda e, p: seen.append(e))
+    client.wait_ticks(10)
+    assert "telemetry" in seen
+    client.close()
+    assert not inner.connected and client.recorder.closed
+    assert rec.open_session(client.recorder.path).meta["seed"] == 0
+    replay = open_client("replay:" + str(client.recorder.path))  # a replay is never recorded again
+    try:
+        assert not isinstance(replay, RecordingClient)
+    finally:
+        replay.close()
+
+
+# -- the simulator-control facade -----------------------------------------------------------------
+def test_sim_control_changes_the_plant_of_a_lockstep_sim():
+    client = open_client("sim", record=False)
+    try:
+        sim = SimControl.of(client)
+        device = client.transport.device
+        base_mass = sim.params.bodies[2].mass_kg
+        sim.set_payload(0.3)
+        sim.set_payload(0.5)  # replaces, never adds
+        assert sim.params.bodies[2].mass_kg == pytest.approx(base_mass + 0.5)
+        sim.set_noise(0.0)
+        assert device.sim.noise_scale == 0.0
+        with pytest.raises(ValueError):
+            sim.set_noise(-1.0)
+        sim.set_preset(SEED_FAITHFUL_PARAMS_PATH, payload_kg=0.2)
+        assert "seed-faithful" in sim.params.source and sim.params.payload["mass_kg"] == 0.2
+        sim.set_base_motion("PITCH", 0.1, 2.0)
+        assert device.base_moving()
+        assert sim.speed is None
+        with pytest.raises(LinkError, match="lock-step"):
+            sim.set_speed(2.0)
+    finally:
+        client.close()
+
+
+def test_sim_control_paces_a_realtime_sim_and_refuses_other_links():
+    client = open_client("sim", speed=5.0, record=False)
+    try:
+        sim = SimControl.of(client)
+        sim.set_speed(7.0)
+        assert sim.speed == 7.0 and client.transport.runner.speed == 7.0
+    finally:
+        client.close()
+    host, _dev = pipe_pair()
+    other = UartClient(host)
+    try:
+        with pytest.raises(LinkError, match="not an in-process simulated gimbal"):
+            SimControl.of(other)
+    finally:
+        other.close()
