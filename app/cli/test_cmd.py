@@ -5,12 +5,13 @@
     kardan test step --axis pitch --loop pos --amplitude 45 [--link L] [--json]
     kardan test stabilise --axis pitch --freq 5 --amplitude 10 [--json]
     kardan test sweep --axis roll --freqs 0.5,1,2,3,4 [--json]
-    kardan test run assets/tests/seed.toml [--link L] [--json]
+    kardan test run assets/tests/seed.toml [--link L] [--json] [--gains SET.toml]
 
 Angles are degrees (deg/s for ``--loop vel``) unless ``--rad``.  Every run records its
 session file and writes ``<session>.metrics.json`` and one PNG per test next to it; the
 paths are printed (on stderr with ``--json``, whose stdout is exactly one JSON object).
-Exit status: 0 all limits pass, 1 a limit failed, 2 an error.
+Exit status: 0 all limits pass, 1 a limit failed (or the run was cancelled), 2 an error,
+130 interrupted (Ctrl-C cancels the run, which is recorded as cancelled).
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import json
 import math
 import re
 import sys
-from pathlib import Path
 
 from app.cli import CliError
 
@@ -77,6 +77,9 @@ def register(sub) -> None:
 
     q = tsub.add_parser("run", help="run a TOML test file (e.g. assets/tests/seed.toml)")
     q.add_argument("file", help="test definition (.toml)")
+    q.add_argument("--gains", default=None, metavar="SET.toml",
+                   help="apply this gain-set file (RAM, read back) before the tests, e.g. "
+                        "assets/gains/seed-hardware.toml")
     common(q)
     q.set_defaults(func=_cmd_run)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -117,7 +120,9 @@ def _spec(**kw):
     from app.core.experiments import TestDefinitionError, TestSpec
 
     try:
-        return TestSpec(**kw)
+        spec = TestSpec(**kw)
+        spec.test_kind.check_runnable(spec)
+        return spec
     except TestDefinitionError as exc:
         raise CliError(str(exc)) from None
 
@@ -203,26 +208,33 @@ def _open(args):
     return client, recorder, own
 
 
-def _slug(text: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:50]
-
-
 def _execute(args, specs, *, title: str | None, file_meta: dict | None = None) -> int:
-    from app.core.experiments import TestEngine, plot_result
+    from app.core.jobs import JobLane
+    from app.core.testrun import start_test_run
 
     if str(args.link or "").lower().startswith("replay:"):
         raise CliError("a recording cannot run tests; measure it again with `kardan replay FILE --headless --analyse`")
     if not 1 <= args.trate <= 100:
         raise CliError(f"--trate must be 1..100 Hz, got {args.trate}")
+    gains = _gain_file(args)
 
     client, recorder, own = _open(args)
     bar = _Bar()
+    link = args.link or "sim"
     try:
-        engine = TestEngine(client, recorder=recorder, progress=bar, telemetry_rate_hz=args.trate)
+        if gains is not None:
+            _apply_gains(client, gains, args.gains)
+        # the run is a job on a lane, as in the window; the CLI waits for it (Ctrl-C cancels it)
+        job = start_test_run(JobLane(client), specs, link=link, recorder=recorder, title=title, file_meta=file_meta,
+                             telemetry_rate_hz=args.trate, plots=not args.no_plot,
+                             on_progress=lambda j: bar(j.fraction, j.label))
         try:
-            results = engine.run_all(specs)
+            while not job.wait(0.2):
+                pass
+        except KeyboardInterrupt:
+            job.cancel("interrupted (Ctrl-C)")
+            job.wait()
         finally:
-            engine.close()
             bar.done()
     finally:
         if own:
@@ -230,57 +242,69 @@ def _execute(args, specs, *, title: str | None, file_meta: dict | None = None) -
         client.close()
         if not own:
             recorder.close()
-    session = Path(recorder.path)
-    stem = session.with_suffix("")
-    plots: list[str] = []
-    if not args.no_plot:
-        for i, r in enumerate(results, 1):
-            if r.spec.kind == "hold":
-                continue
-            png = Path(f"{stem}.{i:02d}-{_slug(r.spec.name)}.png")
-            plot_result(r, png)
-            plots.append(str(png))
-    passed = all(r.passed for r in results)
-    metrics_path = Path(f"{stem}.metrics.json")
-    if title is None and len(results) == 1:
-        doc = results[0].as_json()
-    else:
-        doc = {"file": title, "name": (file_meta or {}).get("name"), "tests": [r.as_json() for r in results]}
-    doc.update({"passed": passed, "link": args.link or "sim", "session": str(session),
-                "metrics_file": str(metrics_path), "plots": plots})
-    if engine.notes:
-        doc["notes"] = engine.notes
-    metrics_path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    if job.state == "failed":
+        raise CliError(job.error or "the test run failed")
+    outcome = job.result
+    doc, results = outcome.doc, outcome.results
     where = sys.stderr if args.json else sys.stdout
     if args.json:
         print(json.dumps(doc, allow_nan=False))
     else:
         _print_table(results)
         n_fail = sum(not r.passed for r in results)
-        print(f"{'PASS' if passed else 'FAIL'}: {len(results) - n_fail}/{len(results)} tests passed")
-    print(f"session: {session}", file=where)
-    print(f"metrics: {metrics_path}", file=where)
-    for p in plots:
+        verdict = "PASS" if outcome.passed else "FAIL"
+        print(f"{verdict}: {len(results) - n_fail}/{len(specs)} tests passed"
+              + (f" (cancelled: {outcome.cancelled})" if outcome.cancelled else ""))
+    for note in outcome.notes:
+        print(f"note:    {note}", file=where)
+    print(f"session: {outcome.session}", file=where)
+    print(f"metrics: {outcome.metrics_file}", file=where)
+    for p in outcome.plots:
         print(f"plot:    {p}", file=where)
-    return 0 if passed else 1
+    if outcome.cancelled:
+        return 130 if outcome.cancelled.startswith("interrupted") else 1
+    return 0 if outcome.passed else 1
 
 
-_SHOW = ("rise_time_s", "overshoot_pct", "settling_time_s", "steady_state_error_deg", "steady_state_error_deg_s",
-         "residual_peak_deg", "residual_rms_deg", "attenuation_db", "phase_deg", "min_attenuation_db",
-         "max_residual_peak_deg")
+def _gain_file(args):
+    """The ``--gains`` set, read and checked before anything is opened (None without it)."""
+    path = getattr(args, "gains", None)
+    if path is None:
+        return None
+    from app.core.gains import load_gain_set
+
+    try:
+        return load_gain_set(path)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _apply_gains(client, gains, path) -> None:
+    """Write a gain set to RAM and read every key back; CliError naming the key if one differs."""
+    from app.core.gains import apply_and_confirm
+
+    try:
+        apply_and_confirm(client, gains)
+    except ValueError as exc:
+        raise CliError(f"--gains {path}: {exc}") from None
 
 
 def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return str(v).lower()
     return "nan" if isinstance(v, float) and math.isnan(v) else f"{v:.4g}"
 
 
 def _print_table(results) -> None:
     for r in results:
-        shown = "  ".join(f"{k}={_fmt(r.metrics[k])}" for k in _SHOW
+        if r.cancelled is not None:
+            print(f"CANC  {r.spec.name:<28} cancelled: {r.cancelled}")
+            continue
+        keys = (*r.spec.test_kind.summary_keys, "limit_cycle")
+        shown = "  ".join(f"{k}={_fmt(r.metrics[k])}" for k in keys
                           if k in r.metrics and not isinstance(r.metrics[k], list))
         print(f"{'PASS' if r.passed else 'FAIL'}  {r.spec.name:<28} {shown}")
-        for row in r.rows:
-            print(f"      {row['freq_hz']:7.3f} Hz  magnitude {row['magnitude_db']:7.2f} dB  "
-                  f"phase {row['phase_deg']:7.1f} deg  residual peak {row['residual_peak_deg']:.3f} deg")
+        for line in r.spec.test_kind.report_lines(r):
+            print(f"      {line}")
         for f in r.failures:
             print(f"      limit failed: {f}")

@@ -135,14 +135,10 @@ class GainTable:
 
 
 # -- gain-set files -------------------------------------------------------------------
-def save_gain_set(path: str | Path, gains: dict[GainKey, Gain]) -> None:
-    """Write a gain set as TOML (tables ``LOOP.AXIS.DIR`` with ``K``, ``Ti_s``, ``Td_s``)."""
-    doc: dict = {}
-    for key in sorted(gains):
-        g = gains[key]
-        doc.setdefault(key.loop, {}).setdefault(key.axis, {})[key.direction] = {
-            "K": float(g.K), "Ti_s": float(g.Ti_s), "Td_s": float(g.Td_s)}
-    Path(path).write_bytes(tomli_w.dumps(doc).encode())
+def save_gain_set(path: str | Path, gains: dict[GainKey, Gain], meta: dict | None = None) -> None:
+    """Write a gain set as TOML (tables ``LOOP.AXIS.DIR`` with ``K``, ``Ti_s``, ``Td_s``; an
+    optional ``[meta]`` table of text, e.g. ``name`` and ``source``, which loading skips)."""
+    Path(path).write_bytes(gain_set_toml(gains, meta).encode())
 
 
 def load_gain_set(path: str | Path) -> dict[GainKey, Gain]:
@@ -155,13 +151,19 @@ def load_gain_set(path: str | Path) -> dict[GainKey, Gain]:
     """
     path = Path(path)
     try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read: {exc}") from None
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        doc = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {exc.start}); save the gain set as UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
     out: dict[GainKey, Gain] = {}
     for loop, axes in doc.items():
+        if loop == "meta":  # name, description, source: for people, not for the device
+            continue
         if not isinstance(axes, dict):
             raise ValueError(f"{path}: {loop}: expected a table of axes")
         for axis, dirs in axes.items():
@@ -178,12 +180,15 @@ def load_gain_set(path: str | Path) -> dict[GainKey, Gain]:
                 unknown = set(terms) - {"K", "Ti_s", "Td_s"}
                 if unknown:
                     raise ValueError(f"{path}: {name}: unknown term(s) {', '.join(sorted(unknown))}")
+                if "K" not in terms:
+                    raise ValueError(f"{path}: {name}: K is missing")
+                for term, value in terms.items():
+                    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                        raise ValueError(f"{path}: {name}.{term}: expected a finite number, got {value!r}")
                 try:
                     gain = Gain(float(terms["K"]), float(terms.get("Ti_s", 0.0)),
                                 float(terms.get("Td_s", 0.0)))
                     gain.check()
-                except KeyError:
-                    raise ValueError(f"{path}: {name}: K is missing") from None
                 except (TypeError, ValueError) as exc:
                     raise ValueError(f"{path}: {name}: {exc}") from None
                 out[key] = gain
@@ -206,3 +211,36 @@ def diff_gain_sets(a: dict[GainKey, Gain], b: dict[GainKey, Gain],
             if va is None or vb is None or not math.isclose(va, vb, rel_tol=rel_tol, abs_tol=1e-12):
                 rows.append((key, term, va, vb))
     return rows
+
+
+def gain_set_toml(gains: dict[GainKey, Gain], meta: dict | None = None) -> str:
+    """The text :func:`save_gain_set` writes."""
+    doc: dict = {"meta": dict(meta)} if meta else {}
+    for key in sorted(gains):
+        g = gains[key]
+        doc.setdefault(key.loop, {}).setdefault(key.axis, {})[key.direction] = {
+            "K": float(g.K), "Ti_s": float(g.Ti_s), "Td_s": float(g.Td_s)}
+    return tomli_w.dumps(doc)
+
+
+def same_gain(a: Gain, b: Gain, rel_tol: float = 1e-6) -> bool:
+    """Equal within the wire's rounding (numbers travel as decimal text)."""
+    return all(math.isclose(x, y, rel_tol=rel_tol, abs_tol=1e-9)
+               for x, y in ((a.K, b.K), (a.Ti_s, b.Ti_s), (a.Td_s, b.Td_s)))
+
+
+def apply_and_confirm(client, gains: dict[GainKey, Gain]) -> dict[GainKey, Gain]:
+    """Write ``gains`` to the device's RAM key by key and read each back.
+
+    Returns the read-back set.  Raises ValueError naming the first key whose read-back
+    differs from what was sent (a NAK raises the client's own error).
+    """
+    back: dict[GainKey, Gain] = {}
+    for key in sorted(gains):
+        client.set_gain(key, gains[key])
+        got = client.get_gain(key)
+        if not same_gain(got, gains[key]):
+            raise ValueError(f"{key}: the device reads back K={got.K:g} Ti={got.Ti_s:g} Td={got.Td_s:g}, "
+                             f"not the K={gains[key].K:g} Ti={gains[key].Ti_s:g} Td={gains[key].Td_s:g} sent")
+        back[key] = got
+    return back

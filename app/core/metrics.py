@@ -12,6 +12,10 @@ for the same reason).  Definitions (see ``docs/test-metrics.md``):
 * **overshoot** is the peak beyond ``y_final`` in % of ``y_final - y0``;
 * **steady-state error** is ``target - y_final`` and **IAE** is the integral of
   ``|target - y|`` after the step (trapezoid rule), both in the signal's unit;
+* the **residual oscillation** is what is left over the last second of a record: its
+  peak-to-peak, its dominant frequency (zero-padded FFT of the mean-removed, Hann-windowed
+  signal) and ``limit_cycle``: the peak-to-peak is above ``1.5 x resolution`` and the signal
+  crosses its mean at least twice (it oscillates, it does not merely drift);
 * a **sine fit** is a linear least-squares fit of ``a sin + b cos + c + d t`` at the
   known frequency; attenuation is ``20 log10(A_base / A_camera)`` (positive = the
   camera moves less than the base).
@@ -39,6 +43,8 @@ __all__ = [
     "fit_sine",
     "rotation_zxy",
     "stabilise_metrics",
+    "ResidualOscillation",
+    "residual_oscillation",
     "step_metrics",
 ]
 
@@ -60,6 +66,51 @@ class StepMetrics:
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class ResidualOscillation:
+    """Oscillation left at the end of a record (signal units, Hz)."""
+
+    p2p: float
+    freq_hz: float
+    limit_cycle: bool
+    crossings: int
+
+
+def residual_oscillation(t_s: np.ndarray, y: np.ndarray, *, window_s: float = 1.0,
+                         resolution: float = 0.0, detrend: bool = False) -> ResidualOscillation:
+    """Peak-to-peak, dominant frequency and limit-cycle verdict over the last ``window_s``.
+
+    ``resolution`` is the sensor's step (an encoder count): a signal that only toggles
+    between two adjacent counts is at rest, not limit-cycling.  ``detrend`` removes a
+    straight line first (a joint turning at a constant rate).  ``freq_hz`` is 0 when the
+    window holds no oscillation (fewer than two mean crossings).
+    """
+    t = np.asarray(t_s, float)
+    y = np.asarray(y, float)
+    ok = np.isfinite(y)
+    t, y = t[ok], y[ok]
+    if t.size < 4:
+        return ResidualOscillation(math.nan, math.nan, False, 0)
+    sel = t >= t[-1] - window_s + 1e-9
+    t, y = t[sel], y[sel]
+    if detrend and t.size >= 2:
+        y = y - np.polyval(np.polyfit(t - t[0], y, 1), t - t[0])
+    p2p = float(np.max(y) - np.min(y))
+    d = y - np.mean(y)
+    sign = np.sign(d[np.abs(d) > 1e-12])
+    crossings = int(np.count_nonzero(np.diff(sign))) if sign.size > 1 else 0
+    freq = 0.0
+    if crossings >= 2 and t.size >= 4:
+        dt = float(np.median(np.diff(t)))
+        n = max(1024, 1 << int(math.ceil(math.log2(t.size * 8))))
+        spec = np.abs(np.fft.rfft(d * np.hanning(d.size), n))
+        f = np.fft.rfftfreq(n, d=dt)
+        spec[0] = 0.0
+        freq = float(f[int(np.argmax(spec))])
+    limit_cycle = bool(crossings >= 2 and p2p > 1.5 * resolution)
+    return ResidualOscillation(p2p, freq, limit_cycle, crossings)
 
 
 @dataclass(frozen=True)

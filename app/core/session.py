@@ -24,7 +24,16 @@ Events to listeners, ``(event, payload)``, on the worker or client reader thread
 ``done``          name of a command that finished without error
 ``control``       who has control (MAVLink), free text: once after connecting (what the client
                   learnt while it connected), then each time it changes hands
+``job_started``   :class:`app.core.jobs.Job` started on the job lane (:meth:`Session.start_job`)
+``job_progress``  the same job, its ``fraction``, ``label`` and ``time_left_s`` updated
+``job_ended``     the same job, ``state`` done / failed / cancelled
 ================  ====================================================================
+
+Job lane: long jobs (a test file, an identification, a tune) run on their own thread
+(:class:`app.core.jobs.JobLane`), not on the command worker, with a cancel token and
+progress; the worker stays free for the editors' commands.  :meth:`Session.stop` cancels
+the running job first (reason ``STOP``) and then sends STOP on the client's own stop path
+at once, on its own thread, whatever the worker is doing.
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from app.core.gains import GainTable
+from app.core.jobs import STOP_REASON, Job, JobLane
 from app.core.telemetry_store import TelemetryStore
 from protocol.errors import CommandRejected, LinkError, LinkLost, ProtocolError, ReplyTimeout
 from protocol.types import DeviceInfo, Gain, GainKey, StatusSample, all_gain_keys
@@ -151,6 +161,7 @@ class Session:
         self._wanted = False            # the user wants to be connected
         self._wake = threading.Event()  # interrupts a reconnect backoff
         self._flash_known = False
+        self._lane: JobLane | None = None
         self._worker = threading.Thread(target=self._run, name="kardan-session", daemon=True)
         self._worker.start()
 
@@ -287,7 +298,8 @@ class Session:
         self.submit("_connect", lambda: self._connect(reconnect=False), front=True)
 
     def disconnect(self) -> None:
-        """Close the link; queued commands are dropped."""
+        """Close the link; queued commands are dropped and a running job is cancelled."""
+        self.cancel_job("disconnected")
         self._wanted = False
         self._wake.set()
         self._drop_queued(reason="not sent: disconnected")
@@ -416,10 +428,62 @@ class Session:
         vals = tuple(float(v) for v in values)
         self.submit(f"SP {mode}", lambda c: c.set_setpoint(mode, vals), coalesce="setpoint")
 
-    def stop(self) -> None:
-        """Emergency stop: jumps the queue and drops unsent setpoints."""
+    def stop(self) -> threading.Event:
+        """Emergency stop: cancels the running job (reason ``STOP``), drops unsent setpoints and
+        sends STOP on the client's stop path at once (its own thread; the worker may be busy).
+
+        Returns an event set once the STOP was answered (or failed: an ``error`` event says why).
+        """
+        if self._lane is not None:
+            self._lane.cancel(STOP_REASON)
         self._drop_queued(keep=lambda t: t.coalesce != "setpoint", reason="not sent: STOP")
-        self.submit("STOP", lambda c: c.stop(), front=True)
+        done = threading.Event()
+        client = self.client
+        if client is None:
+            done.set()
+            return done
+
+        def run() -> None:
+            try:
+                client.stop()
+                self._emit("done", "STOP")
+            except Exception as exc:  # the link may be gone; say so, never raise on a thread
+                self._emit("error", f"STOP: {exc or type(exc).__name__}")
+            finally:
+                done.set()
+
+        threading.Thread(target=run, name="kardan-stop", daemon=True).start()
+        return done
+
+    # -- job lane ----------------------------------------------------------------------------
+    def start_job(self, name: str, fn: Callable, *, on_done: Callable[[Job], None] | None = None,
+                  on_progress: Callable[[Job], None] | None = None) -> Job:
+        """Run ``fn(client, job)`` on the job lane (see the module docstring); never blocks.
+
+        ``client`` is the guarded view of the session's client (:class:`app.core.jobs.GuardedClient`);
+        ``job.progress(fraction, label)`` reports progress; ``job.token`` is the cancel token.
+
+        Raises
+        ------
+        RuntimeError
+            Not connected, or a job is still running.
+        """
+        client = self.client
+        if client is None or self.state != "connected":
+            raise RuntimeError("not connected")
+        if self._lane is None or self._lane.client is not client:
+            self._lane = JobLane(client, on_event=self._emit)
+        return self._lane.start(name, fn, on_done=on_done, on_progress=on_progress)
+
+    @property
+    def job(self) -> Job | None:
+        """The running job, or None."""
+        job = self._lane.current if self._lane is not None else None
+        return job if job is not None and not job.finished else None
+
+    def cancel_job(self, reason: str = "cancelled") -> Job | None:
+        """Cancel the running job (it ends within one control tick, the gimbal held where it is)."""
+        return self._lane.cancel(reason) if self._lane is not None else None
 
     def set_telemetry_rate(self, hz: int) -> None:
         self.telemetry_hz = int(hz)

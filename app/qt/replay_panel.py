@@ -33,8 +33,11 @@ from PySide6.QtWidgets import (
 
 SPEEDS = (0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0)
 SLIDER_STEPS = 1000
-KINDS = (("step, joint position", "step", "pos"), ("step, joint velocity", "step", "vel"),
-         ("step, camera attitude", "step", "att"), ("stabilise (base sine)", "stabilise", "pos"))
+def _span_modes() -> list[tuple[str, str, str]]:
+    """``(label, kind, loop)`` the test kinds offer for measuring a span (their registry)."""
+    from app.core.experiments import span_modes
+
+    return span_modes()
 
 
 class _Relay(QObject):
@@ -94,7 +97,7 @@ class ReplayPanel(QWidget):
             spin.setSuffix(" s")
             spin.setRange(0.0, 1e6)
         self.kind_combo = QComboBox()
-        for label, kind, loop in KINDS:
+        for label, kind, loop in _span_modes():
             self.kind_combo.addItem(label, (kind, loop))
         self.axis_combo = QComboBox()
         self.axis_combo.addItems(["yaw", "roll", "pitch"])

@@ -1,7 +1,7 @@
 """Runs list, metrics table and A/B overlay of two runs (the same test before and after a
 gain change).
 
-For the GUI engineer - compose it anywhere (a tab or a dock)::
+Composed anywhere (a tab or a dock)::
 
     panel = RunsPanel()                   # lists the test runs in the default session folder
     panel = RunsPanel(log_dir=some_dir)   # ... or in another folder
@@ -48,6 +48,16 @@ def _fmt(v) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "-"
     return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _overlaid(kind) -> bool:
+    """Whether tests of ``kind`` draw A/B overlay traces (their kind says; unknown kinds do not)."""
+    from app.core.testkinds import TestDefinitionError, get_kind
+
+    try:
+        return get_kind(kind).overlays
+    except TestDefinitionError:
+        return False
 
 
 def read_run(metrics_path: Path) -> dict:
@@ -185,7 +195,7 @@ class RunsPanel(QWidget):
         names = []
         for r in (self.run_a, self.run_b):
             if r is not None:
-                names += [t.get("name") for t in r["tests"] if t.get("kind") in ("step", "stabilise")]
+                names += [t.get("name") for t in r["tests"] if _overlaid(t.get("kind"))]
         current = self.test_combo.currentText()
         self.test_combo.blockSignals(True)
         self.test_combo.clear()
@@ -221,12 +231,10 @@ class RunsPanel(QWidget):
         for tag, r in res.items():
             if r is None or not r.series:
                 continue
-            s = r.series
-            self.plot.plot(s["t_s"], s["y"], pen=pg.mkPen(colours[tag], width=2), name=f"{tag} response")
-            ref = s.get("target") if r.spec.kind == "step" else s.get("ref")
-            if ref is not None:
-                self.plot.plot(s["t_s"], ref, pen=pg.mkPen(colours[tag], width=1, style=Qt.PenStyle.DashLine),
-                               name=f"{tag} {'setpoint' if r.spec.kind == 'step' else 'base'}")
+            for label, t, y, dashed in r.spec.test_kind.overlay(r):
+                style = Qt.PenStyle.DashLine if dashed else Qt.PenStyle.SolidLine
+                self.plot.plot(t, y, pen=pg.mkPen(colours[tag], width=1 if dashed else 2, style=style),
+                               name=f"{tag} {label}")
         keys = []
         for r in res.values():
             if r is not None:

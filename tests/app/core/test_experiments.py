@@ -194,7 +194,7 @@ def test_test_file_errors_name_file_test_and_key(tmp_path):
     p.write_text('[[test]]\nkind = "step"\naxis = "pitch"\nampltude_deg = 10\n')
     with pytest.raises(ex.TestDefinitionError, match=r"t.toml test 1 .*unknown key.*ampltude_deg"):
         ex.load_test_file(p)
-    p.write_text('[[test]]\nkind = "step"\naxis = "tilt"\n')
+    p.write_text('[[test]]\nkind = "step"\naxis = "tilt"\namplitude_deg = 10\n')
     with pytest.raises(ex.TestDefinitionError, match="unknown axis 'tilt'"):
         ex.load_test_file(p)
     p.write_text("[[test]\n")
@@ -203,8 +203,38 @@ def test_test_file_errors_name_file_test_and_key(tmp_path):
     p.write_text('[[test]]\nkind = "stabilise"\naxis = "yaw"\nfreq_hz = 12\namplitude_deg = 10\n')
     with pytest.raises(ex.TestDefinitionError, match="0..10 Hz"):
         ex.load_test_file(p)
-    p.write_text('[[test]]\nkind = "step"\nlimits = { rise_time_s = "fast" }\n')
+    p.write_text('[[test]]\nkind = "step"\namplitude_deg = 10\nlimits = { rise_time_s = "fast" }\n')
     with pytest.raises(ex.TestDefinitionError, match="rise_time_s"):
+        ex.load_test_file(p)
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("test = [1, 2]\n", r"t.toml test 1 \(\?\): a \[\[test\]\] must be a table"),
+    ('[[test]]\nkind = "step"\naxis = "pitch"\namplitude_deg = 1e9\n', r"t.toml test 1 .*wider than the pitch joint"),
+    ('[[test]]\nkind = "step"\naxis = "pitch"\namplitude_deg = 90\n', r"from level leaves the pitch joint range"),
+    ('[[test]]\nkind = "step"\naxis = "pitch"\n', r"amplitude_deg is missing"),
+    ('[[test]]\nkind = "stabilise"\naxis = "pitch"\nfreq_hz = 5\n', r"amplitude_deg is missing"),
+    ('[[test]]\nkind = "stabilise"\naxis = "pitch"\namplitude_deg = 10\n', r"freq_hz is missing"),
+    ('[[test]]\nkind = "step"\namplitude_deg = true\n', r"amplitude_deg must be a finite number, got True"),
+    ('[[test]]\nkind = "step"\namplitude_deg = nan\n', r"amplitude_deg must be a finite number"),
+    ('[[test]]\nkind = "step"\namplitude_deg = 10\nduration_s = "3"\n', r"duration_s must be a finite number"),
+    ('[[test]]\nkind = 3\n', r"kind must be a string"),
+    ('[[test]]\nkind = "wobble"\n', r"unknown test kind 'wobble'; use step, stabilise, sweep, hold"),
+    ('meta = 1\n[[test]]\nkind = "hold"\n', r"\[meta\] must be a table"),
+])
+def test_bad_test_files_give_one_line_naming_file_test_and_key(tmp_path, text, match):
+    p = tmp_path / "t.toml"
+    p.write_text(text)
+    with pytest.raises(ex.TestDefinitionError, match=match) as info:
+        ex.load_test_file(p)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("data", ['[[test]]\nkind = "hold"\n'.encode("utf-16"), b"\x00\xff\xfe binary \x80"])
+def test_binary_or_utf16_test_file_names_the_file(tmp_path, data):
+    p = tmp_path / "t.toml"
+    p.write_bytes(data)
+    with pytest.raises(ex.TestDefinitionError, match=r"t.toml: not UTF-8 text"):
         ex.load_test_file(p)
 
 

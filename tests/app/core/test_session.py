@@ -120,7 +120,8 @@ def test_stop_jumps_the_queue_and_drops_unsent_setpoints(events):
             s.set_setpoint("JVEL", (0.1 * i, 0, 0))
         assert s.pending_commands() == 1 + 1  # the setpoints coalesced into the newest one
         s.set_mode("JPOS")  # same coalescing key: replaces it
-        s.stop()
+        stopped = s.stop()  # straight to the client's stop path, not behind "block"
+        assert stopped.wait(5)
         gate.set()
         assert s.wait_idle()
         sent = [c for c in clients[0].commands if c[0] in ("SP", "MODE", "STOP")]

@@ -1,0 +1,179 @@
+"""``stabilise``: camera held level in ``ATT`` against a base sine about one axis.
+
+The base moves by ``client.sim_base`` on the simulator; on hardware the operator moves it
+by hand (a note says so).  After ``settle_s`` (at least 1.5 periods: the simulator ramps
+the sine in over one period) a whole number of periods is measured.  The base motion is
+computed from the IMU attitude and the encoders
+(:func:`app.core.metrics.base_attitude_from_imu`), so no second IMU is used.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from app.core import metrics as M
+from app.core.testkinds.base import (
+    DEG,
+    TICK_S,
+    TestDefinitionError,
+    TestKind,
+    TestResult,
+    TestSpec,
+    axis_index,
+    check_limits,
+    register,
+    ticks,
+)
+from protocol.errors import Unsupported
+from protocol.types import AXES
+
+MAX_FREQ_HZ = 10.0
+
+
+def settle_time_s(settle_s: float, freq_hz: float) -> float:
+    """Wait before measuring a base sine: ``settle_s``, but at least 1.5 periods, because the
+    simulator ramps the sine in over one period and the loop needs a moment after that."""
+    return max(settle_s, 1.5 / freq_hz)
+
+
+def whole_periods(duration_s: float, freq_hz: float) -> float:
+    return math.ceil(duration_s * freq_hz - 1e-9) / freq_hz
+
+
+def sine_ticks(spec: TestSpec, freq_hz: float) -> int:
+    """Ticks of one base-sine measurement: hold, settle, whole periods."""
+    return (ticks(spec.pre_s) + ticks(settle_time_s(spec.settle_s, freq_hz))
+            + ticks(whole_periods(spec.duration_s, freq_hz)))
+
+
+def check_base_amplitude(spec: TestSpec) -> None:
+    if not 0 < abs(spec.amplitude_rad) <= 1.0:
+        raise TestDefinitionError("base amplitude must be within 0..1 rad (57 deg)")
+
+
+def at_frequency(spec: TestSpec, freq_hz: float) -> TestSpec:
+    """The stabilise test at one frequency: the spec itself, or one point of a sweep
+    (named ``<sweep> <f> Hz``, no limits of its own: the sweep's apply to the whole)."""
+    single = spec.kind == "stabilise"
+    return TestSpec(kind="stabilise", axis=spec.axis, amplitude_rad=spec.amplitude_rad, freq_hz=freq_hz,
+                    duration_s=spec.duration_s, pre_s=spec.pre_s, settle_s=spec.settle_s,
+                    name=spec.name if single else f"{spec.name} {freq_hz:g} Hz",
+                    limits=spec.limits if single else {})
+
+
+def analyse_stabilise(series, spec: TestSpec, tick_from: int, tick_to: int, freq_hz: float,
+                      camera_ref_rad: float = 0.0) -> TestResult:
+    """Residual and attenuation of the camera against the base motion in ``[tick_from, tick_to]``."""
+    i = axis_index(spec.axis)
+    w = series.window(tick_from, tick_to)
+    if len(w) < 10:
+        raise ValueError(f"{spec.name}: only {len(w)} telemetry samples in the measuring window")
+    t = (w.tick - tick_from) * TICK_S
+    base = M.base_attitude_from_imu(w.att, w.theta)[:, i]
+    cam = w.att[:, i]
+    sm = M.stabilise_metrics(t, base, cam, freq_hz, camera_ref=camera_ref_rad)
+    metrics = {
+        "freq_hz": freq_hz,
+        "base_amplitude_deg": sm.base_amplitude * DEG,
+        "camera_amplitude_deg": sm.camera_amplitude * DEG,
+        "residual_peak_deg": sm.residual_peak * DEG,
+        "residual_rms_deg": sm.residual_rms * DEG,
+        "attenuation_db": sm.attenuation_db,
+        "magnitude_db": sm.magnitude_db,
+        "phase_deg": sm.phase_rad * DEG,
+    }
+    series_out = {"t_s": t, "y": cam * DEG, "ref": base * DEG}
+    return TestResult(spec, metrics, check_limits(metrics, spec.limits), series_out,
+                      ticks=(int(tick_from), int(tick_to)))
+
+
+def stabilise_once(engine, spec: TestSpec, freq_hz: float) -> TestResult:
+    """Run one base-sine measurement at ``freq_hz`` (a stabilise test, or one sweep point)."""
+    client = engine.client
+    axis = AXES[axis_index(spec.axis)]
+    amp = abs(spec.amplitude_rad)
+    one = at_frequency(spec, freq_hz)
+    client.set_setpoint("ATT", (0.0, 0.0, 0.0))
+    engine.wait(ticks(spec.pre_s))
+    try:
+        client.sim_base(axis, amp, freq_hz)
+        moved = True
+    except Unsupported:
+        # Hardware: the operator shakes the base; the base motion is measured anyway.
+        moved = False
+        engine.note(f"{spec.name}: move the base about {axis.lower()} by hand at {freq_hz:g} Hz now")
+    try:
+        tick_from = engine.wait(ticks(settle_time_s(spec.settle_s, freq_hz)))  # all delivered
+        engine.mark("test_start", one, tick_from=tick_from, freq_hz=freq_hz)
+        tick_to = engine.wait(ticks(whole_periods(spec.duration_s, freq_hz)))
+    finally:
+        if moved:  # never leave the simulated base shaking, whatever happened (a cancel too)
+            client.sim_base(axis, 0.0, freq_hz)
+    result = analyse_stabilise(engine.series(tick_from - 10), one, tick_from, tick_to, freq_hz)
+    engine.mark("test_end", one, metrics=result.as_json(), tick_to=tick_to)
+    return result
+
+
+def _dominant_freq_hz(t: np.ndarray, y: np.ndarray) -> float:
+    y = y - np.mean(y)
+    spec = np.abs(np.fft.rfft(y * np.hanning(y.size)))
+    f = np.fft.rfftfreq(y.size, d=float(np.median(np.diff(t))) if t.size > 1 else TICK_S)
+    spec[0] = 0.0
+    return float(f[int(np.argmax(spec))])
+
+
+class StabiliseKind(TestKind):
+    name = "stabilise"
+    summary = "camera held level against a base sine"
+    required = (("amplitude_deg", "amplitude_rad"), ("freq_hz",))
+    summary_keys = ("residual_peak_deg", "residual_rms_deg", "attenuation_db", "phase_deg")
+    overlays = True
+    span_modes = (("stabilise (base sine)", "pos"),)
+
+    def validate(self, spec: TestSpec) -> None:
+        check_base_amplitude(spec)
+        if not 0 < spec.freq_hz <= MAX_FREQ_HZ:
+            raise TestDefinitionError("disturbance frequency must be within 0..10 Hz")
+
+    def default_name(self, spec: TestSpec) -> str:
+        return f"stabilise {spec.axis} {abs(spec.amplitude_rad) * DEG:g} deg {spec.freq_hz:g} Hz"
+
+    def device_ticks(self, spec: TestSpec) -> int:
+        return sine_ticks(spec, spec.freq_hz)
+
+    def run(self, engine, spec: TestSpec) -> TestResult:
+        return stabilise_once(engine, spec, spec.freq_hz)
+
+    def analyse(self, series, start: dict, end: dict) -> TestResult:
+        freq = float(start["freq_hz"])
+        spec = TestSpec.from_dict(start["spec"])
+        one = at_frequency(spec, freq)  # marks written before test kinds carried the sweep's spec
+        return analyse_stabilise(series, one, int(start["tick_from"]), int(end["tick_to"]), freq)
+
+    def measure_span(self, series, tick_from, tick_to, *, axis, loop, freq_hz=None) -> TestResult:
+        w = series.window(tick_from, tick_to)
+        i = axis_index(axis)
+        base = M.base_attitude_from_imu(w.att, w.theta)[:, i]
+        f = freq_hz or _dominant_freq_hz((w.tick - tick_from) * TICK_S, base)
+        if not f > 0:
+            raise ValueError("no base motion found in that span")
+        spec = TestSpec("stabilise", axis=axis, amplitude_rad=0.1, freq_hz=min(f, MAX_FREQ_HZ), name=f"span {axis}")
+        return analyse_stabilise(series, spec, tick_from, tick_to, f)
+
+    def plot(self, result: TestResult, fig) -> bool:
+        s = result.series
+        ax = fig.subplots()
+        ax.plot(s["t_s"], s["ref"], "k-", lw=1, label="base (IMU + encoders)")
+        ax.plot(s["t_s"], s["y"], "b-", lw=1.2, label="camera")
+        ax.set_xlabel("time in measuring window [s]")
+        ax.set_ylabel(f"{result.spec.axis} [deg]")
+        return True
+
+    def overlay(self, result: TestResult):
+        s = result.series
+        return [("camera", s["t_s"], s["y"], False), ("base", s["t_s"], s["ref"], True)]
+
+
+STABILISE = register(StabiliseKind())
