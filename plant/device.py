@@ -4,8 +4,10 @@ One control tick (10 ms of device time) is, in this order:
 
 1. ``before`` hooks (e.g. a MAVLink server feeding its commands);
 2. 10 physics steps of 1 ms (``Simulator.step``) with the duty of the previous tick;
-3. the UART commands received since the last tick are answered, in order (replies go into
-   the transmit buffer and are never dropped);
+3. a received ``$STOP`` is answered first, whatever else is queued, and its ``ACK`` goes to
+   the front of the transmit buffer (behind the frame being sent); then the other received
+   commands are answered in order, as many as the receive policy allows (below); replies go
+   into the transmit buffer and are never dropped;
 4. sensors are sampled and the firmware ticks; its duty goes to the motors;
 5. telemetry due this tick is queued: ``$T``+``$R`` as one pair, ``$S`` once a second.  A
    sentence that does not fit into the free space of the 512-byte transmit buffer is
@@ -13,6 +15,12 @@ One control tick (10 ms of device time) is, in this order:
 6. the UART drains ``baud / 10 * 0.01`` bytes from the buffer (8N1: 921.6 B per tick at
    921600 baud, 115.2 at 115200) into what ``uart_read()`` returns;
 7. ``after`` hooks (a MAVLink server sending its telemetry).
+
+Receive policy (a host flooding valid commands must not starve telemetry): the receive
+queue holds ``RX_QUEUE_FRAMES`` commands, and a command arriving when it is full is dropped
+and counted in ``rx_bad``.  Per tick the device answers one command, then more only while
+the transmit buffer holds less than half a tick's UART budget, at most
+``MAX_COMMANDS_PER_TICK``.  ``$STOP`` has its own small queue and is never held back.
 
 There is no wall clock here: ``advance_ticks(n)`` runs as fast as the CPU allows.
 ``plant.realtime.RealtimeRunner`` paces it by wall clock.  Every public method takes
@@ -28,12 +36,18 @@ from collections.abc import Callable
 from pathlib import Path
 
 from plant.firmware import Firmware, NvStore
-from protocol.uart.codec import encode_frame
+from plant.fw_uart import FirmwareUart
+from protocol.types import TICK_HZ, TICK_S
 from protocol.uart.framing import FrameDecoder
 
-TICK_S = 0.01
 #: the firmware's UART transmit ring buffer (bytes): room for two $T/$R pairs and replies
 TX_BUFFER_BYTES = 512
+#: received commands waiting for their tick; more are dropped (counted in ``rx_bad``)
+RX_QUEUE_FRAMES = 64
+#: received ``$STOP`` frames waiting (one acts; a flood of them must not grow memory)
+STOP_QUEUE_FRAMES = 4
+#: commands answered per tick at most (the first always; see the module docstring)
+MAX_COMMANDS_PER_TICK = 16
 
 TickHook = Callable[["SimulatedGimbal"], None]
 
@@ -88,9 +102,17 @@ class SimulatedGimbal:
                                                  tick0=tick0)
         else:
             self.firmware = Firmware(fixed_point=fixed_point, nv_store=nv, sim=self, tick0=tick0)
+        #: the firmware's UART command layer and telemetry encoder
+        self.uart = FirmwareUart(self.firmware)
         self.decoder = FrameDecoder(accept_bare_cr=True)  # a terminal's Enter sends a lone \r
         self._inbox: deque = deque()
-        self._txq = bytearray()
+        self._stops: deque = deque()
+        #: commands dropped because the receive queue was full (part of ``rx_bad``)
+        self.rx_overflow = 0
+        # the transmit buffer: whole frames; the first may be partly sent already
+        self._txq: deque[bytes] = deque()
+        self._tx_bytes = 0
+        self._tx_head_sent = 0
         self._out = bytearray()
         self.tx_buffer_bytes = tx_buffer_bytes
         self.baud = baud
@@ -145,11 +167,16 @@ class SimulatedGimbal:
 
     # -- UART byte port -----------------------------------------------------------------------
     def uart_write(self, data: bytes) -> None:
-        """Bytes from the host; frames are answered at the next tick."""
+        """Bytes from the host; frames are answered at the next tick (module docstring)."""
         with self.lock:
-            frames = self.decoder.feed(bytes(data))
-            self.firmware.rx_bad = self.decoder.dropped_total
-            self._inbox.extend(frames)
+            inbox, stops = self._inbox, self._stops
+            for frame in self.decoder.feed(bytes(data)):
+                queue, room = (stops, STOP_QUEUE_FRAMES) if frame.type == "STOP" else (inbox, RX_QUEUE_FRAMES)
+                if len(queue) < room:
+                    queue.append(frame)
+                else:
+                    self.rx_overflow += 1
+            self.firmware.rx_bad = self.decoder.dropped_total + self.rx_overflow
 
     def uart_read(self, max_bytes: int | None = None) -> bytes:
         """Bytes the UART has transmitted so far and nobody has read yet."""
@@ -170,65 +197,107 @@ class SimulatedGimbal:
     def awaiting_reply(self) -> bool:
         """True while a received command is unanswered (queued, or a ``$CAL`` running)."""
         with self.lock:
-            return bool(self._inbox) or self.firmware.calibrating
+            return bool(self._inbox) or bool(self._stops) or self.firmware.calibrating
 
     # -- time ---------------------------------------------------------------------------------
     def advance_ticks(self, n: int = 1) -> int:
         """Run ``n`` control ticks; returns the firmware's (32-bit) tick counter."""
         fw = self.firmware
+        uart = self.uart
         sim = self.sim
         steps = self.steps_per_tick
         txq = self._txq
-        inbox = self._inbox
         for _ in range(n):
             with self.lock:
                 if self._before:
                     for hook in self._before:
                         hook(self)
                 sim.step(steps)
-                while inbox:
-                    frame = inbox.popleft()
-                    reply = fw.handle(frame.type, frame.fields)
-                    if reply is not None:
-                        txq += encode_frame(*reply)
+                if self._stops:
+                    self._answer_stops()
+                if self._inbox:
+                    self._answer_commands()
                 duty = fw.tick(sim.read_sensors())
                 sim.set_duty_permille(duty)
                 self.ticks += 1
-                if fw.outbox:
-                    for reply in fw.outbox:
-                        txq += encode_frame(*reply)
-                    fw.outbox.clear()
-                pair = fw.telemetry_pair()
-                if pair is not None:
-                    if len(txq) + len(pair) <= self.tx_buffer_bytes:
-                        txq += pair
+                if uart.outbox:
+                    for reply in uart.outbox:
+                        self._queue(reply)
+                    uart.outbox.clear()
+                room = self.tx_buffer_bytes - self._tx_bytes + self._tx_head_sent
+                if uart.telemetry_due():
+                    t, r = uart.encode_t(), uart.encode_r()
+                    if len(t) + len(r) <= room:
+                        txq.append(t)
+                        txq.append(r)
+                        self._tx_bytes += len(t) + len(r)
+                        room -= len(t) + len(r)
                     else:
                         fw.tx_drop += 2
-                if fw.tick_count % 100 == 0:
-                    status = fw.status_frame()
-                    if len(txq) + len(status) <= self.tx_buffer_bytes:
-                        txq += status
+                if fw.tick_count % TICK_HZ == 0:
+                    status = uart.encode_s()
+                    if len(status) <= room:
+                        self._queue(status)
                     else:
                         fw.tx_drop += 1
-                if txq:
-                    self._drain(txq)
+                if self._tx_bytes:
+                    self._drain()
                 if self._after:
                     for hook in self._after:
                         hook(self)
         return fw.tick_count
 
-    def _drain(self, txq: bytearray) -> None:
+    def _queue(self, frame: bytes) -> None:
+        self._txq.append(frame)
+        self._tx_bytes += len(frame)
+
+    def _answer_stops(self) -> None:
+        """``$STOP`` first: it acts now, and its ACK jumps every frame not yet started."""
+        while self._stops:
+            reply = self.uart.handle(self._stops.popleft())
+            if reply is not None:
+                self._txq.insert(1 if self._tx_head_sent else 0, reply)
+                self._tx_bytes += len(reply)
+
+    def _answer_commands(self) -> None:
+        """The receive policy: one command, then more while the transmit buffer has room."""
+        inbox, handle, queue = self._inbox, self.uart.handle, self._queue
+        half_budget = self._budget / 2.0
+        for handled in range(MAX_COMMANDS_PER_TICK):
+            if not inbox or (handled and self._tx_bytes >= half_budget):
+                break
+            reply = handle(inbox.popleft())
+            if reply is not None:
+                queue(reply)
+
+    def _drain(self) -> None:
         """The UART sends up to this tick's byte budget from the transmit buffer."""
+        txq, out = self._txq, self._out
         credit = self._credit + self._budget
-        if credit >= len(txq):  # the usual case at 921600 baud: all of it goes out
-            k = len(txq)
-            self._out += txq
+        pending = self._tx_bytes - self._tx_head_sent
+        if credit >= pending:  # the usual case at 921600 baud: all of it goes out
+            k = pending
+            if self._tx_head_sent:
+                out += txq.popleft()[self._tx_head_sent:]
+            out += b"".join(txq)
             txq.clear()
+            self._tx_bytes = self._tx_head_sent = 0
             self._credit = 0.0  # an idle UART cannot bank time
         else:
-            k = int(credit)
-            self._out += txq[:k]
-            del txq[:k]
+            k = left = int(credit)
+            while left:
+                head = txq[0]
+                rest = len(head) - self._tx_head_sent
+                if rest <= left:
+                    out += head[self._tx_head_sent:]
+                    txq.popleft()
+                    self._tx_bytes -= len(head)
+                    self._tx_head_sent = 0
+                    left -= rest
+                else:
+                    out += head[self._tx_head_sent:self._tx_head_sent + left]
+                    self._tx_head_sent += left
+                    left = 0
             self._credit = credit - k
         if k:
             self.bytes_sent += k

@@ -1,11 +1,12 @@
-"""The gimbal control unit's firmware: seed chapter 3 at 100 Hz, speaking uart-v1.md.
+"""The gimbal control unit's firmware: seed chapter 3 at 100 Hz, the control tick and its API.
 
 One :meth:`Firmware.tick` per 10 ms sample: encoders and IMU (``plant.estimator``), the
 mode's references, the cascade position P -> velocity PI per axis (``plant.controller``,
-Algorithm 3.1), PWM permille out.  Commands arrive between ticks through
-:meth:`Firmware.handle` (UART: TYPE and text fields in, one reply out) or through the
-Python API (``set_mode``, ``set_setpoint`` ... for the MAVLink server), which raises
-:class:`protocol.errors.CommandRejected` exactly where the UART answers NAK.
+Algorithm 3.1), PWM permille out.  Commands arrive between ticks through the Python API
+(``set_mode``, ``set_setpoint`` ...), which raises :class:`protocol.errors.CommandRejected`
+exactly where the UART answers NAK; the UART command layer (``plant.fw_uart``) and the
+MAVLink server (``plant.mavlink_device``) both call it.  The gain sets and the simulated
+flash are in ``plant.fw_gains``.
 
 Modes (see docs/firmware.md for the whole story)
 
@@ -27,11 +28,8 @@ integrators cleared).  ``$STOP`` sets IDLE, so the very next sample outputs zero
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 from plant import iq24
@@ -43,25 +41,25 @@ from plant.estimator import (
     joint_target_from_attitude,
     rot_zxy,
 )
+from plant.fw_gains import NvStore, factory_gains, seed_simulation_gains
 from protocol.errors import CommandRejected
 from protocol.types import (
     AXES,
     DEFAULT_JOINT_LIMITS_RAD,
-    DIRECTIONS,
-    LOOPS,
+    DUTY_MAX_PERMILLE,
     MODES,
     SETPOINT_MODES,
+    TICK_HZ,
+    TICK_S,
+    TRATE_MAX_HZ,
     Gain,
     GainKey,
     NakCode,
-    all_gain_keys,
+    sim_base_in_range,
 )
-from protocol.uart.codec import encode_frame_unchecked, parse_int, parse_number
+from protocol.uart.messages import round_trate_hz
 
-PROTOCOL_VERSION = 1
 FIRMWARE_ID = "kardan-sim-1.0"
-FS_HZ = 100
-TS_S = 1.0 / FS_HZ
 #: JVEL/RATE/DUTY setpoints expire this many ticks (0.5 s) after the last one.
 EXPIRY_TICKS = 50
 #: JVEL setpoints, RATE setpoints and RATE joint-rate references are clamped to this
@@ -74,101 +72,7 @@ CAL_TICKS = 100
 #: weight of the new sample in the EMA of the gyro rates the ATT/RATE velocity loop uses
 GYRO_EMA = 0.5
 DEFAULT_TRATE_HZ = 50
-TRATE_DIVISORS = (1, 2, 4, 5, 10, 20, 25, 50, 100)
-MAX_FIELD_CHARS = 24
 U32 = 0xFFFFFFFF
-RATE_SAT = 999_999
-
-
-def _vel_gains(table: dict[str, tuple[float, float]]) -> dict[GainKey, Gain]:
-    out = {}
-    for axis in AXES:
-        for d, suffix in (("P", "pos"), ("N", "neg")):
-            k, ti = table[f"{axis.lower()}_{suffix}"]
-            out[GainKey("VEL", axis, d)] = Gain(k, ti, 0.0)
-    return out
-
-
-#: Table 3.1, hardware column (Ti in s), Td = 0
-SEED_HARDWARE_VEL = {
-    "yaw_pos": (1.5, 0.05), "yaw_neg": (1.5, 0.05), "roll_pos": (0.8, 0.05),
-    "roll_neg": (0.4, 0.05), "pitch_pos": (0.08, 0.01), "pitch_neg": (0.07, 0.01),
-}
-#: Table 3.1, simulation column (the seed's Simulink gains)
-SEED_SIMULATION_VEL = {
-    "yaw_pos": (1.5, 0.007), "yaw_neg": (1.8, 0.008), "roll_pos": (0.8, 0.02),
-    "roll_neg": (0.5, 0.02), "pitch_pos": (0.08, 0.005), "pitch_neg": (0.07, 0.005),
-}
-POS_GAIN_FACTORY = 40.0
-
-
-def factory_gains() -> dict[GainKey, Gain]:
-    """The factory set: Table 3.1 hardware values for VEL, position K = 40 (Ti = Td = 0)."""
-    gains = {GainKey("POS", a, d): Gain(POS_GAIN_FACTORY, 0.0, 0.0) for a in AXES for d in DIRECTIONS}
-    gains.update(_vel_gains(SEED_HARDWARE_VEL))
-    return dict(sorted(gains.items()))
-
-
-def seed_simulation_gains() -> dict[GainKey, Gain]:
-    """Table 3.1 simulation values for VEL with position K = 40 (ERRATA section 4)."""
-    gains = factory_gains()
-    gains.update(_vel_gains(SEED_SIMULATION_VEL))
-    return gains
-
-
-def nearest_trate(hz: int) -> int:
-    """The telemetry rate used for a requested ``hz`` (clarification 4: ties to the lower)."""
-    if hz <= 0:
-        return 0
-    return min(TRATE_DIVISORS, key=lambda d: (abs(d - hz), d))
-
-
-def format_reply_number(x: float) -> str:
-    """Decimal text without exponent and with at least 6 significant digits (clarification 2)."""
-    if x == 0.0:
-        return "0.000000"
-    decimals = max(6, 5 - math.floor(math.log10(abs(x))))
-    return f"{x:.{decimals}f}"
-
-
-class NvStore:
-    """The simulated non-volatile gain memory, optionally backed by a JSON file.
-
-    ``read()`` returns the stored set or None when empty or invalid (a corrupt or
-    out-of-range file is treated like an erased flash page: factory gains are used).
-    """
-
-    def __init__(self, path: str | Path | None = None) -> None:
-        self.path = Path(path) if path is not None else None
-        self._data: dict[str, list[float]] | None = None
-        if self.path is not None and self.path.exists():
-            try:
-                self._data = json.loads(self.path.read_text())
-            except (OSError, ValueError):
-                self._data = None
-
-    def read(self) -> dict[GainKey, Gain] | None:
-        data = self._data
-        if not isinstance(data, dict):
-            return None
-        out: dict[GainKey, Gain] = {}
-        try:
-            for key in all_gain_keys():
-                k, ti, td = (float(v) for v in data[str(key)])
-                gain = Gain(k, ti, td)
-                gain.check()
-                out[key] = gain
-        except (KeyError, TypeError, ValueError):
-            return None
-        return out
-
-    def write(self, gains: dict[GainKey, Gain]) -> None:
-        self._data = {str(k): [g.K, g.Ti_s, g.Td_s] for k, g in gains.items()}
-        if self.path is not None:
-            # write-then-rename: a crash mid-write must not leave a half-written "flash"
-            tmp = self.path.with_suffix(self.path.suffix + ".tmp")
-            tmp.write_text(json.dumps(self._data, indent=1, sort_keys=True))
-            os.replace(tmp, self.path)
 
 
 def _reject(command: str, code: NakCode, detail: str = "") -> CommandRejected:
@@ -217,9 +121,9 @@ class Firmware:
         limits = limits_rad or DEFAULT_JOINT_LIMITS_RAD
         self.limits_rad = [tuple(limits[a]) for a in AXES]
         self.tick_count = tick0 & U32
-        self.enc = [EncoderChannel(encoder_counts, encoder_offset_rad, FS_HZ, fixed_point, ema_theta, ema_omega)
+        self.enc = [EncoderChannel(encoder_counts, encoder_offset_rad, TICK_HZ, fixed_point, ema_theta, ema_omega)
                     for _ in AXES]
-        self.imu = AttitudeEstimator(gyro_lsb_rad_s, TS_S)
+        self.imu = AttitudeEstimator(gyro_lsb_rad_s, TICK_S)
         self.mode = "IDLE"
         self.trate_hz = DEFAULT_TRATE_HZ
         self.rx_bad = 0
@@ -235,18 +139,10 @@ class Firmware:
         self._rate_active = False              # JVEL/RATE: a live setpoint (else: hold)
         self._sp_tick = 0
         self._cal_callbacks: list[Callable[[], None]] = []
-        #: deferred replies (``ACK,CAL``) the UART layer sends after the tick
-        self.outbox: list[tuple[str, tuple[str, ...]]] = []
         self._pid_cls = PidIQ24 if fixed_point else Pid
         stored = self.nv.read()
         self._gains = stored if stored is not None else factory_gains()
         self._build_pids()
-        self._handlers = {
-            "PING": self._h_ping, "MODE": self._h_mode, "SP": self._h_sp, "GAIN": self._h_gain,
-            "GAIN?": self._h_gain_q, "LIM?": self._h_lim, "TRATE": self._h_trate, "CAL": self._h_cal,
-            "SAVE": self._h_save, "LOAD": self._h_load, "DEFAULTS": self._h_defaults, "STOP": self._h_stop,
-            "SIM": self._h_sim,
-        }
         self._limit_gain_iq = iq24.to_iq(LIMIT_GAIN_1_S)
         self._limits_iq = [(iq24.to_iq(lo), iq24.to_iq(hi)) for lo, hi in self.limits_rad]
 
@@ -310,7 +206,6 @@ class Firmware:
         e1.update(enc[1])
         e2.update(enc[2])
         if self.imu.update(gyro, acc, float(reading.mag_yaw_rad)):
-            self.outbox.append(("ACK", ("CAL",)))
             callbacks, self._cal_callbacks = self._cal_callbacks, []
             for cb in callbacks:
                 cb()
@@ -381,7 +276,7 @@ class Firmware:
             pos_on = True
         if not pos_on:
             # $R shows theta_r = the integral of the rate reference, within the limits
-            th_r = [min(lim[i][1], max(lim[i][0], th_r[i] + TS_S * ff[i])) for i in range(3)]
+            th_r = [min(lim[i][1], max(lim[i][0], th_r[i] + TICK_S * ff[i])) for i in range(3)]
             self.theta_ref_rad = th_r
         if self.fixed_point:
             return self._cascade_iq(th_r, ff, pos_on)
@@ -434,8 +329,8 @@ class Firmware:
     def _build_pids(self) -> None:
         g = self._gains
         cls = self._pid_cls
-        self._pos = [cls(TS_S, False, g[GainKey("POS", a, "P")], g[GainKey("POS", a, "N")]) for a in AXES]
-        self._vel = [cls(TS_S, True, g[GainKey("VEL", a, "P")], g[GainKey("VEL", a, "N")]) for a in AXES]
+        self._pos = [cls(TICK_S, False, g[GainKey("POS", a, "P")], g[GainKey("POS", a, "N")]) for a in AXES]
+        self._vel = [cls(TICK_S, True, g[GainKey("VEL", a, "P")], g[GainKey("VEL", a, "N")]) for a in AXES]
 
     def _reset_pids(self) -> None:
         for pid in (*self._pos, *self._vel):
@@ -490,7 +385,7 @@ class Firmware:
             raise _reject("SP", NakCode.FIELDS, "values must be numbers") from None
         if len(v) != 3 or not all(math.isfinite(x) for x in v):
             raise _reject("SP", NakCode.FIELDS, "three finite values needed")
-        if mode == "DUTY" and any(abs(x) > 1000.0 for x in v):
+        if mode == "DUTY" and any(abs(x) > DUTY_MAX_PERMILLE for x in v):
             raise _reject("SP", NakCode.RANGE, "duty outside -1000..1000 permille")
         if mode == "ATT":
             # clarification 16: check the joint solution against the base attitude now
@@ -545,6 +440,8 @@ class Firmware:
             pids[AXES.index(key.axis)].set_gain(key.direction == "P", gain)
 
     def save_gains(self) -> None:
+        """Store the gains in the non-volatile memory; :class:`protocol.errors.StorageFailed`
+        (a ``CommandRejected`` with code ``UNSUPPORTED``) when the memory cannot be written."""
         self._check_busy("SAVE")
         self.nv.write(self._gains)
 
@@ -563,9 +460,9 @@ class Firmware:
         self._check_busy("TRATE")
         if isinstance(hz, bool) or not isinstance(hz, int):
             raise _reject("TRATE", NakCode.FIELDS, "integer Hz needed")
-        if not 0 <= hz <= 100:
-            raise _reject("TRATE", NakCode.RANGE, "0..100 Hz")
-        self.trate_hz = nearest_trate(hz)
+        if not 0 <= hz <= TRATE_MAX_HZ:
+            raise _reject("TRATE", NakCode.RANGE, f"0..{TRATE_MAX_HZ} Hz")
+        self.trate_hz = round_trate_hz(hz)
         return self.trate_hz
 
     def calibrate(self, on_done: Callable[[], None] | None = None) -> None:
@@ -592,173 +489,11 @@ class Firmware:
         axis = str(axis).upper()
         if axis not in AXES:
             raise _reject("SIM", NakCode.FIELDS, f"unknown axis {axis}")
-        if not 0.0 <= amplitude_rad <= 1.0 or (amplitude_rad > 0.0 and not 0.0 < freq_hz <= 10.0):
+        if not sim_base_in_range(amplitude_rad, freq_hz):  # a stop (amp 0) needs a valid hz too
             raise _reject("SIM", NakCode.RANGE, "0 <= amp <= 1 rad, 0 < hz <= 10")
         self.sim.set_base_motion(axis, amplitude_rad, freq_hz if amplitude_rad > 0.0 else 0.0)
 
-    # ------------------------------------------------------------------ UART commands
-    def handle(self, type_: str, fields: Sequence[str]) -> tuple[str, tuple[str, ...]] | None:
-        """Answer one command frame; None when the reply is deferred (``CAL``, via ``outbox``)."""
-        handler = self._handlers.get(type_)
-        if handler is None:
-            return "NAK", (type_, NakCode.UNKNOWN.value)
-        try:
-            if self.imu.calibrating and type_ not in ("PING", "STOP"):
-                raise _reject(type_, NakCode.BUSY)
-            if any(len(f) > MAX_FIELD_CHARS for f in fields):
-                raise _reject(type_, NakCode.FIELDS)
-            return handler(tuple(fields))
-        except CommandRejected as exc:
-            return "NAK", (type_, exc.code)
-
-    @staticmethod
-    def _need(fields, n: int, command: str) -> None:
-        if len(fields) != n:
-            raise _reject(command, NakCode.FIELDS, f"{n} fields expected")
-
-    @staticmethod
-    def _num(text: str, command: str) -> float:
-        try:
-            return parse_number(text)
-        except ValueError:
-            raise _reject(command, NakCode.FIELDS, f"bad number {text!r}") from None
-
-    @staticmethod
-    def _key(fields, command: str) -> GainKey:
-        loop, axis, d = fields[0], fields[1], fields[2]
-        if loop not in LOOPS or axis not in AXES or d not in DIRECTIONS:
-            raise _reject(command, NakCode.FIELDS, "unknown loop, axis or direction")
-        return GainKey(loop, axis, d)
-
-    def _h_ping(self, f):
-        self._need(f, 0, "PING")
-        return "PONG", (str(PROTOCOL_VERSION), self.firmware_id)
-
-    def _h_mode(self, f):
-        self._need(f, 1, "MODE")
-        if f[0] not in MODES:
-            raise _reject("MODE", NakCode.FIELDS)
-        self.set_mode(f[0])
-        return "ACK", ("MODE",)
-
-    def _h_sp(self, f):
-        self._need(f, 4, "SP")
-        if f[0] not in SETPOINT_MODES:
-            raise _reject("SP", NakCode.FIELDS)
-        self.set_setpoint(f[0], [self._num(x, "SP") for x in f[1:]])
-        return "ACK", ("SP",)
-
-    def _h_gain(self, f):
-        self._need(f, 6, "GAIN")
-        key = self._key(f, "GAIN")
-        k, ti, td = (self._num(x, "GAIN") for x in f[3:])
-        self.set_gain(key, Gain(k, ti, td))
-        return "ACK", ("GAIN",)
-
-    def _h_gain_q(self, f):
-        self._need(f, 3, "GAIN?")
-        key = self._key(f, "GAIN?")
-        g = self.get_gain(key)
-        return "GAIN", (key.loop, key.axis, key.direction, *map(format_reply_number, (g.K, g.Ti_s, g.Td_s)))
-
-    def _h_lim(self, f):
-        self._need(f, 1, "LIM?")
-        if f[0] not in AXES:
-            raise _reject("LIM?", NakCode.FIELDS)
-        lo, hi = self.get_limits(f[0])
-        return "LIM", (f[0], format_reply_number(lo), format_reply_number(hi))
-
-    def _h_trate(self, f):
-        self._need(f, 1, "TRATE")
-        try:
-            hz = parse_int(f[0])
-        except ValueError:
-            raise _reject("TRATE", NakCode.FIELDS) from None
-        self.set_telemetry_rate(hz)
-        return "ACK", ("TRATE",)
-
-    def _h_cal(self, f):
-        self._need(f, 0, "CAL")
-        self.calibrate()
-        return None
-
-    def _h_save(self, f):
-        self._need(f, 0, "SAVE")
-        self.save_gains()
-        return "ACK", ("SAVE",)
-
-    def _h_load(self, f):
-        self._need(f, 0, "LOAD")
-        self.load_gains()
-        return "ACK", ("LOAD",)
-
-    def _h_defaults(self, f):
-        self._need(f, 0, "DEFAULTS")
-        self.default_gains()
-        return "ACK", ("DEFAULTS",)
-
-    def _h_stop(self, f):
-        self._need(f, 0, "STOP")
-        self.stop()
-        return "ACK", ("STOP",)
-
-    def _h_sim(self, f):
-        if self.sim is None:
-            raise _reject("SIM", NakCode.UNSUPPORTED)
-        if not f or f[0] != "BASE":
-            raise _reject("SIM", NakCode.FIELDS, "unknown SIM sub-command")
-        self._need(f, 4, "SIM")
-        if f[1] not in AXES:
-            raise _reject("SIM", NakCode.FIELDS)
-        self.sim_base(f[1], self._num(f[2], "SIM"), self._num(f[3], "SIM"))
-        return "ACK", ("SIM",)
-
-    # ------------------------------------------------------------------ telemetry
-    def telemetry_pair(self) -> bytes | None:
-        """``$T`` + ``$R`` of this tick when the ``$TRATE`` schedule says so, else None."""
-        hz = self.trate_hz
-        if hz == 0 or self.tick_count % (FS_HZ // hz):
-            return None
-        return self.encode_pair()
-
-    def encode_pair(self) -> bytes:
-        """``$T`` and ``$R`` frames of the present state (angles wrapped, rates saturated)."""
-        e0, e1, e2 = self.enc
-        g = self.imu.rate_rad_s
-        al = self.imu.alpha_rad
-        tr = self.theta_ref_rad
-        wr = self.omega_ref_rad_s
-        pi, tau, sat = math.pi, 2.0 * math.pi, RATE_SAT
-        if self.fixed_point:
-            th = (e0.theta_rad, e1.theta_rad, e2.theta_rad)
-            om = (e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s)
-        else:  # plain attributes: no property calls on the hot path
-            th = (e0.theta, e1.theta, e2.theta)
-            om = (e0.omega, e1.omega, e2.omega)
-        A = [round(((x + pi) % tau - pi) * 1e4) for x in (*th, *al, *tr)]
-        R = [round(x * 1e4) for x in (*om, *g, *wr)]
-        for i in range(9):
-            if R[i] > sat:
-                R[i] = sat
-            elif R[i] < -sat:
-                R[i] = -sat
-        d = self.motor_permille
-        tk = self.tick_count
-        return encode_frame_unchecked(
-            f"T,{tk},{A[0]},{A[1]},{A[2]},{R[0]},{R[1]},{R[2]},{R[3]},{R[4]},{R[5]},{A[3]},{A[4]},{A[5]},"
-            f"{d[0]},{d[1]},{d[2]}") + encode_frame_unchecked(
-            f"R,{tk},{A[6]},{A[7]},{A[8]},{R[6]},{R[7]},{R[8]}")
-
-    def status_frame(self) -> bytes | None:
-        """``$S`` once a second (tick a multiple of 100), whatever ``$TRATE`` is."""
-        if self.tick_count % FS_HZ:
-            return None
-        return encode_frame_unchecked(
-            f"S,{self.tick_count},{self.mode},{int(self.motors_on)},{self.vbat_mv},{self.rx_bad & U32},"
-            f"{self.tx_drop & U32}")
-
-
 __all__ = [
     "CAL_TICKS", "EXPIRY_TICKS", "FIRMWARE_ID", "Firmware", "MAX_JOINT_RATE_RAD_S", "NvStore", "factory_gains",
-    "format_reply_number", "nearest_trate", "seed_simulation_gains",
+    "seed_simulation_gains",
 ]

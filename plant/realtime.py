@@ -8,14 +8,21 @@ counts what was skipped.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
-TICK_S = 0.01
+from protocol.types import TICK_S
+
 #: how far behind the runner may fall before it gives the time up
 MAX_LAG_TICKS = 25
 #: ticks run in one go while catching up, so other threads get the device lock
 BATCH_TICKS = 5
+
+
+def _check_speed(speed: float) -> None:
+    if not (math.isfinite(speed) and speed > 0.0):
+        raise ValueError(f"speed must be a finite number > 0, got {speed}")
 
 
 class RealtimeRunner:
@@ -32,8 +39,7 @@ class RealtimeRunner:
     """
 
     def __init__(self, device, speed: float = 1.0, on_error=None) -> None:
-        if not speed > 0.0:
-            raise ValueError(f"speed must be > 0, got {speed}")
+        _check_speed(speed)
         self.device = device
         self._speed = float(speed)
         self.on_error = on_error
@@ -51,8 +57,7 @@ class RealtimeRunner:
 
     @speed.setter
     def speed(self, value: float) -> None:
-        if not value > 0.0:
-            raise ValueError(f"speed must be > 0, got {value}")
+        _check_speed(value)
         self._speed = float(value)
         self._rebase.set()
 

@@ -11,10 +11,6 @@ class FrameError(ProtocolError):
     """A frame that breaks the grammar (length, TYPE, field characters)."""
 
 
-class ChecksumError(FrameError):
-    """A frame whose checksum is missing or wrong."""
-
-
 class LinkError(OSError):
     """The transport failed (port gone, socket closed, cable pulled)."""
 
@@ -38,6 +34,14 @@ class CommandRejected(Exception):
         self.code = code
         self.detail = detail
         super().__init__(f"{command} rejected: {code}" + (f" ({detail})" if detail else ""))
+
+
+class StorageFailed(CommandRejected):
+    """The device could not write its non-volatile memory (``$SAVE``); the UART answer is
+    ``NAK,SAVE,UNSUPPORTED``.  ``detail`` names the file and the OS reason."""
+
+    def __init__(self, command: str, detail: str = "") -> None:
+        super().__init__(command, "UNSUPPORTED", detail)
 
 
 class Unsupported(CommandRejected):

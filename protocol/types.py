@@ -16,8 +16,28 @@ TERMS: tuple[str, ...] = ("K", "Ti", "Td")
 MODES: tuple[str, ...] = ("IDLE", "JPOS", "JVEL", "ATT", "RATE", "DUTY")
 SETPOINT_MODES: tuple[str, ...] = ("JPOS", "JVEL", "ATT", "RATE", "DUTY")
 
+#: the control loop: one tick (sample) every TICK_S; ``$T``/``$R``/``$S`` carry the tick counter
+TICK_HZ = 100
+TICK_S = 1.0 / TICK_HZ
+
 # Range checks of uart-v1.md "Rules"; the single source for firmware, clients and GUI.
 GAIN_RANGES: dict[str, tuple[float, float]] = {"K": (0.0, 1000.0), "Ti": (0.0, 100.0), "Td": (0.0, 10.0)}
+#: smallest non-zero K, Ti or Td (docs/protocol-uart.md): the smallest value with 6 decimals,
+#: so that every accepted value reads back with 6 significant digits in a 24-character field
+GAIN_MIN_NONZERO = 1e-6
+#: ``$SP,DUTY`` values, permille of full voltage
+DUTY_MAX_PERMILLE = 1000
+#: ``$TRATE``: 0 (off) or 1..TRATE_MAX_HZ; rates that divide the 100 Hz loop, others round to these
+TRATE_MAX_HZ = 100
+TRATE_DIVISORS_HZ: tuple[int, ...] = (1, 2, 4, 5, 10, 20, 25, 50, 100)
+#: ``$SIM,BASE``: 0 <= amp <= SIM_BASE_MAX_AMP_RAD, 0 < hz <= SIM_BASE_MAX_FREQ_HZ (clarification 8)
+SIM_BASE_MAX_AMP_RAD = 1.0
+SIM_BASE_MAX_FREQ_HZ = 10.0
+
+
+def sim_base_in_range(amplitude_rad: float, freq_hz: float) -> bool:
+    """``$SIM,BASE`` ranges: 0 <= amp <= 1 rad and 0 < hz <= 10, also when amp is 0 (a stop)."""
+    return 0.0 <= amplitude_rad <= SIM_BASE_MAX_AMP_RAD and 0.0 < freq_hz <= SIM_BASE_MAX_FREQ_HZ
 
 # Power-up joint limits of uart-v1.md (rad), per axis.
 DEFAULT_JOINT_LIMITS_RAD: dict[str, tuple[float, float]] = {
@@ -78,11 +98,13 @@ class Gain:
     Td_s: float = 0.0
 
     def check(self) -> None:
-        """Raise ValueError naming the term that is out of range."""
+        """Raise ValueError naming the term that is out of range (``GAIN_RANGES``, ``GAIN_MIN_NONZERO``)."""
         for term, value in (("K", self.K), ("Ti", self.Ti_s), ("Td", self.Td_s)):
             lo, hi = GAIN_RANGES[term]
             if not (lo <= value <= hi):
                 raise ValueError(f"{term}={value} outside {lo}..{hi}")
+            if 0.0 < value < GAIN_MIN_NONZERO:
+                raise ValueError(f"{term}={value} below the smallest non-zero value {GAIN_MIN_NONZERO:.6f}")
 
 
 Vec3 = tuple[float, float, float]

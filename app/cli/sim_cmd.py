@@ -15,11 +15,16 @@ The pty is put in raw mode by this process before its name is printed (uart-v1.m
 clarification 17: otherwise the terminal line discipline echoes the device's own output
 back into its receiver).  ``--uart tcp:PORT`` listens on 127.0.0.1 only and serves one
 client at a time (a new connection replaces the old one); ``tcp:0`` picks a free port.
-Bytes the device sends while no client listens are discarded, as on a bare wire.
+Bytes the device sends while no client listens are discarded, as on a bare wire: on TCP
+while nobody is connected; on the pty once more than ``PTY_UNREAD_BYTES`` lie unread in the
+terminal (nobody reads), so a client that opens it late gets fresh telemetry.
 """
 
 from __future__ import annotations
 
+import array
+import fcntl
+import math
 import os
 import select
 import signal
@@ -33,6 +38,9 @@ from app.cli import CliError
 
 #: bytes kept for a slow or absent reader before they are thrown away
 MAX_PENDING_BYTES = 64 * 1024
+#: unread bytes in the pty (a client reading keeps it near 0) beyond which nobody is taken to
+#: read: the pty is flushed.  3 kB is about 0.2 s of 100 Hz telemetry, 0.8 s of the default 50 Hz.
+PTY_UNREAD_BYTES = 3072
 
 
 def register(sub) -> None:
@@ -122,8 +130,16 @@ class PtyPort(_Port):
         self._pending.clear()
         termios.tcflush(self.slave, termios.TCIFLUSH)
 
+    def unread_bytes(self) -> int:
+        """Bytes written to the pty that no client has read yet (what the terminal holds)."""
+        count = array.array("i", [0])
+        fcntl.ioctl(self.slave, termios.FIONREAD, count)
+        return count[0]
+
     def _run(self) -> None:
         while not self._stop.is_set():
+            if self._pending and self.unread_bytes() >= PTY_UNREAD_BYTES:
+                self._discard()
             wr = [self.master] if self._pending else []
             r, w, _ = select.select([self.master, self._wake_r], wr, [], 0.1)
             if self._wake_r in r:
@@ -265,10 +281,17 @@ def cmd_sim(args) -> int:
     from app.core.links import make_sim_device
     from plant.realtime import RealtimeRunner
 
-    if not args.speed > 0:
-        raise CliError(f"--speed must be > 0, got {args.speed}")
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise CliError(f"--speed must be a finite number > 0, got {args.speed}")
     if args.baud <= 0:
         raise CliError(f"--baud must be > 0, got {args.baud}")
+    if args.nv is not None:
+        from plant.fw_gains import NvStore
+
+        try:
+            NvStore(args.nv)  # a $SAVE must be able to write there
+        except ValueError as exc:
+            raise CliError(f"bad --nv {args.nv}: {exc}") from None
     device = make_sim_device(baud=args.baud, seed=args.seed, params_path=args.params,
                              fixed_point=args.fixed_point, nv_path=args.nv)
     links = attach_links(args, device)

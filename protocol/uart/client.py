@@ -59,6 +59,7 @@ from protocol.types import (
     ReferenceSample,
     StatusSample,
     TelemetrySample,
+    sim_base_in_range,
 )
 from protocol.uart import messages as msg
 from protocol.uart.codec import unwrap_u32
@@ -410,7 +411,7 @@ class UartClient(GimbalClient):
 
     def sim_base(self, axis: str, amplitude_rad: float, freq_hz: float) -> None:
         axis = _axis(axis)
-        if not (0.0 <= amplitude_rad <= msg.SIM_BASE_MAX_AMP_RAD and 0.0 < freq_hz <= msg.SIM_BASE_MAX_FREQ_HZ):
+        if not sim_base_in_range(amplitude_rad, freq_hz):
             raise ValueError("base motion: amplitude 0..1 rad and frequency 0 < hz <= 10")
         self._ack(msg.SimBase(axis, float(amplitude_rad), float(freq_hz)))
 

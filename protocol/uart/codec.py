@@ -21,6 +21,7 @@ from collections.abc import Iterable
 from decimal import Decimal
 
 from protocol.errors import FrameError
+from protocol.types import DUTY_MAX_PERMILLE
 
 #: the line ending Kardan sends (the decoder accepts it with or without ``\r``)
 LINE_END = b"\r\n"
@@ -36,7 +37,7 @@ RATE_LSB_RAD_S = 1e-4
 VOLTAGE_LSB_V = 1e-3
 #: rates saturate here so a ``$T`` line stays within 128 bytes (clarification 13)
 RATE_SAT_LSB = 999_999
-DUTY_SAT_PERMILLE = 1000
+DUTY_SAT_PERMILLE = DUTY_MAX_PERMILLE
 
 TYPE_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789?")
 # Printable ASCII minus the three delimiters: the allowed characters of a FIELD.
@@ -152,6 +153,20 @@ def format_number(value: float, *, max_decimals: int | None = None) -> str:
         if len(text) > MAX_FIELD_CHARS:  # pragma: no cover - rounding cannot lengthen
             raise ValueError(f"{value!r} needs more than {MAX_FIELD_CHARS} characters")
     return text
+
+
+def format_reply_number(value: float) -> str:
+    """Device reply text (``GAIN``, ``LIM``): no exponent, at least 6 decimals and 6 significant
+    digits (clarification 2: ``0.0500000``, ``-1.600000``), never over 24 characters.
+
+    Values below 1e-6 in magnitude (which the firmware does not accept as gains) lose
+    significant digits rather than overflow the field.
+    """
+    if value == 0.0:
+        return "0.000000"
+    decimals = max(6, 5 - math.floor(math.log10(abs(value))))
+    width = len(f"{value:.0f}") + 1  # sign, integer part and the point
+    return f"{value:.{min(decimals, MAX_FIELD_CHARS - width)}f}"
 
 
 def _plain(dec: Decimal) -> str:

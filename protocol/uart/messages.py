@@ -46,9 +46,14 @@ from protocol.errors import CommandRejected, ProtocolError
 from protocol.types import (
     AXES,
     DIRECTIONS,
+    DUTY_MAX_PERMILLE,
     LOOPS,
     MODES,
     SETPOINT_MODES,
+    SIM_BASE_MAX_AMP_RAD,
+    SIM_BASE_MAX_FREQ_HZ,
+    TRATE_DIVISORS_HZ,
+    TRATE_MAX_HZ,
     Gain,
     GainKey,
     NakCode,
@@ -56,6 +61,7 @@ from protocol.types import (
     StatusSample,
     TelemetrySample,
     Vec3,
+    sim_base_in_range,
 )
 from protocol.uart.codec import (
     ANGLE_LSB_RAD,
@@ -67,16 +73,13 @@ from protocol.uart.codec import (
     encode_frame,
     encode_frame_unchecked,
     format_number,
+    format_reply_number,
     parse_int,
     parse_number,
 )
 from protocol.uart.framing import Frame
 
 PROTOCOL_VERSION = 1
-#: telemetry rates (Hz) that divide the 100 Hz loop; others are rounded to these
-TRATE_DIVISORS_HZ: tuple[int, ...] = (1, 2, 4, 5, 10, 20, 25, 50, 100)
-SIM_BASE_MAX_AMP_RAD = 1.0
-SIM_BASE_MAX_FREQ_HZ = 10.0
 
 
 # -- host -> device commands -----------------------------------------------------------------
@@ -248,7 +251,7 @@ class GainReply:
     gain: Gain
 
     def encode(self) -> bytes:
-        return encode_frame(self.TYPE, _gain_fields(self.key, self.gain))
+        return encode_frame(self.TYPE, _gain_fields(self.key, self.gain, format_reply_number))
 
 
 @dataclass(frozen=True)
@@ -259,16 +262,17 @@ class LimReply:
     max_rad: float
 
     def encode(self) -> bytes:
-        return encode_frame(self.TYPE, (self.axis, format_number(self.min_rad), format_number(self.max_rad)))
+        return encode_frame(self.TYPE, (self.axis, format_reply_number(self.min_rad),
+                                        format_reply_number(self.max_rad)))
 
 
 Reply = Pong | Ack | Nak | GainReply | LimReply
 DeviceMessage = Reply | TelemetrySample | ReferenceSample | StatusSample
 
 
-def _gain_fields(key: GainKey, gain: Gain) -> tuple[str, ...]:
-    return (key.loop, key.axis, key.direction, format_number(gain.K), format_number(gain.Ti_s),
-            format_number(gain.Td_s))
+def _gain_fields(key: GainKey, gain: Gain, number=format_number) -> tuple[str, ...]:
+    """``GAIN`` fields; commands use :func:`format_number`, device replies :func:`format_reply_number`."""
+    return (key.loop, key.axis, key.direction, number(gain.K), number(gain.Ti_s), number(gain.Td_s))
 
 
 def encode(message: Command | Reply | TelemetrySample | ReferenceSample | StatusSample) -> bytes:
@@ -433,7 +437,7 @@ def decode_command(frame: Frame) -> Command:
     if t == "SP":
         mode = _name(t, f[0], SETPOINT_MODES)
         values = (_num(t, f[1]), _num(t, f[2]), _num(t, f[3]))
-        if mode == "DUTY" and any(abs(v) > DUTY_SAT_PERMILLE for v in values):
+        if mode == "DUTY" and any(abs(v) > DUTY_MAX_PERMILLE for v in values):
             raise CommandRejected(t, NakCode.RANGE.value, "duty outside -1000..1000 permille")
         return Setpoint(mode, values)
     if t == "GAIN":
@@ -453,15 +457,15 @@ def decode_command(frame: Frame) -> Command:
             hz = parse_int(f[0])
         except ValueError:
             raise CommandRejected(t, NakCode.FIELDS.value, f"rate {f[0]!r} is not an integer") from None
-        if not 0 <= hz <= 100:
-            raise CommandRejected(t, NakCode.RANGE.value, "rate outside 0..100 Hz")
+        if not 0 <= hz <= TRATE_MAX_HZ or f[0].startswith("-"):  # "-0" too: a minus sign is RANGE
+            raise CommandRejected(t, NakCode.RANGE.value, f"rate outside 0..{TRATE_MAX_HZ} Hz")
         return TRate(hz)
     if t == "SIM":
         if f[0] != "BASE":
             raise CommandRejected(t, NakCode.FIELDS.value, f"unknown SIM sub-command {f[0]!r}")
         axis = _name(t, f[1], AXES)
         amp, hz = _num(t, f[2]), _num(t, f[3])
-        if not (0.0 <= amp <= SIM_BASE_MAX_AMP_RAD and 0.0 < hz <= SIM_BASE_MAX_FREQ_HZ):
+        if not sim_base_in_range(amp, hz):
             raise CommandRejected(t, NakCode.RANGE.value, "amplitude 0..1 rad, frequency 0 < hz <= 10")
         return SimBase(axis, amp, hz)
     return COMMAND_TYPES[t]()  # CAL SAVE LOAD DEFAULTS STOP: no fields
@@ -553,7 +557,7 @@ def decode_reply(frame: Frame) -> DeviceMessage:
 
 
 __all__ = [
-    "COMMAND_TYPES", "PROTOCOL_VERSION", "TRATE_DIVISORS_HZ",
+    "COMMAND_TYPES", "PROTOCOL_VERSION", "SIM_BASE_MAX_AMP_RAD", "SIM_BASE_MAX_FREQ_HZ", "TRATE_DIVISORS_HZ",
     "Ack", "Cal", "Command", "Defaults", "DeviceMessage", "GainQuery", "GainReply", "GainSet", "LimQuery",
     "LimReply", "Load", "Mode", "Nak", "Ping", "Pong", "Reply", "Save", "Setpoint", "SimBase", "Stop", "TRate",
     "decode_command", "decode_reply", "decode_status", "decode_telemetry_r", "decode_telemetry_t", "encode",

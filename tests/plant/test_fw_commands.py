@@ -5,18 +5,14 @@ import math
 import pytest
 
 from plant.device import SimulatedGimbal
-from plant.firmware import (
-    Firmware,
-    NvStore,
-    factory_gains,
-    format_reply_number,
-    nearest_trate,
-)
+from plant.firmware import Firmware, NvStore, factory_gains
+from plant.fw_uart import FirmwareUart
 from plant.simulator import Simulator
 from protocol.errors import CommandRejected
 from protocol.types import Gain, GainKey
-from protocol.uart.codec import encode_frame, encode_frame_unchecked
+from protocol.uart.codec import encode_frame, encode_frame_unchecked, format_reply_number
 from protocol.uart.framing import FrameDecoder
+from protocol.uart.messages import round_trate_hz as nearest_trate
 
 # Expected values from the spec, written here (not imported from the firmware), so a wrong
 # constant in the implementation fails: uart-v1.md, docs/firmware.md and seed Table 3.1.
@@ -108,7 +104,8 @@ def test_python_api_raises_where_the_uart_naks(dev):
     with pytest.raises(CommandRejected) as exc:
         fw.set_telemetry_rate(3.5)
     assert exc.value.code == "FIELDS"
-    assert Firmware().handle("SIM", ("BASE", "PITCH", "0.1", "1")) == ("NAK", ("SIM", "UNSUPPORTED"))
+    (frame,) = FrameDecoder().feed(encode_frame("SIM", ("BASE", "PITCH", "0.1", "1")))
+    assert FirmwareUart(Firmware()).handle(frame) == encode_frame("NAK", ("SIM", "UNSUPPORTED"))
     with pytest.raises(CommandRejected) as exc:
         Firmware().sim_base("PITCH", 0.1, 1.0)
     assert exc.value.code == "UNSUPPORTED"

@@ -142,7 +142,9 @@ def test_device_side_helpers_match_dataclasses():
     assert m.encode_ack("SP") == m.Ack("SP").encode()
     assert m.encode_pong("fw") == m.Pong(1, "fw").encode()
     assert m.encode_gain_reply(KEY, Gain(2, 3, 0)) == m.GainReply(KEY, Gain(2, 3, 0)).encode()
-    assert m.encode_lim_reply("YAW", -3.1, 3.1) == b"$LIM,YAW,-3.1,3.1*%02X\r\n" % checksum(b"LIM,YAW,-3.1,3.1")
+    # clarification 2: reply numbers carry at least 6 decimals / 6 significant digits
+    body = b"LIM,YAW,-3.100000,3.100000"
+    assert m.encode_lim_reply("YAW", -3.1, 3.1) == b"$%s*%02X\r\n" % (body, checksum(body))
 
 
 def test_gain_read_back_identical_with_six_decimals():
