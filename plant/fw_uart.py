@@ -138,8 +138,15 @@ class FirmwareUart:
     def encode_t(self) -> bytes:
         """``$T`` of the present state (angles wrapped, rates saturated)."""
         fw = self.fw
-        return msg.encode_telemetry_t(fw.tick_count, fw.joint_angles_rad, fw.joint_rates_rad_s, fw.imu.rate_rad_s,
-                                      fw.imu.alpha_rad, fw.motor_permille)
+        e0, e1, e2 = fw.enc
+        if fw.fixed_point:
+            th = (e0.theta_rad, e1.theta_rad, e2.theta_rad)
+            om = (e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s)
+        else:  # the float channels hold rad and rad/s: no property calls on the hot path
+            th = (e0.theta, e1.theta, e2.theta)
+            om = (e0.omega, e1.omega, e2.omega)
+        imu = fw.imu
+        return msg.encode_telemetry_t(fw.tick_count, th, om, imu.rate_rad_s, imu.alpha_rad, fw.motor_permille)
 
     def encode_r(self) -> bytes:
         """``$R``: the joint references of this tick."""

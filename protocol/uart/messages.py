@@ -336,33 +336,23 @@ def encode_telemetry_t(
     """``$T`` from SI values: angles wrapped to +/-pi, rates saturated at +/-99.9999 rad/s,
     motor commands rounded and saturated to +/-1000 (clarification 13: always <= 128 bytes).
     """
-    # Angles wrapped like codec.wrap_angle_rad (inlined: 100 Hz x 200 real time).
-    a = [round(((x + _PI) % _TWO_PI - _PI) * _PER_ANGLE_LSB) for x in (*theta_rad, *attitude_rad)]
-    r = [round(x * _PER_RATE_LSB) for x in (*omega_rad_s, *gyro_rad_s)]
-    for i in range(6):
-        if r[i] > RATE_SAT_LSB:
-            r[i] = RATE_SAT_LSB
-        elif r[i] < -RATE_SAT_LSB:
-            r[i] = -RATE_SAT_LSB
-    u = [round(x) for x in motor_permille]
-    for i in range(3):
-        if u[i] > DUTY_SAT_PERMILLE:
-            u[i] = DUTY_SAT_PERMILLE
-        elif u[i] < -DUTY_SAT_PERMILLE:
-            u[i] = -DUTY_SAT_PERMILLE
-    body = (
+    # Wrapping (codec.wrap_angle_rad) and saturation inlined: this runs 100 times a device second.
+    pi, tau, k, sat, dsat = _PI, _TWO_PI, _PER_ANGLE_LSB, RATE_SAT_LSB, DUTY_SAT_PERMILLE
+    a = [round(((x + pi) % tau - pi) * k) for x in (*theta_rad, *attitude_rad)]
+    r = [v if -sat <= (v := round(x * _PER_RATE_LSB)) <= sat else (sat if v > 0 else -sat)
+         for x in (*omega_rad_s, *gyro_rad_s)]
+    u = [v if -dsat <= (v := round(x)) <= dsat else (dsat if v > 0 else -dsat) for x in motor_permille]
+    return encode_frame_unchecked(
         f"T,{tick & 0xFFFFFFFF},{a[0]},{a[1]},{a[2]},{r[0]},{r[1]},{r[2]},{r[3]},{r[4]},{r[5]},"
-        f"{a[3]},{a[4]},{a[5]},{u[0]},{u[1]},{u[2]}"
-    )
-    return encode_frame_unchecked(body)
+        f"{a[3]},{a[4]},{a[5]},{u[0]},{u[1]},{u[2]}")
 
 
 def encode_telemetry_r(tick: int, theta_ref_rad: Sequence[float], omega_ref_rad_s: Sequence[float]) -> bytes:
     """``$R`` from SI values (angles wrapped to +/-pi, rates saturated like ``$T``)."""
-    a = [round(((x + _PI) % _TWO_PI - _PI) * _PER_ANGLE_LSB) for x in theta_ref_rad]
-    r = [max(-RATE_SAT_LSB, min(RATE_SAT_LSB, round(x * _PER_RATE_LSB))) for x in omega_ref_rad_s]
-    body = f"R,{tick & 0xFFFFFFFF},{a[0]},{a[1]},{a[2]},{r[0]},{r[1]},{r[2]}"
-    return encode_frame_unchecked(body)
+    pi, tau, k, sat = _PI, _TWO_PI, _PER_ANGLE_LSB, RATE_SAT_LSB
+    a = [round(((x + pi) % tau - pi) * k) for x in theta_ref_rad]
+    r = [v if -sat <= (v := round(x * _PER_RATE_LSB)) <= sat else (sat if v > 0 else -sat) for x in omega_ref_rad_s]
+    return encode_frame_unchecked(f"R,{tick & 0xFFFFFFFF},{a[0]},{a[1]},{a[2]},{r[0]},{r[1]},{r[2]}")
 
 
 def encode_status(tick: int, mode: str, motors_on: bool, vbat_v: float, rx_bad: int, tx_drop: int) -> bytes:
