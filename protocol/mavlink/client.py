@@ -117,6 +117,8 @@ class MavlinkClient(GimbalClient):
         self.device_info: DeviceInfo | None = None
         self.attitude_status = None  # newest GIMBAL_DEVICE_ATTITUDE_STATUS
         self._owned: list = []  # tlog writers closed with the client
+        #: give gimbal-manager control back on close (set by open_mavlink_client)
+        self.release_on_close = False
         self._reader = threading.Thread(target=self._read_loop, name="mavlink-client-rx", daemon=True)
         self._reader.start()
 
@@ -395,6 +397,8 @@ class MavlinkClient(GimbalClient):
     def close(self) -> None:
         if self._closed:
             return
+        if self.release_on_close and self.in_control and not self._lost:
+            self._release_now()
         self._closed = True
         with self._cond:
             self._cond.notify_all()
@@ -439,6 +443,16 @@ class MavlinkClient(GimbalClient):
         self.command(mav2.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, -3, -3, -1, -1, 0, 0, self._device_id(),
                      name="CONFIGURE")
         self._refresh_control()
+
+    def _release_now(self) -> None:
+        """Give control back without waiting for the ACK (closing: the gimbal must not keep a
+        controller that is gone, whose ids it would refuse from the next client's address)."""
+        try:
+            ts, tc = self.target_system, self.target_component
+            self._send(self._tx.command_long_encode(ts, tc, mav2.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, 0,
+                                                    -3, -3, -1, -1, 0, 0, self._device_id()))
+        except LinkError:
+            pass
 
     def _refresh_control(self) -> None:
         msg = self.request_message("GIMBAL_MANAGER_STATUS", 281)
@@ -660,6 +674,7 @@ def open_mavlink_client(conn_str: str, *, system_id: int = 245, component_id: in
         client.discover(discovery_timeout_s)
         if take_control:
             client.take_control()
+            client.release_on_close = True
         else:
             client._refresh_control()
     except BaseException:

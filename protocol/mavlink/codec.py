@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import os
-import select
 import struct
 import threading
 import time
@@ -33,8 +32,6 @@ from collections.abc import Sequence
 os.environ["MAVLINK20"] = "1"
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2  # noqa: E402
-
-from protocol.errors import LinkError, LinkLost  # noqa: E402
 
 MAV_COMP_ID_GIMBAL = 154
 #: ``gimbal_device_id`` we use: manager and device are one component (spec 3.4 item 5).
@@ -91,12 +88,18 @@ class MavParser:
     good frame that follows.  Here a candidate that fails (bad CRC, unknown message id
     whose CRC cannot be checked, bad length) costs one byte and the scan resumes right
     after its start marker.  Rejected candidates are counted in :attr:`bad_frames`.
+
+    ``decoder`` is a pymavlink ``MAVLink`` object to decode with; several parsers (one per
+    UDP peer) share one so that they share its signing state: with a signing key set on it
+    (:func:`protocol.mavlink.signing.setup_signing`) a whole, CRC-valid frame that is
+    unsigned, wrongly signed or replayed is dropped and counted in :attr:`bad_signatures`.
     """
 
-    def __init__(self) -> None:
-        self._mav = new_mavlink(0, 0)
+    def __init__(self, decoder: mav2.MAVLink | None = None) -> None:
+        self._mav = decoder if decoder is not None else new_mavlink(0, 0)
         self._buf = bytearray()
         self.bad_frames = 0
+        self.bad_signatures = 0
 
     def feed(self, data: bytes) -> list:
         """Messages completed by ``data``, oldest first; each keeps its raw bytes (``get_msgbuf``)."""
@@ -123,10 +126,16 @@ class MavParser:
                 pos = start
                 break
             frame = bytearray(buf[start:start + size])
+            signing = self._mav.signing
+            rejected = signing.reject_count
             try:
                 msg = self._mav.decode(frame)
             except Exception:  # MAVError, struct.error, bad field values: all junk to us
                 msg = None
+                if signing.reject_count != rejected:  # a whole frame, only its signature is wrong
+                    self.bad_signatures += 1
+                    pos = start + size
+                    continue
             if msg is None or msg.get_type().startswith("UNKNOWN") or msg.get_type() == "BAD_DATA":
                 self.bad_frames += 1
                 pos = start + 1
@@ -290,95 +299,6 @@ def wrap_pi(angle_rad: float) -> float:
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
-# ---------------------------------------------------------------------------------------
-# Transports: a pymavlink connection string -> bytes in, bytes out.
-
-
-class MavTransport:
-    """Byte transport over a pymavlink ``mavutil`` connection (udpin/udpout/tcp/serial).
-
-    pymavlink's ``udpin`` socket sends to every peer it has heard from, so several ground
-    stations can share one simulated gimbal.  We only use the connection for its bytes:
-    parsing and encoding are ours (``MavParser`` / :func:`new_mavlink`), so raw frames can
-    be recorded and bad bytes counted.
-    """
-
-    def __init__(self, conn_str: str, *, baud: int = 115200) -> None:
-        from pymavlink import mavutil
-
-        if not conn_str or conn_str.lower().endswith((".tlog", ".bin", ".log", ".mavlink", ".raw")):
-            raise LinkError(f"not a live MAVLink connection string: {conn_str!r}")
-        device, sep, tail = conn_str.rpartition(",")
-        if sep and tail.isdigit() and ":" not in device.split("/")[0]:
-            conn_str, baud = device, int(tail)  # "/dev/ttyUSB0,57600", as MAVProxy writes it
-        try:
-            self._conn = mavutil.mavlink_connection(conn_str, baud=baud, dialect="ardupilotmega",
-                                                    autoreconnect=False)
-            self.baud = baud
-        except Exception as exc:  # OSError, ValueError, OverflowError (port > 65535), SerialException
-            raise LinkError(f"cannot open MAVLink connection {conn_str!r}: {exc}") from exc
-        self.conn_str = conn_str
-        self._write_lock = threading.Lock()
-        self._closed = False
-        #: bytes thrown away because a serial line had no room (nobody reading)
-        self.dropped_bytes = 0
-        # A serial port or pty is written by us, non-blocking: mavserial's blocking write
-        # would freeze the simulated gimbal's control loop once nobody reads the line, and it
-        # prints "Device ... is dead" on errors.  A frame cut short is resynced by the reader.
-        self._raw_fd = None
-        if type(self._conn).__name__ == "mavserial" and getattr(self._conn, "fd", None) is not None:
-            os.set_blocking(self._conn.fd, False)
-            self._raw_fd = self._conn.fd
-
-    def write(self, data: bytes) -> None:
-        if self._closed:
-            raise LinkLost("MAVLink connection closed")
-        with self._write_lock:
-            if self._raw_fd is not None:
-                try:
-                    n = os.write(self._raw_fd, data)
-                except BlockingIOError:
-                    n = 0
-                except OSError as exc:
-                    raise LinkLost(f"MAVLink write failed: {exc}") from exc
-                self.dropped_bytes += len(data) - n
-                return
-            try:
-                self._conn.write(data)
-            except OSError as exc:
-                raise LinkLost(f"MAVLink write failed: {exc}") from exc
-
-    def read(self, timeout_s: float) -> bytes:
-        """Bytes received, or b"" after ``timeout_s``."""
-        if self._closed:
-            raise LinkLost("MAVLink connection closed")
-        fd = getattr(self._conn, "fd", None)
-        try:
-            if fd is not None:
-                ready, _, _ = select.select([fd], [], [], timeout_s)
-                if not ready:
-                    return b""
-            data = self._conn.recv(16384)
-            if not data and fd is None:
-                time.sleep(min(timeout_s, 0.005))
-        except (OSError, ValueError) as exc:
-            if self._closed:
-                return b""
-            raise LinkLost(f"MAVLink read failed: {exc}") from exc
-        if isinstance(data, str):
-            data = data.encode("latin-1")
-        return bytes(data or b"")
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._conn.close()
-        except OSError:
-            pass
-
-
 class TlogWriter:
     """Write a MAVLink telemetry log (``.tlog``): per frame an 8-byte big-endian
     microsecond UNIX timestamp followed by the raw frame, as mavutil / mavlogdump /
@@ -420,3 +340,7 @@ class TlogWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# transports live in protocol.mavlink.transport; re-exported for existing imports
+from protocol.mavlink.transport import MavTransport  # noqa: E402,F401

@@ -147,7 +147,7 @@ def test_cli_over_mavlink_ids_control_and_pose(capsys, mavlink_gimbal):
     assert server.primary == (0, 0)  # ping only looked
     code, out, err = run(capsys, "setpoint", "att", "10", "0", "-20", "--wait", "1.5", "--link", link)
     assert code == 0, err
-    assert server.primary == (245, 190)
+    assert server.primary == (0, 0)  # it took control and gave it back when it exited
     pose = out.splitlines()[1]
     attitude = [float(v) for v in pose.split("camera attitude ")[1].split(" deg")[0].split()]
     assert pose.endswith("(after 1.5 s)")

@@ -134,7 +134,7 @@ def test_unread_pty_never_blocks_the_gimbal():
         t0 = time.monotonic()
         device.advance_ticks(1500)  # ~100 kB of streams: far more than a pty buffers
         assert time.monotonic() - t0 < 10
-        assert srv._transport.dropped_bytes > 0
+        assert srv.link.transport.dropped_bytes > 0
         parser = codec.MavParser()
         got = []
         deadline = time.monotonic() + 3
