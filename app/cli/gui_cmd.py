@@ -6,6 +6,7 @@ import os
 import sys
 
 from app.cli import CliError
+from app.cli.mav_args import add_signing_arg, signing_key_of
 
 
 def register(sub) -> None:
@@ -20,6 +21,7 @@ def register(sub) -> None:
                    help="telemetry rate to ask for (default: last used; 100 on sim, 50 otherwise)")
     p.add_argument("--log-dir", default=None, metavar="DIR",
                    help="folder of the recorded sessions (default: the data dir, $KARDAN_DATA_DIR/sessions)")
+    add_signing_arg(p)
     p.set_defaults(func=run)
 
 
@@ -42,4 +44,10 @@ def run(args) -> int:
         from app.qt.app import run as run_gui
     except ImportError as exc:
         raise CliError(f"the GUI needs PySide6 and pyqtgraph: {exc}") from None
-    return run_gui(str(link), baud=args.baud, speed=args.speed, telemetry_hz=args.trate, log_dir=args.log_dir)
+    from protocol.mavlink.signing import set_default_signing_key
+
+    set_default_signing_key(signing_key_of(args))  # every MAVLink link the window opens
+    try:
+        return run_gui(str(link), baud=args.baud, speed=args.speed, telemetry_hz=args.trate, log_dir=args.log_dir)
+    finally:
+        set_default_signing_key(None)

@@ -21,6 +21,7 @@ import sys
 import time
 
 from app.cli import CliError
+from app.cli.mav_args import add_signing_arg, signing_kwargs
 
 DEFAULT_LINK = "sim"
 DEFAULT_BAUD = 921600
@@ -88,6 +89,7 @@ def _link_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baud", type=int, default=DEFAULT_BAUD, help="UART baud rate (default 921600)")
     parser.add_argument("--log-dir", default=None, metavar="DIR",
                         help="folder of the recorded session (default: the data dir, $KARDAN_DATA_DIR/sessions)")
+    add_signing_arg(parser)
 
 
 def register(sub) -> None:
@@ -131,7 +133,7 @@ class _Client:
 
     def __enter__(self):
         link = parse_link_arg(self.args.link)
-        kwargs = {}
+        kwargs = signing_kwargs(self.args)
         if getattr(self.args, "log_dir", None) is not None:
             kwargs["log_dir"] = self.args.log_dir
         if not self.take_control and link.traits.mavlink_ids:

@@ -57,6 +57,9 @@ def register(sub) -> None:
     p.add_argument("--mavlink", metavar="CONN", action="append", default=[],
                    help="also serve the gimbal over MAVLink 2 on a pymavlink connection string, e.g. "
                         "udpin:127.0.0.1:14560 or udpout:127.0.0.1:14550 (repeatable; docs/mavlink.md)")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing key file for every --mavlink link (32 bytes, raw or 64 hex digits): "
+                        "frames are signed, unsigned or wrongly signed ones dropped")
     # More links sharing the same device go here (see attach_links).
     p.set_defaults(func=cmd_sim)
 
@@ -259,11 +262,22 @@ def attach_links(args, device) -> list:
     hooks, ``device.lock``).
     """
     mavlinks = []
-    for conn in getattr(args, "mavlink", None) or []:
-        from plant.mavlink_device import MavlinkGimbalServer
+    conns = getattr(args, "mavlink", None) or []
+    key = None
+    if getattr(args, "signing_key", None):
+        from app.cli.mav_args import signing_key_of
 
+        if not conns:
+            raise CliError("--signing-key needs a --mavlink link")
+        key = signing_key_of(args, link="mavlink:")
+    for conn in conns:
+        from plant.mavlink_device import MavlinkGimbalServer, open_to_network_warning
+
+        warning = open_to_network_warning(conn, key)
+        if warning:
+            print(f"kardan sim: {warning}", file=sys.stderr, flush=True)
         try:
-            mavlinks.append(MavlinkGimbalServer(device, conn))  # opened (bound) now, served on start()
+            mavlinks.append(MavlinkGimbalServer(device, conn, signing_key=key))  # bound now, served on start()
         except (OSError, ValueError) as exc:
             for link in mavlinks:
                 link.close()

@@ -26,22 +26,19 @@ from __future__ import annotations
 import logging
 import math
 import threading
-import time
 from collections.abc import Sequence
 
 from protocol.client import CAPABILITIES, GimbalClient
 from protocol.errors import CommandRejected, LinkError, LinkLost, ReplyTimeout, Unsupported
 from protocol.mavlink import codec, params
+from protocol.mavlink.client_rx import ClientReceiver, _text
 from protocol.mavlink.codec import NAN, mav2
+from protocol.mavlink.signing import default_signing_key
 from protocol.types import (
     AXES,
-    MODES,
     DeviceInfo,
     Gain,
     GainKey,
-    ReferenceSample,
-    StatusSample,
-    TelemetrySample,
     all_gain_keys,
 )
 
@@ -49,7 +46,6 @@ log = logging.getLogger(__name__)
 
 REPLY_TIMEOUT_S = 0.5
 RETRIES = 3
-HEARTBEAT_PERIOD_S = 1.0
 
 _RESULT_CODES = {
     mav2.MAV_RESULT_DENIED: "DENIED",
@@ -68,7 +64,7 @@ UNSUPPORTED_REASONS: dict[str, str] = {
 }
 
 
-class MavlinkClient(GimbalClient):
+class MavlinkClient(ClientReceiver, GimbalClient):
     """A gimbal reached over MAVLink 2 (gimbal protocol v2 plus Kardan's params/telemetry).
 
     Parameters
@@ -87,244 +83,20 @@ class MavlinkClient(GimbalClient):
 
     def __init__(self, transport, *, system_id: int = 245, component_id: int = 190,
                  target_system: int | None = None, target_component: int | None = None,
-                 heartbeat_timeout_s: float = 3.0) -> None:
+                 heartbeat_timeout_s: float = 3.0, signing_key: bytes | None = None) -> None:
         super().__init__()
-        self._transport = transport
         self.system_id = system_id
         self.component_id = component_id
         self.target_system = target_system
         self.target_component = target_component
         self._target_locked = target_system is not None and target_component is not None
         self.heartbeat_timeout_s = heartbeat_timeout_s
-        self._tx = codec.new_mavlink(system_id, component_id)
-        self._tx_lock = threading.Lock()
-        self._parser = codec.MavParser()
-        self._cond = threading.Condition()
         self._cmd_lock = threading.Lock()  # one command in flight, as over UART
-        self._closed = False
-        self._lost = False
-        self._last_heartbeat_mono: float | None = None
-        self._last_tick: int | None = None
-        self._tlm_mono: float | None = None  # when the last KDN_TLM arrived
-        self._acks: list = []
-        self._params: dict[str, float] = {}
-        self._param_seen: dict[str, int] = {}  # name -> arrival counter, to spot fresh replies
-        self._param_counter = 0
-        self._rejects: list[tuple[int, str]] = []  # (arrival counter, text)
-        self._reject_counter = 0
-        self._msgs: dict[str, object] = {}
-        self._control: tuple[tuple[int, int], tuple[int, int]] | None = None
-        self.device_info: DeviceInfo | None = None
-        self.attitude_status = None  # newest GIMBAL_DEVICE_ATTITUDE_STATUS
         self._owned: list = []  # tlog writers closed with the client
         #: give gimbal-manager control back on close (set by open_mavlink_client)
         self.release_on_close = False
-        self._reader = threading.Thread(target=self._read_loop, name="mavlink-client-rx", daemon=True)
+        self._init_receiver(transport, signing_key)
         self._reader.start()
-
-    # -- plumbing ---------------------------------------------------------------------------
-    def _send(self, msg) -> None:
-        with self._tx_lock:
-            buf = bytes(msg.pack(self._tx))
-        self._transport.write(buf)
-        self._emit("raw", ("tx", buf, time.monotonic()))
-
-    def _send_heartbeat(self) -> None:
-        self._send(self._tx.heartbeat_encode(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0,
-                                             mav2.MAV_STATE_ACTIVE))
-
-    def _read_loop(self) -> None:
-        next_hb = 0.0
-        while not self._closed:
-            now = time.monotonic()
-            try:
-                if now >= next_hb:
-                    self._send_heartbeat()  # also tells a udpin gimbal where we are
-                    next_hb = now + HEARTBEAT_PERIOD_S
-                data = self._transport.read(0.05)
-            except LinkError as exc:
-                if not self._closed:
-                    self._link_lost(f"MAVLink link failed: {exc}")
-                return
-            if data:
-                bad_before = self._parser.bad_frames
-                msgs = self._parser.feed(data)
-                if self._parser.bad_frames != bad_before:
-                    self._emit("bad_frame", f"{self._parser.bad_frames - bad_before} bad MAVLink frame(s)")
-                for msg in msgs:
-                    try:
-                        self._on_message(msg)
-                    except Exception:  # a strange message must not kill the reader
-                        log.exception("MAVLink message %s", msg.get_type())
-            hb = self._last_heartbeat_mono
-            if hb is not None and not self._lost and time.monotonic() - hb > self.heartbeat_timeout_s:
-                self._link_lost(f"no heartbeat from the gimbal for {self.heartbeat_timeout_s:g} s")
-
-    def _link_lost(self, reason: str) -> None:
-        with self._cond:
-            if self._lost:
-                return
-            self._lost = True
-            self._cond.notify_all()
-        self._emit("link_lost", reason)
-
-    def _is_gimbal(self, msg) -> bool:
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
-        return src == (self.target_system, self.target_component)
-
-    def _on_message(self, msg) -> None:
-        kind = msg.get_type()
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if kind == "HEARTBEAT" and not self._target_locked:
-            # discovery: the first gimbal heard that fits the ids given (if any)
-            if (src != (self.system_id, self.component_id)
-                    and self.target_system in (None, src[0]) and self.target_component in (None, src[1])
-                    and (msg.type == mav2.MAV_TYPE_GIMBAL or self.target_component is not None)):
-                with self._cond:
-                    self.target_system, self.target_component = src
-                    self._target_locked = True
-                    self._cond.notify_all()
-        if not self._is_gimbal(msg):
-            return  # other vehicles, other components, ourselves: not our gimbal
-        self._emit("raw", ("rx", bytes(msg.get_msgbuf()), time.monotonic()))
-        if kind == "HEARTBEAT":
-            with self._cond:
-                self._last_heartbeat_mono = time.monotonic()
-                if self._lost:
-                    self._lost = False  # it came back: link_lost may fire again later
-                self._cond.notify_all()
-        elif kind == "DEBUG_FLOAT_ARRAY":
-            self._on_array(msg)
-        elif kind == "GIMBAL_DEVICE_ATTITUDE_STATUS":
-            self.attitude_status = msg
-            # device time from here only while KDN_TLM is off: it is sent first within a
-            # tick, so counting it would end wait_ticks before that tick's telemetry
-            seen = self._tlm_mono
-            if seen is None or time.monotonic() - seen > 1.0:
-                self._set_tick(msg.time_boot_ms // 10)
-        elif kind == "GIMBAL_MANAGER_STATUS":
-            self._on_manager_status(msg)
-        elif kind == "COMMAND_ACK":
-            tgt = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
-            if tgt in ((0, 0), (self.system_id, self.component_id)):
-                with self._cond:
-                    self._acks.append(msg)
-                    del self._acks[:-50]  # unclaimed ACKs must not pile up
-                    self._cond.notify_all()
-        elif kind == "PARAM_VALUE":
-            self._on_param_value(msg)
-        elif kind == "STATUSTEXT":
-            text = _text(msg.text)
-            if text.startswith(f"KDN REJECT {self.system_id}/{self.component_id} "):
-                with self._cond:
-                    self._reject_counter += 1
-                    self._rejects.append((self._reject_counter, text))
-                    del self._rejects[:-20]
-                    self._cond.notify_all()
-        with self._cond:
-            self._msgs[kind] = msg
-            self._cond.notify_all()
-
-    def _set_tick(self, tick: int) -> None:
-        with self._cond:
-            if self._last_tick is None or tick > self._last_tick:
-                self._last_tick = tick
-            self._cond.notify_all()
-
-    def _on_array(self, msg) -> None:
-        name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes | bytearray) else str(msg.name)
-        name = name.split("\x00", 1)[0]
-        tick = int(msg.time_usec // codec.TICK_US)
-        d = list(msg.data)
-        if name == codec.TLM_ARRAY_NAME and msg.array_id == codec.TLM_ARRAY_ID:
-            tlm = TelemetrySample(tick, tuple(d[0:3]), tuple(d[3:6]), tuple(d[6:9]), tuple(d[9:12]),
-                                  tuple(d[12:15]))
-            ref = ReferenceSample(tick, tuple(d[15:18]), tuple(d[18:21]))
-            self._emit("telemetry", tlm)
-            self._emit("reference", ref)
-            self._tlm_mono = time.monotonic()
-            self._set_tick(tick)
-        elif name == codec.STATUS_ARRAY_NAME and msg.array_id == codec.STATUS_ARRAY_ID:
-            mode_i = int(d[0])
-            mode = MODES[mode_i] if 0 <= mode_i < len(MODES) else "?"
-            self._emit("status", StatusSample(tick, mode, bool(d[1]), float(d[2]), int(d[3]), int(d[4])))
-
-    def _on_manager_status(self, msg) -> None:
-        control = ((msg.primary_control_sysid, msg.primary_control_compid),
-                   (msg.secondary_control_sysid, msg.secondary_control_compid))
-        with self._cond:
-            changed = control != self._control
-            self._control = control
-        if changed:
-            self._emit("control", self.control_text())
-
-    def control_text(self) -> str:
-        """Who has control, as free text (the ``control`` event)."""
-        if self._control is None:
-            return "unknown"
-        me = (self.system_id, self.component_id)
-
-        def who(ids: tuple[int, int]) -> str:
-            if ids == (0, 0):
-                return "nobody"
-            return f"{ids[0]}/{ids[1]}" + (" (this Kardan)" if ids == me else "")
-
-        primary, secondary = self._control
-        text = f"primary: {who(primary)}"
-        if secondary != (0, 0):
-            text += f", secondary: {who(secondary)}"
-        return text
-
-    @property
-    def in_control(self) -> bool | None:
-        """True if this client has primary or secondary control; None before any status."""
-        if self._control is None:
-            return None
-        me = (self.system_id, self.component_id)
-        return me in self._control
-
-    @property
-    def control_ids(self):
-        """((primary sysid, compid), (secondary sysid, compid)) from the newest status."""
-        return self._control
-
-    def _on_param_value(self, msg) -> None:
-        name = codec.param_id_str(msg.param_id)
-        value = codec.decimal_f32(float(msg.param_value))
-        with self._cond:
-            self._param_counter += 1
-            self._params[name] = value
-            self._param_seen[name] = self._param_counter
-            self._cond.notify_all()
-        try:
-            key, _term = params.parse_param_name(name)
-        except KeyError:
-            return
-        names = [params.param_name(key, t) for t in ("K", "Ti", "Td")]
-        if all(n in self._params for n in names):
-            self._emit("gain", (key, Gain(*(self._params[n] for n in names))))
-
-    # -- waiting -----------------------------------------------------------------------------------
-    def _wait(self, predicate, timeout_s: float):
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                result = predicate()
-                if result:
-                    return result
-                if self._closed:
-                    raise LinkLost("client closed")
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cond.wait(left)
-
-    def wait_for_gimbal(self, timeout_s: float = 5.0) -> tuple[int, int]:
-        """Block until a gimbal heartbeat has been heard; return its (sysid, compid)."""
-        ok = self._wait(lambda: self._last_heartbeat_mono is not None, timeout_s)
-        if not ok:
-            raise ReplyTimeout(f"no MAVLink gimbal heartbeat within {timeout_s:g} s")
-        return (self.target_system, self.target_component)
 
     def _require_target(self) -> tuple[int, int]:
         if not self._target_locked:
@@ -553,13 +325,17 @@ class MavlinkClient(GimbalClient):
         for _ in range(RETRIES + 1):
             with self._cond:
                 mark = self._param_counter
+                reject_mark = self._reject_counter
             self._send(self._tx.param_set_encode(ts, tc, name.encode("ascii"), want,
                                                  params.MAV_PARAM_TYPE_REAL32))
             got = self._wait(lambda m=mark: self._param_seen.get(name, 0) > m, timeout_s)
             if got:
                 held = self._params[name]
                 if held != want and not (math.isnan(held) and math.isnan(want)):
-                    raise CommandRejected(f"PARAM_SET {name}", "RANGE", f"{value!r} refused, still {held:g}")
+                    why = self._reject_text(reject_mark)
+                    code = "DENIED" if "no control" in why else "RANGE"
+                    raise CommandRejected(f"PARAM_SET {name}", code, f"{value!r} refused, still {held:g}"
+                                          + (f" ({why})" if code == "DENIED" else ""))
                 return held
         raise ReplyTimeout(f"no PARAM_VALUE for {name} after PARAM_SET")
 
@@ -639,20 +415,17 @@ class MavlinkClient(GimbalClient):
         return self._last_tick
 
 
-def _text(value) -> str:
-    if isinstance(value, bytes | bytearray):
-        value = bytes(value).decode("utf-8", "replace")
-    return str(value).split("\x00", 1)[0].strip()
-
-
 def open_mavlink_client(conn_str: str, *, system_id: int = 245, component_id: int = 190,
                         target_system: int | None = None, target_component: int | None = None,
                         take_control: bool = True, discovery_timeout_s: float = 10.0,
                         heartbeat_timeout_s: float = 3.0, baud: int = 115200,
-                        tlog_path: str | None = None, **_ignored) -> MavlinkClient:
+                        tlog_path: str | None = None, signing_key: bytes | None = None,
+                        **_ignored) -> MavlinkClient:
     """Open ``conn_str`` (pymavlink syntax), discover the gimbal and (by default) take control.
 
-    ``tlog_path`` also writes every frame both ways as a ``.tlog``.  Unknown keywords (e.g.
+    ``tlog_path`` also writes every frame both ways as a ``.tlog``; ``signing_key`` (32 bytes,
+    :func:`protocol.mavlink.signing.load_signing_key`) signs every frame sent and accepts only
+    frames signed with the same key.  Unknown keywords (e.g.
     the UART ``baud`` of a generic ``open_client``) are accepted and ignored.
 
     Raises
@@ -662,10 +435,12 @@ def open_mavlink_client(conn_str: str, *, system_id: int = 245, component_id: in
     ReplyTimeout
         No gimbal answered within ``discovery_timeout_s``.
     """
+    if signing_key is None:
+        signing_key = default_signing_key()
     transport = codec.MavTransport(conn_str, baud=baud)
     client = MavlinkClient(transport, system_id=system_id, component_id=component_id,
                            target_system=target_system, target_component=target_component,
-                           heartbeat_timeout_s=heartbeat_timeout_s)
+                           heartbeat_timeout_s=heartbeat_timeout_s, signing_key=signing_key)
     try:
         if tlog_path:
             writer = codec.TlogWriter(tlog_path)

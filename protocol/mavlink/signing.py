@@ -62,3 +62,18 @@ def setup_signing(mav, key: bytes, *, link_id: int = 0) -> None:
 
 def _refuse_unsigned(_mav, _msg_id: int) -> bool:
     return False
+
+
+_default_key: bytes | None = None
+
+
+def default_signing_key() -> bytes | None:
+    """The key MAVLink links of this process use when none is passed (set by ``kardan gui``)."""
+    return _default_key
+
+
+def set_default_signing_key(key: bytes | None) -> None:
+    global _default_key
+    if key is not None and len(key) != KEY_BYTES:
+        raise ValueError(f"a MAVLink signing key is {KEY_BYTES} bytes, got {len(key)}")
+    _default_key = key
