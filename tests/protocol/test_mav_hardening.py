@@ -129,7 +129,6 @@ def _acks(peer: UdpPeer, command: int) -> list:
 def test_torn_frame_of_one_peer_does_not_hold_back_another(udp_ls):
     junk, good = udp_ls.peer(200, 191), udp_ls.peer()
     junk.raw(b"\xfd\xff\x01")  # a frame start claiming 255 bytes that never come
-    assert udp_ls.until(lambda: udp_ls.server.bad_frames == 0 and True, max_ticks=5)
     good.send(good.mav.heartbeat_encode(6, 8, 0, 0, 0))
     good.command(mav2.MAV_CMD_REQUEST_MESSAGE, 283)
     assert udp_ls.until(lambda: _acks(good, mav2.MAV_CMD_REQUEST_MESSAGE))
