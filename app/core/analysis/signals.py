@@ -1,0 +1,175 @@
+"""Signals of a recorded session on one uniform time grid, per axis, for the analyses.
+
+A session is read through the public reader of :mod:`app.core.recording`
+(``open_session`` + ``decode_telemetry``), which decodes UART (``$T``/``$R``) and MAVLink
+(``KDN_TLM``) sessions into the same columns.  Rows are placed on the device tick grid
+(10 ms per tick, or the telemetry period if the rate was lower); a missing sample (a
+dropped frame) is filled by linear interpolation and counted in ``filled``, so the
+spectra and the deconvolution see evenly spaced samples.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+AXES = ("yaw", "roll", "pitch")
+TICK_S = 0.01
+#: encoder counts per joint revolution (10-bit, seed (3.6)); joint peak-to-peak is given in counts
+ENCODER_COUNTS_PER_REV = 1024
+#: "at rest": the reference has not changed for at least this long
+REST_AFTER_S = 1.0
+#: a reference change smaller than this is not a change (1 telemetry LSB is 1e-4)
+REF_TOLERANCE = 2e-4
+
+# quantities per axis: name in the analysis -> (decoded column prefix, unit suffix)
+QUANTITIES = {
+    "theta": ("theta", "rad"),
+    "omega": ("omega", "rad_s"),
+    "gyro": ("gyro", "rad_s"),
+    "att": ("att", "rad"),
+    "duty": ("motor", "permille"),
+    "theta_ref": ("theta_ref", "rad"),
+    "omega_ref": ("omega_ref", "rad_s"),
+}
+
+
+class AnalysisError(ValueError):
+    """The session (or the chosen span) cannot be analysed; the message says why."""
+
+
+@dataclass
+class SessionSignals:
+    """Uniformly sampled signals of a session (or a span of it).
+
+    ``t_s`` is device time from the session's first sample; ``data[q]`` is an (n, 3)
+    array (yaw, roll, pitch) for each quantity of :data:`QUANTITIES` (SI units, duty in
+    permille; the references NaN where none was recorded).  ``fs_hz`` is the sample
+    rate, ``filled`` the number of samples interpolated over gaps.
+    """
+
+    t_s: np.ndarray
+    data: dict[str, np.ndarray]
+    fs_hz: float
+    protocol: str = "uart"
+    path: str = ""
+    filled: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.t_s.size)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1] - self.t_s[0]) + 1.0 / self.fs_hz if len(self) else 0.0
+
+    def axis(self, quantity: str, axis: str) -> np.ndarray:
+        return self.data[quantity][:, AXES.index(axis)]
+
+    def span(self, t_from_s: float | None, t_to_s: float | None) -> SessionSignals:
+        """The samples with ``t_from_s <= t_s <= t_to_s`` (None: open end)."""
+        lo = -math.inf if t_from_s is None else t_from_s
+        hi = math.inf if t_to_s is None else t_to_s
+        sel = (self.t_s >= lo - 1e-9) & (self.t_s <= hi + 1e-9)
+        return SessionSignals(self.t_s[sel], {k: v[sel] for k, v in self.data.items()}, self.fs_hz,
+                              self.protocol, self.path, self.filled, list(self.warnings))
+
+    def rest_mask(self, axis: str, rest_after_s: float = REST_AFTER_S) -> np.ndarray:
+        """True where ``axis``'s position reference has not changed for ``rest_after_s``.
+
+        Samples without a reference are never at rest.
+        """
+        return rest_mask(self.axis("theta_ref", axis), self.fs_hz, rest_after_s)
+
+
+def rest_mask(ref: np.ndarray, fs_hz: float, rest_after_s: float = REST_AFTER_S) -> np.ndarray:
+    """True at samples whose reference equals every reference of the ``rest_after_s`` before."""
+    ref = np.asarray(ref, float)
+    n = ref.size
+    if n == 0:
+        return np.zeros(0, bool)
+    changed = np.ones(n, bool)  # sample k differs from k-1 (the first sample counts as a change)
+    changed[1:] = ~(np.abs(np.diff(ref)) <= REF_TOLERANCE)  # NaN counts as a change
+    changed |= ~np.isfinite(ref)
+    last_change = np.maximum.accumulate(np.where(changed, np.arange(n), 0))
+    need = int(round(rest_after_s * fs_hz))
+    return (np.arange(n) - last_change >= need) & np.isfinite(ref)
+
+
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """``[(start, stop), ...]`` of the True runs of a boolean array (stop exclusive)."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    d = np.diff(m.astype(np.int8))
+    return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist(), strict=True))
+
+
+def session_path(path: str | Path) -> Path:
+    """The ``.kdlog`` of a session given as its ``.kdlog`` or as the MAVLink ``.tlog`` beside it."""
+    from app.core.recording import SESSION_SUFFIX, TLOG_SUFFIX
+
+    path = Path(path)
+    if path.suffix == TLOG_SUFFIX:
+        kd = path.with_suffix(SESSION_SUFFIX)
+        if not kd.is_file():
+            raise AnalysisError(f"{path}: a .tlog is analysed through its session {kd.name}, which is missing")
+        return kd
+    return path
+
+
+def load_signals(path: str | Path) -> SessionSignals:
+    """Open, decode and regrid a session (UART or MAVLink).
+
+    Raises
+    ------
+    AnalysisError
+        No telemetry in the session.
+    app.core.recording.SessionFormatError, OSError
+        Not a session file / unreadable.
+    """
+    from app.core.recording import decode_telemetry, open_session
+
+    path = session_path(path)
+    session = open_session(path)
+    telem = decode_telemetry(session)
+    sig = from_columns(telem.columns, protocol=telem.protocol, path=str(path))
+    sig.warnings = list(session.warnings) + sig.warnings
+    return sig
+
+
+def from_columns(columns: dict[str, np.ndarray], *, protocol: str = "uart", path: str = "") -> SessionSignals:
+    """Regrid decoded telemetry columns (:data:`app.core.recording.COLUMNS` names)."""
+    tick = np.asarray(columns["tick"], np.int64)
+    if tick.size < 2:
+        raise AnalysisError(f"{path or 'session'}: fewer than 2 telemetry samples; nothing to analyse")
+    order = np.argsort(tick, kind="stable")
+    tick = tick[order]
+    keep = np.concatenate([[True], np.diff(tick) > 0])  # a repeated tick keeps its first sample
+    order, tick = order[keep], tick[keep]
+    step = int(np.median(np.diff(tick)))  # ticks per telemetry sample (1 at 100 Hz)
+    grid = np.arange(tick[0], tick[-1] + 1, step)
+    warnings = []
+    on_grid = (tick - tick[0]) % step == 0
+    if not on_grid.all():
+        warnings.append(f"{int((~on_grid).sum())} samples off the {step}-tick telemetry grid were interpolated")
+    data = {}
+    for q, (prefix, unit) in QUANTITIES.items():
+        cols = []
+        for a in AXES:
+            v = np.asarray(columns[f"{prefix}_{a}_{unit}"], float)[order]
+            ok = np.isfinite(v)
+            if ok.sum() >= 2:
+                g = np.interp(grid, tick[ok], v[ok])
+                # no reference before the first / after the last recorded one
+                g[(grid < tick[ok][0]) | (grid > tick[ok][-1])] = np.nan
+            else:
+                g = np.full(grid.size, np.nan)
+            cols.append(g)
+        data[q] = np.column_stack(cols)
+    filled = int(grid.size - np.isin(grid, tick).sum())
+    if filled:
+        warnings.append(f"{filled} missing telemetry samples filled by interpolation")
+    t = (grid - grid[0]) * TICK_S
+    return SessionSignals(t, data, 1.0 / (step * TICK_S), protocol, path, filled, warnings)

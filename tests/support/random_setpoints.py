@@ -1,0 +1,52 @@
+"""A program that uses the gimbal "by hand": random JPOS steps on every axis, lock-step.
+
+Each axis holds a setpoint for a random 1.5-3.5 s, then steps by a random 30-60 deg
+either way (turned back when it would leave the joint's range), independently of the
+other axes, the way an operator or a script moves a gimbal - no test marks in the file.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from protocol.types import Gain, GainKey
+
+#: half-ranges kept clear of the joint limits (rad): yaw, roll, pitch
+RANGE_RAD = (1.2, 0.6, 0.9)
+#: the stable variant of the factory (seed hardware) set: POS pitch K 20 instead of 40
+STABLE_POS_PITCH_K = 20.0
+
+
+def apply_stable_gains(client) -> None:
+    """POS pitch K = 20 (both directions) on top of whatever set the client has."""
+    for d in ("P", "N"):
+        client.set_gain(GainKey("POS", "PITCH", d), Gain(STABLE_POS_PITCH_K, 0.0, 0.0))
+
+
+def drive_random_jpos(client, duration_s: float = 60.0, *, seed: int = 0,
+                      amplitude_deg: tuple[float, float] = (30.0, 60.0),
+                      hold_s: tuple[float, float] = (1.5, 3.5)) -> list[tuple[int, tuple[float, float, float]]]:
+    """Send random JPOS steps for ``duration_s`` of device time; returns ``[(tick, setpoint), ...]``."""
+    rng = np.random.default_rng(seed)
+    target = np.zeros(3)
+    next_change = np.zeros(3, int)
+    sent = []
+    n = int(round(duration_s * 100))
+    k = 0
+    while k < n:
+        for a in range(3):
+            if k >= next_change[a]:
+                step = math.radians(rng.uniform(*amplitude_deg)) * rng.choice([-1.0, 1.0])
+                if abs(target[a] + step) > RANGE_RAD[a]:
+                    step = -step
+                target[a] += step
+                next_change[a] = k + int(rng.uniform(*hold_s) * 100)
+        sp = tuple(float(v) for v in target)
+        client.set_setpoint("JPOS", sp)
+        sent.append((k, sp))
+        ticks = int(max(1, min(next_change.min(), n) - k))
+        client.wait_ticks(ticks)
+        k += ticks
+    return sent
