@@ -1,7 +1,6 @@
 """The simulated gimbal in a subprocess, reached only over UDP loopback.
 
-Runs ``kardan sim --mavlink udpin:127.0.0.1:PORT`` when the sim command offers
-``--mavlink``, else the stand-alone ``python -m plant.mavlink_device`` (same server).
+Runs ``kardan sim --uart tcp:0 --mavlink udpin:127.0.0.1:PORT``: one gimbal behind both links.
 """
 
 from __future__ import annotations
@@ -21,15 +20,10 @@ from protocol.types import Gain, GainKey
 pytestmark = pytest.mark.timeout(90)
 
 
-def _sim_argv(conn: str) -> list[str]:
-    try:
-        help_text = subprocess.run([sys.executable, "-m", "app", "sim", "--help"], capture_output=True,
-                                   text=True, timeout=30).stdout
-    except (OSError, subprocess.TimeoutExpired):
-        help_text = ""
-    if "--mavlink" in help_text:
-        return [sys.executable, "-m", "app", "sim", "--uart", "tcp:0", "--mavlink", conn]
-    return [sys.executable, "-m", "plant.mavlink_device", conn]
+def test_sim_help_offers_mavlink():
+    help_text = subprocess.run([sys.executable, "-m", "app", "sim", "--help"], capture_output=True,
+                               text=True, timeout=60).stdout
+    assert "--mavlink CONN" in help_text and "--uart" in help_text
 
 
 @pytest.fixture(scope="module")
@@ -39,13 +33,13 @@ def sim_process():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    argv = _sim_argv(f"udpin:127.0.0.1:{port}")
+    argv = [sys.executable, "-m", "app", "sim", "--uart", "tcp:0", "--mavlink", f"udpin:127.0.0.1:{port}"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    uart = None
-    if "app" in argv:  # kardan sim prints "uart: <url>" then "mavlink: <conn>" first
-        first = proc.stdout.readline().strip()
-        if first.startswith("uart: "):
-            uart = first[len("uart: "):]
+    first = proc.stdout.readline().strip()  # kardan sim prints "uart: <url>" then "mavlink: <conn>" first
+    if not first.startswith("uart: "):
+        proc.kill()
+        pytest.fail(f"kardan sim printed {first!r} first (exit {proc.wait(timeout=5)}): {proc.stderr.read()}")
+    uart = first[len("uart: "):]
     yield port, proc, uart
     proc.terminate()
     try:
@@ -102,8 +96,6 @@ def test_subprocess_gimbal_end_to_end(sim_process):
 
 def test_uart_and_mavlink_drive_the_same_gimbal(sim_process):
     port, proc, uart = sim_process
-    if uart is None:
-        pytest.skip("kardan sim --mavlink not available: stand-alone server has no UART")
     from app.core.links import open_client
 
     key = GainKey("VEL", "PITCH", "N")

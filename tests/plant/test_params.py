@@ -1,5 +1,7 @@
 """Parameter files: the shared schema, validation errors that name the key, payloads."""
 
+import hashlib
+import json
 import subprocess
 import sys
 import tomllib
@@ -27,15 +29,32 @@ def _keys(doc, prefix=""):
     return out
 
 
+#: sha256 of the parsed ../shared/seed/proposed-params.toml (canonical JSON), as shipped with the
+#: project: assets/gimbal.toml must hold exactly these values even where shared/ is not beside it
+PROPOSED_PARAMS_SHA256 = "2aacd7d0703a01a24671300113e237d5ca5b4d8cb19118e1309f79cfbda85a0f"
+
+
+def _digest(doc) -> str:
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
 def test_default_file_has_the_shared_schema_and_values():
     ours = _doc()
     stops = ours.pop("end_stops")  # Kardan's one table beyond the shared schema
     assert set(stops) == {"yaw", "roll", "pitch"}
-    if SHARED.exists():
-        assert ours == tomllib.loads(SHARED.read_text())
+    assert _digest(ours) == PROPOSED_PARAMS_SHA256
+    # a few SEED values in plain sight (Table 2.1 friction, Table 3.1 hardware PI, h3 lever arm)
+    assert ours["friction"]["yaw"] == {"tau_f_pos": 0.45, "tau_f_neg": 0.47, "mu_pos": 0.045, "mu_neg": 0.045}
+    assert ours["control"]["vel_pi_real"]["pitch_pos"] == [0.08, 0.01] and ours["geometry"]["h3"] == 0.04
     faithful = tomllib.loads((ROOT / "assets" / "gimbal-seed-faithful.toml").read_text())
     assert _keys(faithful) == _keys(ours) | _keys({"end_stops": stops})
     assert faithful["armature"] == {"yaw": 0.0, "roll": 0.0, "pitch": 0.0}
+
+
+def test_shared_proposed_params_are_the_ones_shipped():
+    if not SHARED.exists():
+        pytest.skip(f"{SHARED} is not beside this checkout")
+    assert _digest(tomllib.loads(SHARED.read_text())) == PROPOSED_PARAMS_SHA256
 
 
 def test_presets_load():

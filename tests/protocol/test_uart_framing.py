@@ -33,12 +33,16 @@ def test_golden_ping_with_and_without_cr():
 
 
 def test_lower_case_hex_accepted():
-    body = b"ACK,MODE"
-    data = b"$ACK,MODE*%02x\n" % checksum(body)
-    assert checksum(body) > 0x09  # has a letter digit... otherwise the test proves nothing
-    frames, _ = decode_all(b"$GAIN?,POS,YAW,P*" + b"%02x" % checksum(b"GAIN?,POS,YAW,P") + b"\n")
-    assert frames[0].type == "GAIN?" and frames[0].fields == ("POS", "YAW", "P")
-    assert decode_all(data)[0][0].fields == ("MODE",)
+    # XOR of ASCII is below 0x80, so only the low digit can be a letter: 0x6e and 0x2b have one
+    for body, hh in ((b"MODE,ATT", b"6e"), (b"MODE,IDLE", b"2b")):
+        assert b"%02x" % checksum(body) == hh and hh != hh.upper()
+        for digits in (hh, hh.upper()):
+            frames, dec = decode_all(b"$" + body + b"*" + digits + b"\r\n")
+            assert [(f.type, f.fields) for f in frames] == [("MODE", (body[5:].decode(),))]
+            assert dec.dropped_total == 0
+        wrong = b"%02x" % (checksum(body) ^ 0x01)  # the neighbouring letter: a real mismatch
+        frames, dec = decode_all(b"$" + body + b"*" + wrong + b"\n")
+        assert frames == [] and dec.dropped_checksum == 1
 
 
 def test_fields_split_including_empty_ones():
