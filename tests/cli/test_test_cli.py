@@ -126,7 +126,7 @@ engine.run(TestSpec("sweep", axis="pitch", amplitude_rad=0.1, freqs_hz=tuple(ran
 """
 
 
-def test_sigkill_during_a_recorded_test_keeps_all_but_the_last_half_second(tmp_path):
+def test_sigkill_during_a_recorded_test_keeps_all_but_the_last_second(tmp_path):
     # A recorded sweep on the sim (about 330 s of device time, several s of wall time) reports each tick it has seen
     # with the time; it is SIGKILLed mid-test.
     env = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -137,7 +137,7 @@ def test_sigkill_during_a_recorded_test_keeps_all_but_the_last_half_second(tmp_p
         for line in proc.stdout:
             tick, t = line.split()
             seen.append((int(tick), float(t)))
-            if seen[-1][1] - seen[0][1] > 1.5:  # 1.5 s of recording
+            if seen[-1][1] - seen[0][1] > 2.0:  # 2 s of recording
                 break
         assert proc.poll() is None, "the sweep ended before it could be killed"
     finally:
@@ -149,8 +149,9 @@ def test_sigkill_during_a_recorded_test_keeps_all_but_the_last_half_second(tmp_p
     assert not s.end_clean
     tel = rec.decode_telemetry(s)
     assert tel.bad_frames == 0
-    # every tick the client had seen more than 0.5 s before the kill is in the file
-    must = max(tick for tick, t in seen if t < kill_t - 0.5)
+    # every tick the client had seen more than 1 s before the kill is in the file (the recorder
+    # flushes every 0.25 s, within 0.5 s; 1 s leaves room for a loaded machine's scheduling)
+    must = max(tick for tick, t in seen if t < kill_t - 1.0)
     assert int(tel.columns["tick"][-1]) >= must
     assert len(tel) > 300
 

@@ -3,11 +3,13 @@
 import json
 import math
 import threading
+import time
 
 import pytest
 
 from app.cli import link_cmd
 from protocol.links import pipe_pair
+from protocol.types import Gain, GainKey
 from protocol.uart import FrameDecoder
 from protocol.uart import messages as m
 from protocol.uart.client import UartClient
@@ -70,11 +72,37 @@ def test_setpoint_si_conversion():
     assert link_cmd.setpoint_si("duty", ["100", "0", "-5"], rad=False) == ("DUTY", (100.0, 0.0, -5.0))
 
 
-def test_stop_and_flash(capsys):
-    assert run(capsys, "stop")[0] == 0
-    for action in ("save", "load", "defaults"):
-        code, out, _ = run(capsys, "gains", action)
-        assert code == 0 and action in out
+@pytest.fixture
+def one_gimbal(monkeypatch):
+    """Every command of the test talks to the same lock-step simulated gimbal, like a real
+    device that stays powered between commands (the default ``sim`` link is a new one each time)."""
+    from app.core.links import SimTransport, make_sim_device
+
+    device = make_sim_device(seed=1)
+    monkeypatch.setattr(link_cmd, "_open_client", lambda link, baud, **kw: UartClient(SimTransport(device)))
+    return device
+
+
+def test_stop_and_flash_change_the_device(capsys, one_gimbal):
+    fw = one_gimbal.firmware
+    key = GainKey("POS", "PITCH", "P")
+    factory = fw.get_gain(key)
+    assert run(capsys, "setpoint", "jpos", "10", "0", "0")[0] == 0
+    one_gimbal.advance_ticks(20)
+    assert fw.mode == "JPOS" and any(fw.motor_permille)
+    code, out, _ = run(capsys, "stop")
+    one_gimbal.advance_ticks(1)
+    assert code == 0 and fw.mode == "IDLE" and fw.motor_permille == [0, 0, 0]
+    assert run(capsys, "gains", "set", "pos", "pitch", "+", "20", "0", "0")[0] == 0
+    assert fw.get_gain(key) == Gain(20.0, 0.0, 0.0) and fw.nv.read() is None  # RAM only
+    code, out, _ = run(capsys, "gains", "save")
+    assert code == 0 and "save" in out and fw.nv.read()[key] == Gain(20.0, 0.0, 0.0)
+    assert run(capsys, "gains", "set", "pos", "pitch", "+", "25", "0", "0")[0] == 0
+    code, out, _ = run(capsys, "gains", "load")
+    assert code == 0 and "load" in out and fw.get_gain(key) == Gain(20.0, 0.0, 0.0)  # back from flash
+    code, out, _ = run(capsys, "gains", "defaults")
+    assert code == 0 and "defaults" in out and fw.get_gain(key) == factory != Gain(20.0, 0.0, 0.0)
+    assert fw.nv.read()[key] == Gain(20.0, 0.0, 0.0)  # defaults leave the flash alone
 
 
 def test_monitor_on_sim_stops_by_itself(capsys):
@@ -88,10 +116,8 @@ def test_monitor_on_sim_stops_by_itself(capsys):
     assert float(last[0].split("frames/s")[0].split()[-1]) > 0
 
 
-def silent_link(monkeypatch, close_after_s=None):
+def silent_link(monkeypatch):
     host, dev = pipe_pair()
-    if close_after_s is not None:
-        threading.Timer(close_after_s, dev.close).start()
     monkeypatch.setattr(link_cmd, "_open_client", lambda link, baud: UartClient(host, timeout_s=0.02))
     return dev
 
@@ -103,10 +129,28 @@ def test_timeout_is_one_line(capsys, monkeypatch):
 
 
 def test_monitor_reports_link_lost(capsys, monkeypatch):
-    dev = silent_link(monkeypatch, close_after_s=0.2)
-    # Sent once the monitor listens (a sample read before that would not be shown).
-    threading.Timer(0.08, dev.write, [m.encode_telemetry_t(7, (0.1, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0),
-                                                             (0, 0, 0))]).start()
+    host, dev = pipe_pair()
+    listening = threading.Event()
+
+    class Client(UartClient):
+        def add_listener(self, listener):
+            super().add_listener(listener)
+            listening.set()
+
+    client = Client(host, timeout_s=0.02)
+    monkeypatch.setattr(link_cmd, "_open_client", lambda link, baud: client)
+
+    def device():
+        # a sample sent before the monitor listens would not be shown: wait for it, not a timer
+        if not listening.wait(30):
+            return
+        dev.write(m.encode_telemetry_t(7, (0.1, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0)))
+        deadline = time.monotonic() + 30
+        while client.last_tick is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        dev.close()  # the cable is pulled once the sample is in
+
+    threading.Thread(target=device, daemon=True).start()
     code, out, err = run(capsys, "monitor", "--link", "uart:fake", "--refresh", "0.05", "--duration", "5")
     assert code == 2 and "link lost" in err
     assert "LINK LOST" in out and "tick 7" in out

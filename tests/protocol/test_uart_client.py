@@ -11,6 +11,7 @@ from protocol.types import Gain, GainKey, TelemetrySample
 from protocol.uart import FrameDecoder
 from protocol.uart import messages as m
 from protocol.uart.client import UartClient
+from tests.support.wait import wait_until
 
 KEY = GainKey("VEL", "PITCH", "P")
 
@@ -80,10 +81,12 @@ class FakeDevice:
         return m.encode_ack(frame.type)
 
 
-def make(**kw):
+def make(timeout_s=1.0, **kw):
+    """A client on a FakeDevice.  The reply timeout is 1 s, so a loaded machine never causes a
+    retry; the tests that want timeouts pass a short one against a device that never answers."""
     host, dev = pipe_pair()
     device = FakeDevice(dev, **kw)
-    client = UartClient(host, timeout_s=0.05)  # short: keeps the timeout tests fast
+    client = UartClient(host, timeout_s=timeout_s)
     return client, device
 
 
@@ -126,8 +129,8 @@ def test_listeners_run_on_reader_thread(pair):
     threads = set()
     client.add_listener(lambda e, p: threads.add(threading.current_thread().name))
     client.ping()
-    time.sleep(0.05)
-    assert threads and all(name.startswith("uart-reader") for name in threads)
+    assert wait_until(lambda: threads)
+    assert all(name.startswith("uart-reader") for name in threads)
 
 
 def test_nak_raises_and_unsupported():
@@ -164,7 +167,7 @@ def test_client_side_range_checks_send_nothing(pair):
 
 
 def test_dropped_replies_are_retried():
-    client, device = make(drop_replies=2)
+    client, device = make(timeout_s=0.25, drop_replies=2)
     try:
         assert client.ping().firmware_id == "fake-1"
         s = client.stats()
@@ -176,13 +179,13 @@ def test_dropped_replies_are_retried():
 
 
 def test_no_reply_times_out_after_three_retries():
-    client, device = make(silent=True)
+    client, device = make(timeout_s=0.05, silent=True)
     try:
         t0 = time.monotonic()
         with pytest.raises(ReplyTimeout, match="PING"):
             client.ping()
         assert time.monotonic() - t0 >= 4 * 0.05
-        time.sleep(0.03)
+        assert wait_until(lambda: len(device.received) >= 4)
         assert device.received == ["PING"] * 4
         s = client.stats()
         assert s["retries"] == 3 and s["timeouts"] == 4
@@ -192,7 +195,7 @@ def test_no_reply_times_out_after_three_retries():
 
 
 def test_cal_waits_longer_and_is_not_retried():
-    client, device = make(cal_delay_s=0.3)  # longer than the 50 ms command timeout of this client
+    client, device = make(timeout_s=0.05, cal_delay_s=0.3)  # longer than this client's command timeout
     try:
         client.calibrate()
         assert device.received == ["CAL"] and client.stats()["retries"] == 0
@@ -238,7 +241,7 @@ def _catch(errors, fn):
 
 
 def test_cal_silent_times_out_without_retry():
-    client, device = make(silent=True)
+    client, device = make(timeout_s=0.05, silent=True)
     try:
         import protocol.uart.client as cmod
 
@@ -249,7 +252,8 @@ def test_cal_silent_times_out_without_retry():
                 client.calibrate()
         finally:
             cmod.CAL_TIMEOUT_S = old
-        time.sleep(0.03)
+        assert wait_until(lambda: device.received)
+        time.sleep(0.2)  # a retry would have come by now (none may)
         assert device.received == ["CAL"]
     finally:
         device.stop_flag = True
@@ -287,12 +291,18 @@ def test_close_does_not_fire_link_lost(pair):
 
 
 def test_pending_command_fails_fast_when_link_dies():
-    client, device = make(silent=True)
-    threading.Timer(0.02, device.port.close).start()
+    client, device = make(timeout_s=2.0, silent=True)  # four unanswered tries would take 8 s
+
+    def pull_the_cable():
+        if wait_until(lambda: device.received):  # the PING is out and unanswered
+            device.port.close()
+
+    threading.Thread(target=pull_the_cable, daemon=True).start()
     t0 = time.monotonic()
     with pytest.raises(LinkLost):
         client.ping()
-    assert time.monotonic() - t0 < 0.15  # woken by the loss, not by four timeouts
+    assert time.monotonic() - t0 < 2.0  # woken by the loss, not even by one timeout
+    assert device.received == ["PING"]
     client.close()
 
 

@@ -114,6 +114,8 @@ class FakeClient(GimbalClient):
         self.trate_hz = 50
         self.dead = False
         self.hang = False          # commands time out (a device that stopped answering)
+        #: when set to an Event, every command waits for it (a device that answers when told)
+        self.gate: threading.Event | None = None
         self._tick = 0
         self._caps = caps
         self._lock = threading.Lock()
@@ -175,6 +177,8 @@ class FakeClient(GimbalClient):
             raise LinkLost("fake link is gone")
         if self.reply_delay_s:
             time.sleep(self.reply_delay_s)
+        if self.gate is not None and not self.gate.wait(30):
+            raise ReplyTimeout(f"{record[0]}: gate never opened")
         if self.hang:
             raise ReplyTimeout(f"{record[0]}: no reply")
         self.commands.append(record)

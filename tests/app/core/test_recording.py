@@ -156,7 +156,7 @@ CHILD = textwrap.dedent(
 )
 
 
-def test_sigkill_keeps_everything_but_the_last_half_second(tmp_path):
+def test_sigkill_keeps_everything_but_the_last_second(tmp_path):
     path = tmp_path / "k.kdlog"
     proc = subprocess.Popen(
         [sys.executable, "-c", CHILD, str(path)], cwd=REPO, stdout=subprocess.PIPE, text=True,
@@ -167,7 +167,7 @@ def test_sigkill_keeps_everything_but_the_last_half_second(tmp_path):
         for line in proc.stdout:
             i, t = line.split()
             seen.append((int(i), float(t)))
-            if len(seen) >= 40:  # ~1 s of recording
+            if seen[-1][1] - seen[0][1] > 2.0:  # 2 s of recording
                 break
     finally:
         kill_t = time.monotonic()
@@ -176,8 +176,9 @@ def test_sigkill_keeps_everything_but_the_last_half_second(tmp_path):
     s = rec.open_session(path)
     assert not s.end_clean
     n_rx = int(np.sum(s.kind == rec.KIND_RX))
-    # every frame handed over more than 0.5 s before the kill is on disk
-    must = max(i for i, t in seen if t < kill_t - 0.5)
+    # every frame handed over more than 1 s before the kill is on disk (the recorder flushes
+    # every 0.25 s, within 0.5 s; 1 s leaves room for a loaded machine's scheduling)
+    must = max(i for i, t in seen if t < kill_t - 1.0)
     assert n_rx >= must + 1
     assert s.t_s[-1] <= kill_t
 

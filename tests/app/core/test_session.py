@@ -95,16 +95,20 @@ def test_confirmed_is_the_value_the_device_reads_back_not_the_one_sent(events):
 
 
 def test_calls_never_block_the_caller_on_a_slow_device(events):
-    s, clients = make(events, reply_delay_s=0.05)
+    s, clients = make(events)
     try:
         s.connect()
-        t0 = time.monotonic()
+        assert s.wait_idle()
+        clients[0].gate = gate = threading.Event()  # the device answers nothing until the gate opens
         for _ in range(5):
             s.set_gain(KEY, Gain(20.0, 0.0))
         s.set_setpoint("JPOS", (0, 0, 0.1))
-        assert time.monotonic() - t0 < 0.05  # 13 client calls queued, none waited for
+        # here already: every call queued behind a device that has answered none of them
         assert s.gains.entry(KEY).state is GainState.PENDING
+        assert s.pending_commands() >= 1 and clients[0].mode == "IDLE"
+        gate.set()
         assert s.wait_idle(10.0)
+        assert s.gains.entry(KEY).state is GainState.CONFIRMED and clients[0].mode == "JPOS"
     finally:
         s.close()
 
@@ -203,7 +207,7 @@ def test_link_budget():
 def test_silent_device_counts_as_lost_and_is_reconnected(events):
     opener = FakeOpener()
     clients = opener.clients
-    s = Session("fake", opener=opener, backoff_s=(0.01,), silence_s=0.2)
+    s = Session("fake", opener=opener, backoff_s=(0.01,), silence_s=1.0)
     s.add_listener(lambda e, p: events.append((e, p)))
     try:
         s.connect()
@@ -211,8 +215,8 @@ def test_silent_device_counts_as_lost_and_is_reconnected(events):
         clients[0].hang = True  # no telemetry, no replies: the device hung
         assert wait_for(lambda: len(clients) == 2 and s.state == "connected")
         assert any(e == "error" and "silent" in p for e, p in events)
-        # a talking device is left alone
-        for _ in range(30):
+        # a talking device is left alone (gaps of 20 ms against a 1 s silence limit)
+        for _ in range(75):
             clients[1].emit_ticks(1)
             time.sleep(0.02)
         assert len(clients) == 2 and s.state == "connected"
