@@ -76,10 +76,10 @@ def test_setpoint_si_conversion():
 def one_gimbal(monkeypatch):
     """Every command of the test talks to the same lock-step simulated gimbal, like a real
     device that stays powered between commands (the default ``sim`` link is a new one each time)."""
-    from app.core.links import SimTransport, make_sim_device
+    from app.core.links.sim import make_sim_device, sim_transport
 
     device = make_sim_device(seed=1)
-    monkeypatch.setattr(link_cmd, "_open_client", lambda link, baud, **kw: UartClient(SimTransport(device)))
+    monkeypatch.setattr(link_cmd, "_open_client", lambda link, baud, **kw: UartClient(sim_transport(device)))
     return device
 
 
