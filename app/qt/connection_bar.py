@@ -167,7 +167,9 @@ class ConnectionBar(QWidget):
     def show_gimbal(self, info) -> None:
         """The gimbal's MAVLink ids from ``DeviceInfo``; hidden when it has none (UART)."""
         has_ids = info is not None and info.system_id is not None and info.component_id is not None
-        self.gimbal_label.setText(f"gimbal sysid {info.system_id} compid {info.component_id}" if has_ids else "")
+        signed = getattr(getattr(self.session, "client", None), "signed", False) is True  # MAVLink 2 signing
+        self.gimbal_label.setText((f"gimbal sysid {info.system_id} compid {info.component_id}"
+                                   + (" · signed" if signed else "")) if has_ids else "")
         self.gimbal_label.setVisible(has_ids)
         self._gimbal_sep.setVisible(has_ids)
 

@@ -109,3 +109,52 @@ def test_uart_and_mavlink_drive_the_same_gimbal(sim_process):
     finally:
         u.close()
         m.close()
+
+
+# -- MAVLink 2 signing from the command line (issue 13 item 9) ------------------------------------------
+SIGNING_KEY = bytes(range(100, 132))
+
+
+def test_sim_signing_key_and_link_signing_key(tmp_path, capsys):
+    import socket
+
+    from protocol.errors import ReplyTimeout
+    from tests.support.cli import run
+
+    key_file = tmp_path / "gimbal.key"
+    key_file.write_text(SIGNING_KEY.hex() + "\n")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "app", "sim", "--uart", "tcp:0", "--mavlink",
+                             f"udpin:127.0.0.1:{port}", "--signing-key", str(key_file)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().startswith("uart: ")
+        assert proc.stdout.readline().strip() == f"mavlink: udpin:127.0.0.1:{port}"
+        link = f"mavlink:udpout:127.0.0.1:{port}"
+        code, out, err = run(capsys, "ping", "--link", link, "--signing-key", str(key_file),
+                             "--log-dir", str(tmp_path))
+        assert code == 0, err
+        assert "gimbal: sysid 1 compid 154" in out
+        with pytest.raises(ReplyTimeout):  # without the key the gimbal does not answer
+            open_mavlink_client(f"udpout:127.0.0.1:{port}", discovery_timeout_s=1.5)
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    assert "warning" not in err  # loopback only: no network warning
+
+
+def test_signing_key_errors(tmp_path, capsys):
+    from tests.support.cli import run
+
+    bad = tmp_path / "bad.key"
+    bad.write_text("not a key")
+    code, _out, err = run(capsys, "ping", "--link", "mavlink:udpout:127.0.0.1:9", "--signing-key", str(bad))
+    assert code == 2 and "bad.key" in err and len(err.strip().splitlines()) == 1
+    code, _out, err = run(capsys, "ping", "--link", "sim", "--signing-key", str(bad))
+    assert code == 2 and "mavlink:" in err
+    proc = subprocess.run([sys.executable, "-m", "app", "sim", "--uart", "tcp:0", "--mavlink", "udpin:127.0.0.1:0",
+                           "--signing-key", str(tmp_path / "missing.key")], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and "missing.key" in proc.stderr and "Traceback" not in proc.stderr
