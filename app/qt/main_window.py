@@ -64,6 +64,9 @@ class MainWindow(QMainWindow):
         self._esc.activated.connect(self.stop)
 
         self.plot_panel = PlotPanel(session.store, redraw_ms=redraw_ms)
+        from app.qt.spectrum_view import attach_spectrum  # checkable live spectrum beside the time plots
+
+        attach_spectrum(self.plot_panel)
         top = QHBoxLayout()
         top.setContentsMargins(0, 0, 0, 0)
         top.addWidget(self.connection_bar, 1)

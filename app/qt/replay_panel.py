@@ -118,6 +118,9 @@ class ReplayPanel(QWidget):
         form.addRow("frequency", self.freq_spin)
         form.addRow(self.measure_button)
         form.addRow(self.result_label)
+        from app.qt.analyse_view import add_analyse_view  # "Analyse": step response + spectra of the span
+
+        add_analyse_view(self, form)
         layout.addWidget(box)
         layout.addStretch(1)
 
