@@ -6,22 +6,14 @@ import json
 
 import pytest
 
-from app.core.links import open_client
 from tests.support.cli import run
-from tests.support.random_setpoints import drive_random_jpos
+from tests.support.random_setpoints import record_random_session
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     """A 20 s lock-step session of random JPOS steps (seed 1)."""
-    folder = tmp_path_factory.mktemp("analyse-cli")
-    client = open_client("sim", seed=1, log_dir=folder)
-    try:
-        client.set_telemetry_rate(100)
-        drive_random_jpos(client, 20.0, seed=1)
-    finally:
-        client.close()
-    return client.recorder.path
+    return record_random_session(tmp_path_factory.mktemp("analyse-cli"), 20.0, seed=1)
 
 
 def test_json_holds_every_number_per_axis(session, capsys):

@@ -72,3 +72,19 @@ def drive_random_jvel(client, duration_s: float = 20.0, *, seed: int = 0,
             client.set_setpoint("JVEL", tuple(float(v) for v in rate))
             client.wait_ticks(min(20, hold - j))
         k += hold
+
+
+def record_random_session(folder, duration_s: float, *, seed: int, stable: bool = False):
+    """Record a lock-step sim session (``seed``) of :func:`drive_random_jpos` into ``folder``;
+    ``stable`` applies :func:`apply_stable_gains` first.  Returns the session path."""
+    from app.core.links import open_client
+
+    client = open_client("sim", seed=seed, log_dir=folder)
+    try:
+        if stable:
+            apply_stable_gains(client)
+        client.set_telemetry_rate(100)
+        drive_random_jpos(client, duration_s, seed=seed)
+    finally:
+        client.close()
+    return client.recorder.path

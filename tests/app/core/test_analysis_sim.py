@@ -18,22 +18,10 @@ import pytest
 from app.core.experiments import TestEngine, TestSpec
 from app.core.links import open_client
 from tests.support.cli import run
-from tests.support.random_setpoints import apply_stable_gains, drive_random_jpos
+from tests.support.random_setpoints import apply_stable_gains, record_random_session
 
 AXES = ("yaw", "roll", "pitch")
 SEED = 3
-
-
-def _session(folder, stable: bool) -> str:
-    client = open_client("sim", seed=SEED, log_dir=folder)
-    try:
-        if stable:
-            apply_stable_gains(client)
-        client.set_telemetry_rate(100)
-        drive_random_jpos(client, 60.0, seed=SEED)
-    finally:
-        client.close()
-    return str(client.recorder.path)
 
 
 def _step_tests(stable: bool, capsys, folder) -> dict[str, dict]:
@@ -61,7 +49,7 @@ def _step_tests(stable: bool, capsys, folder) -> dict[str, dict]:
 def case(request, tmp_path_factory):
     """(stable?, folder, session path): one 60 s random-setpoint session per gain set."""
     folder = tmp_path_factory.mktemp("analysis-sim")
-    return request.param, folder, _session(folder, request.param)
+    return request.param, folder, str(record_random_session(folder, 60.0, seed=SEED, stable=request.param))
 
 
 def _analyse(capsys, session: str, *extra) -> dict:

@@ -7,24 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from app.core.links import open_client
 from app.core.telemetry_store import TelemetryStore
 from protocol.types import ReferenceSample, TelemetrySample
-from tests.support.random_setpoints import drive_random_jpos
+from tests.support.random_setpoints import record_random_session
 
 pytestmark = pytest.mark.gui
 
 
 @pytest.fixture(scope="module")
 def session_path(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("qt-analysis")
-    client = open_client("sim", seed=2, log_dir=folder)
-    try:
-        client.set_telemetry_rate(100)
-        drive_random_jpos(client, 20.0, seed=2)
-    finally:
-        client.close()
-    return client.recorder.path
+    return record_random_session(tmp_path_factory.mktemp("qt-analysis"), 20.0, seed=2)
 
 
 def test_replay_panel_analyse_shows_step_response_and_spectra_of_the_span(session_path, qtbot):
