@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from protocol.types import AXES, DEFAULT_JOINT_LIMITS_RAD, ReferenceSample, StatusSample, TelemetrySample
+from protocol.types import AXES, ReferenceSample, StatusSample, TelemetrySample
 
 
 class DeviceAdapter:
@@ -74,10 +74,7 @@ class DeviceAdapter:
                             fw.tx_drop & 0xFFFFFFFF)
 
     def joint_limits_rad(self) -> dict[str, tuple[float, float]]:
-        limits = getattr(self.fw, "limits_rad", None)
-        if limits is None:
-            return dict(DEFAULT_JOINT_LIMITS_RAD)
-        return {axis: tuple(lim) for axis, lim in zip(AXES, limits, strict=True)}
+        return {axis: tuple(lim) for axis, lim in zip(AXES, self.fw.limits_rad, strict=True)}
 
     def firmware_id(self) -> str:
-        return str(getattr(self.fw, "firmware_id", "kardan-sim"))
+        return str(self.fw.firmware_id)

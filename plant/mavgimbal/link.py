@@ -66,7 +66,7 @@ class PeerLink:
     def __init__(self, transport, system_id: int, component_id: int, *, signing_key: bytes | None = None,
                  tick=lambda: 0) -> None:
         self.transport = transport
-        self.datagrams = bool(getattr(transport, "datagrams", False))
+        self.datagrams = bool(transport.datagrams)  # ByteTransport / DatagramTransport contract
         self.signed = signing_key is not None
         self._tick = tick
         self.tx = codec.new_mavlink(system_id, component_id)
@@ -79,7 +79,7 @@ class PeerLink:
         self.peers: dict[tuple, Peer] = {}
         self._owners: dict[tuple[int, int], Peer] = {}  # controller ids -> the peer they came from
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
-        dest = getattr(transport, "destination", None) if self.datagrams else LINE
+        dest = transport.destination if self.datagrams else LINE
         if dest is not None:
             self.peers[dest] = Peer(dest, self._new_parser(), tick(), configured=True)
         # counters

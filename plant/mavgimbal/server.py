@@ -78,9 +78,9 @@ class MavlinkGimbalServer:
     system_id, component_id
         Our MAVLink address (component 154 = MAV_COMP_ID_GIMBAL).
     transport
-        Optional ready byte transport (``write(bytes)``, ``read(timeout_s)``, ``close()``;
-        with ``datagrams = True`` also ``read_datagrams`` / ``send_to``) instead of
-        ``conn_str``; used by tests.
+        Optional ready transport instead of ``conn_str`` (a
+        :class:`protocol.mavlink.transport.ByteTransport`, or a ``DatagramTransport`` whose
+        peers are told apart by address); used by tests.
     signing_key
         32-byte MAVLink 2 signing secret: sign every frame, drop unsigned or badly signed ones.
     """

@@ -96,6 +96,8 @@ class MavlinkClient(ClientReceiver, GimbalClient):
         #: give gimbal-manager control back on close (set by open_mavlink_client)
         self.release_on_close = False
         self._init_receiver(transport, signing_key)
+        self._device_information = None   # GIMBAL_DEVICE_INFORMATION, once read
+        self._manager_information = None  # GIMBAL_MANAGER_INFORMATION (None for a plain device)
         self._reader.start()
 
     def _require_target(self) -> tuple[int, int]:
@@ -231,7 +233,7 @@ class MavlinkClient(ClientReceiver, GimbalClient):
         self._on_manager_status(msg)
 
     def _device_id(self) -> int:
-        info = getattr(self, "_manager_information", None)
+        info = self._manager_information
         return int(info.gimbal_device_id) if info is not None else 0
 
     # -- GimbalClient commands ------------------------------------------------------------------------
@@ -388,7 +390,7 @@ class MavlinkClient(ClientReceiver, GimbalClient):
         axis = axis.upper()
         if axis not in AXES:
             raise ValueError(f"unknown axis {axis!r}")
-        info = getattr(self, "_device_information", None)
+        info = self._device_information
         if info is None:
             info = self._device_information = self.request_message("GIMBAL_DEVICE_INFORMATION", 283)
         name = axis.lower()

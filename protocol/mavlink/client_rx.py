@@ -17,6 +17,7 @@ from protocol.errors import LinkError, LinkLost, ReplyTimeout
 from protocol.mavlink import codec, params
 from protocol.mavlink.codec import mav2
 from protocol.mavlink.signing import setup_signing
+from protocol.mavlink.transport import MavTransport
 from protocol.types import MODES, DeviceInfo, Gain, ReferenceSample, StatusSample, TelemetrySample
 
 log = logging.getLogger(__name__)
@@ -30,6 +31,8 @@ class ClientReceiver:
 
     def _init_receiver(self, transport, signing_key: bytes | None) -> None:
         self._transport = transport
+        # per-address parsers on Kardan's own UDP transport; any other carrier is one stream
+        self._datagrams = isinstance(transport, MavTransport) and transport.datagrams
         self._tx = codec.new_mavlink(self.system_id, self.component_id)
         self._decoder = codec.new_mavlink(0, 0)
         self.signed = signing_key is not None
@@ -71,7 +74,7 @@ class ClientReceiver:
         return parser
 
     def _receive(self, timeout_s: float) -> list[tuple[codec.MavParser, bytes]]:
-        if getattr(self._transport, "datagrams", False):
+        if self._datagrams:
             return [(self._parser_for(addr), data) for data, addr in self._transport.read_datagrams(timeout_s)]
         data = self._transport.read(timeout_s)
         return [(self._parser, data)] if data else []

@@ -22,6 +22,7 @@ import select
 import socket
 import threading
 import time
+from typing import Protocol
 
 from protocol.errors import LinkError, LinkLost
 
@@ -33,6 +34,30 @@ _UDP_MAX = 65535
 _SOFT_ERRORS = (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED)
 
 Address = tuple[str, int]
+
+
+class ByteTransport(Protocol):
+    """What a MAVLink end needs from a carrier of bytes (serial, TCP, a test double)."""
+
+    #: False: a byte stream with one peer; True: a :class:`DatagramTransport`
+    datagrams: bool
+
+    def write(self, data: bytes) -> None: ...
+
+    def read(self, timeout_s: float) -> bytes: ...
+
+    def close(self) -> None: ...
+
+
+class DatagramTransport(ByteTransport, Protocol):
+    """A UDP carrier: whole datagrams with their source address (``datagrams`` is True)."""
+
+    #: the configured peer (the ``udpout`` destination), or None for a listening end
+    destination: Address | None
+
+    def read_datagrams(self, timeout_s: float) -> list[tuple[bytes, Address]]: ...
+
+    def send_to(self, data: bytes, addr: Address) -> None: ...
 
 
 class MavTransport:

@@ -60,6 +60,8 @@ def test_two_gimbals_on_one_link_pick_by_system_id(live_gimbal, udp_port):
 class _FdTransport:
     """The far end of a pty as a client transport (what a USB-serial adapter would be)."""
 
+    datagrams = False
+
     def __init__(self, fd: int) -> None:
         self.fd = fd
         self.closed = False

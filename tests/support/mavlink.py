@@ -17,6 +17,8 @@ def free_udp_port() -> int:
 class CaptureTransport:
     """A byte transport for the server that records what it sends; nothing arrives by itself."""
 
+    datagrams = False  # one byte stream (protocol.mavlink.transport.ByteTransport)
+
     def __init__(self) -> None:
         self.sent: list[bytes] = []
         self._closed = threading.Event()
