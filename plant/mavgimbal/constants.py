@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from protocol.mavlink.codec import mav2
+from protocol.types import TICK_HZ
 
 # pymavlink 2.4.50 lacks MAV_RESULT_NOT_IN_CONTROL, so a sender that is not in control gets
 # DENIED plus a STATUSTEXT saying why.
@@ -67,7 +68,8 @@ MANUAL_RATE_RAD_S = 1.0                         # full stick of GIMBAL_MANAGER_S
 MAX_PER_TICK = 200                              # messages handled in one tick at most (20 k/s)
 MAX_INBOX = 5000                                # messages queued for the next ticks at most
 FOLLOW_UPDATE_RAD = 2e-4                        # re-issue a yaw-follow ATT setpoint past this change
-PEER_TIMEOUT_TICKS = 500                        # a UDP peer silent for 5 s (device time) is forgotten
+PEER_TIMEOUT_S = 5.0                            # a UDP peer silent this long (device time) is forgotten
+PEER_TIMEOUT_TICKS = round(PEER_TIMEOUT_S * TICK_HZ)
 MAX_PEERS = 64                                  # UDP peers remembered at once; more are not heard
 
 

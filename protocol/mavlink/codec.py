@@ -33,6 +33,8 @@ os.environ["MAVLINK20"] = "1"
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2  # noqa: E402
 
+from protocol.types import TICK_S  # noqa: E402
+
 MAV_COMP_ID_GIMBAL = 154
 #: ``gimbal_device_id`` we use: manager and device are one component (spec 3.4 item 5).
 GIMBAL_DEVICE_ID = 1
@@ -65,7 +67,7 @@ TLM_FIELDS: tuple[str, ...] = (
 )
 #: layout of KDN_STS ``data``: mode index into protocol.types.MODES, motors 0/1, vbat V, counters.
 STATUS_FIELDS: tuple[str, ...] = ("mode", "motors_on", "vbat_v", "rx_bad", "tx_drop")
-TICK_US = 10_000  # one 100 Hz control tick in microseconds
+TICK_US = round(TICK_S * 1_000_000)  # one 100 Hz control tick in microseconds
 
 NAN = float("nan")
 

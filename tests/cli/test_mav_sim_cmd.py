@@ -158,3 +158,37 @@ def test_signing_key_errors(tmp_path, capsys):
                            "--signing-key", str(tmp_path / "missing.key")], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 2 and "missing.key" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_sim_warns_when_listening_on_the_network_without_a_key(monkeypatch, capsys):
+    """``udpin:0.0.0.0`` without ``--signing-key`` says so on stderr (no socket is opened here)."""
+    import argparse
+
+    import plant.mavlink_device
+    from app.cli import sim_cmd
+
+    class NoSocket:
+        kind, name = "mavlink", "-"
+
+        def __init__(self, device, conn, signing_key=None) -> None:
+            self.signing_key = signing_key
+
+        def start(self) -> None:
+            pass
+
+        def close(self) -> None:
+            pass
+
+    monkeypatch.setattr(plant.mavlink_device, "MavlinkGimbalServer", NoSocket)
+    from plant.device import SimulatedGimbal
+
+    device = SimulatedGimbal(seed=0)
+    for conn, warned in (("udpin:0.0.0.0:14560", True), ("udpin:127.0.0.1:14560", False)):
+        args = argparse.Namespace(uart="tcp:0", mavlink=[conn], signing_key=None)
+        links = sim_cmd.attach_links(args, device)
+        for link in links:
+            link.start()
+        for link in links:
+            link.close()
+        err = capsys.readouterr().err
+        assert ("open to anyone" in err or "without --signing-key" in err) is warned, err
