@@ -15,6 +15,13 @@ def add_signing_arg(parser) -> None:
     parser.add_argument("--signing-key", metavar="FILE", default=None, help=SIGNING_HELP)
 
 
+def _speaks_mavlink(link: str) -> bool:
+    from app.core.links import traits_of
+
+    traits = traits_of(link)
+    return traits is not None and traits.mavlink_ids
+
+
 def signing_key_of(args, *, link: str | None = None) -> bytes | None:
     """The key ``--signing-key`` names, or None; CliError for a bad file or a non-MAVLink link."""
     from protocol.mavlink.signing import load_signing_key
@@ -23,7 +30,7 @@ def signing_key_of(args, *, link: str | None = None) -> bytes | None:
     if not path:
         return None
     link = link if link is not None else getattr(args, "link", None)
-    if link is not None and not str(link).strip().lower().startswith("mavlink:"):
+    if link is not None and not _speaks_mavlink(link):
         raise CliError(f"--signing-key is for mavlink: links, not {link!r}")
     try:
         return load_signing_key(path)

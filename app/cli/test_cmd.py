@@ -24,6 +24,7 @@ import re
 import sys
 
 from app.cli import CliError
+from app.cli.link_cmd import parse_link_arg
 
 
 def register(sub) -> None:
@@ -201,7 +202,7 @@ def _open(args):
     if own:
         try:
             recorder = start_recording(client, link=link, log_dir=args.log_dir,
-                                       meta={"seed": args.seed} if link == "sim" else None)
+                                       meta={"seed": args.seed} if parse_link_arg(link).traits.simulator else None)
         except BaseException:
             client.close()
             raise
@@ -212,7 +213,7 @@ def _execute(args, specs, *, title: str | None, file_meta: dict | None = None) -
     from app.core.jobs import JobLane
     from app.core.testrun import start_test_run
 
-    if str(args.link or "").lower().startswith("replay:"):
+    if parse_link_arg(args.link or "sim").traits.replay:
         raise CliError("a recording cannot run tests; measure it again with `kardan replay FILE --headless --analyse`")
     if not 1 <= args.trate <= 100:
         raise CliError(f"--trate must be 1..100 Hz, got {args.trate}")

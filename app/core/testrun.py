@@ -57,7 +57,7 @@ def run_tests(client, specs: list[TestSpec], *, link: str, recorder=None, log_di
     own = recorder is None
     if own:
         recorder = start_recording(client, link=link, log_dir=log_dir,
-                                   meta={"seed": seed} if seed is not None and link == "sim" else None)
+                                   meta={"seed": seed} if seed is not None and _on_simulator(link) else None)
     if job is not None:
         job.recorders.append(recorder)
         if own:
@@ -107,6 +107,13 @@ def write_outputs(results: list[TestResult], session: Path, *, link: str, title:
         doc["notes"] = list(notes)
     metrics_path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return RunOutcome(results, doc, session, metrics_path, pngs, list(notes or []), cancelled)
+
+
+def _on_simulator(link: str) -> bool:
+    from app.core.links import traits_of
+
+    traits = traits_of(link)
+    return traits is not None and traits.simulator
 
 
 def start_test_run(lane, specs: list[TestSpec], *, link: str, on_done=None, on_progress=None, **kwargs):
