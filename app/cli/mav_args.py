@@ -16,10 +16,11 @@ def add_signing_arg(parser) -> None:
 
 
 def _speaks_mavlink(link: str) -> bool:
-    from app.core.links import traits_of
+    """The link's scheme speaks MAVLink (its target is checked where the link is opened)."""
+    from app.core.links import SCHEMES
 
-    traits = traits_of(link)
-    return traits is not None and traits.mavlink_ids
+    scheme = SCHEMES.get(str(link).partition(":")[0].strip().lower())
+    return scheme is not None and scheme.traits.mavlink_ids
 
 
 def signing_key_of(args, *, link: str | None = None) -> bytes | None:
