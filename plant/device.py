@@ -9,8 +9,9 @@ One control tick (10 ms of device time) is, in this order:
    commands are answered in order, as many as the receive policy allows (below); replies go
    into the transmit buffer and are never dropped;
 4. sensors are sampled and the firmware ticks; its duty goes to the motors;
-5. telemetry due this tick is queued: ``$T``+``$R`` as one pair, ``$S`` once a second.  A
-   sentence that does not fit into the free space of the 512-byte transmit buffer is
+5. telemetry due this tick is queued: ``$T``+``$R`` as one pair, then (simulator extension,
+   ``truth_enabled``) ``$TRUTH`` with the true state of the same tick, ``$S`` once a second.
+   A sentence that does not fit into the free space of the 512-byte transmit buffer is
    dropped whole and counted in ``tx_drop`` (the control loop never waits on the link);
 6. the UART drains ``baud / 10 * 0.01`` bytes from the buffer (8N1: 921.6 B per tick at
    921600 baud, 115.2 at 115200) into what ``uart_read()`` returns;
@@ -39,6 +40,7 @@ from plant.firmware import Firmware, NvStore
 from plant.fw_uart import FirmwareUart
 from protocol.types import TICK_HZ, TICK_S
 from protocol.uart.framing import FrameDecoder
+from protocol.uart.messages import encode_truth
 
 #: the firmware's UART transmit ring buffer (bytes): room for two $T/$R pairs and replies
 TX_BUFFER_BYTES = 512
@@ -76,11 +78,16 @@ class SimulatedGimbal:
         An existing simulator object (tests); built from ``params`` when None.
     tick0
         Initial 32-bit tick counter value.
+    truth
+        Send the simulator-only ``$TRUTH`` sentence (the true joint angles and rates, camera
+        and base attitude) with each telemetry sample; ``$SIM,TRUTH,0|1`` switches it at run
+        time (attribute ``truth_enabled``).  A real device never sends it.
     """
 
     def __init__(self, params=None, *, seed: int = 0, baud: int = 921600, physics_dt_s: float = 1e-3,
                  fixed_point: bool = False, nv_path: str | Path | None = None, noise_scale: float = 1.0,
-                 simulator=None, tick0: int = 0, tx_buffer_bytes: int = TX_BUFFER_BYTES) -> None:
+                 simulator=None, tick0: int = 0, tx_buffer_bytes: int = TX_BUFFER_BYTES,
+                 truth: bool = True) -> None:
         if simulator is None:
             from plant.params import load_params
             from plant.simulator import Simulator
@@ -120,6 +127,8 @@ class SimulatedGimbal:
         self._base_amp: dict[str, float] = {}
         self._before: list[TickHook] = []
         self._after: list[TickHook] = []
+        #: send ``$TRUTH`` with each telemetry sample (simulator extension)
+        self.truth_enabled = bool(truth)
         #: control ticks run since power-up (not wrapped)
         self.ticks = 0
         self.bytes_sent = 0
@@ -232,6 +241,8 @@ class SimulatedGimbal:
                         txq.append(r)
                         self._tx_bytes += len(t) + len(r)
                         room -= len(t) + len(r)
+                        if self.truth_enabled:
+                            room -= self._queue_truth(room)
                     else:
                         fw.tx_drop += 2
                 if fw.tick_count % TICK_HZ == 0:
@@ -246,6 +257,17 @@ class SimulatedGimbal:
                     for hook in self._after:
                         hook(self)
         return fw.tick_count
+
+    def _queue_truth(self, room: int) -> int:
+        """Queue ``$TRUTH`` of this tick if it fits in ``room``; return the bytes queued."""
+        sim = self.sim
+        camera, base = sim.true_attitudes_rad()
+        frame = encode_truth(self.firmware.tick_count, sim.theta_rad.tolist(), sim.omega_rad_s.tolist(), camera, base)
+        if len(frame) > room:
+            self.firmware.tx_drop += 1
+            return 0
+        self._queue(frame)
+        return len(frame)
 
     def _queue(self, frame: bytes) -> None:
         self._txq.append(frame)

@@ -57,7 +57,7 @@ class FirmwareUart:
             msg.Ping: self._ping, msg.Mode: self._mode, msg.Setpoint: self._setpoint, msg.GainSet: self._gain,
             msg.GainQuery: self._gain_query, msg.LimQuery: self._lim_query, msg.TRate: self._trate,
             msg.Cal: self._cal, msg.Save: self._save, msg.Load: self._load, msg.Defaults: self._defaults,
-            msg.Stop: self._stop, msg.SimBase: self._sim_base,
+            msg.Stop: self._stop, msg.SimBase: self._sim_base, msg.SimTruth: self._sim_truth,
         }
 
     # -- commands ---------------------------------------------------------------------------
@@ -127,6 +127,10 @@ class FirmwareUart:
 
     def _sim_base(self, c: msg.SimBase) -> bytes:
         self.fw.sim_base(c.axis, c.amplitude_rad, c.freq_hz)
+        return msg.encode_ack(c.TYPE)
+
+    def _sim_truth(self, c: msg.SimTruth) -> bytes:
+        self.fw.sim.truth_enabled = c.enabled  # checked above: a simulator is there
         return msg.encode_ack(c.TYPE)
 
     # -- telemetry --------------------------------------------------------------------------

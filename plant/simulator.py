@@ -293,6 +293,11 @@ class Simulator:
         """Platform attitude (yaw, roll, pitch) w.r.t. ground."""
         return self._true()[9:12].copy()
 
+    def true_attitudes_rad(self) -> tuple[list[float], list[float]]:
+        """(camera attitude, base attitude), each (yaw, roll, pitch) w.r.t. ground, from one evaluation."""
+        t = self._true().tolist()
+        return t[6:9], t[9:12]
+
     def gravity_base(self) -> np.ndarray:
         """Gravity acceleration in frame 0 now."""
         return np.array(fm.base_motion(self._S, self._S[fm.S_T])[9:12])

@@ -10,6 +10,8 @@ Events delivered to listeners, as ``(event_name, payload)``:
 ``telemetry``      :class:`protocol.types.TelemetrySample`
 ``reference``      :class:`protocol.types.ReferenceSample`
 ``status``         :class:`protocol.types.StatusSample`
+``truth``          :class:`protocol.types.TruthSample` (simulator only: the true state of a
+                   telemetry tick; a real device never sends it)
 ``raw``            ``(direction, data: bytes, t_mono_s: float)``; direction ``"rx"``/``"tx"``,
                    one whole frame each (for the recorder)
 ``bad_frame``      ``reason: str`` (a dropped frame on receive)

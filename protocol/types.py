@@ -144,6 +144,21 @@ class StatusSample:
 
 
 @dataclass(frozen=True)
+class TruthSample:
+    """Simulator only: the true state behind one telemetry sample (UART ``$TRUTH``, same tick).
+
+    What the sensors and the estimator try to measure, straight from the simulated plant; a
+    real device never sends it.  Attitudes are (yaw, roll, pitch) of the Z-X-Y convention.
+    """
+
+    tick: int
+    theta_rad: Vec3              # true joint angles (no encoder quantisation or filter)
+    omega_rad_s: Vec3            # true joint rates
+    camera_attitude_rad: Vec3    # true camera (body 3) attitude w.r.t. ground
+    base_attitude_rad: Vec3      # true base (body 0) attitude w.r.t. ground
+
+
+@dataclass(frozen=True)
 class DeviceInfo:
     """What ``$PING`` (or MAVLink discovery) tells about the device."""
 

@@ -54,6 +54,9 @@ def register(sub) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="device seconds per wall-clock second (default 1)")
     p.add_argument("--fixed-point", action="store_true", help="run the controller arithmetic in IQ24")
     p.add_argument("--nv", metavar="FILE", help="file holding the simulated flash ($SAVE / $LOAD)")
+    p.add_argument("--no-truth", dest="truth", action="store_false",
+                   help="do not send the simulator-only $TRUTH sentence with each telemetry sample "
+                        "(docs/protocol-uart.md); the host can also send $SIM,TRUTH,0")
     p.add_argument("--mavlink", metavar="CONN", action="append", default=[],
                    help="also serve the gimbal over MAVLink 2 on a pymavlink connection string, e.g. "
                         "udpin:127.0.0.1:14560 or udpout:127.0.0.1:14550 (repeatable; docs/mavlink.md)")
@@ -308,6 +311,7 @@ def cmd_sim(args) -> int:
             raise CliError(f"bad --nv {args.nv}: {exc}") from None
     device = make_sim_device(baud=args.baud, seed=args.seed, params_path=args.params,
                              fixed_point=args.fixed_point, nv_path=args.nv)
+    device.truth_enabled = args.truth
     links = attach_links(args, device)
     stop = threading.Event()
 

@@ -39,6 +39,7 @@ Lock-step handshake (``wait_ticks`` on an in-process simulator)
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import threading
@@ -59,6 +60,7 @@ from protocol.types import (
     ReferenceSample,
     StatusSample,
     TelemetrySample,
+    TruthSample,
     sim_base_in_range,
 )
 from protocol.uart import messages as msg
@@ -275,6 +277,11 @@ class UartClient(GimbalClient):
                                        message.tx_drop)
             self.last_status = message
             self._emit("status", message)
+        elif kind is TruthSample:  # simulator extension: the true state of a telemetry tick
+            tick = self._set_tick(message.tick)
+            if tick != message.tick:
+                message = dataclasses.replace(message, tick=tick)
+            self._emit("truth", message)
         else:
             if kind is msg.GainReply:
                 self._emit("gain", (message.key, message.gain))
@@ -408,6 +415,10 @@ class UartClient(GimbalClient):
         axis = _axis(axis)
         reply = self._request(msg.LimQuery(axis), lambda m: isinstance(m, msg.LimReply) and m.axis == axis)
         return (reply.min_rad, reply.max_rad)
+
+    def sim_truth(self, enabled: bool) -> None:
+        """Simulator only: the ``$TRUTH`` sentence (``truth`` events) with each sample, or not."""
+        self._ack(msg.SimTruth(bool(enabled)))
 
     def sim_base(self, axis: str, amplitude_rad: float, freq_hz: float) -> None:
         axis = _axis(axis)

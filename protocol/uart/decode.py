@@ -22,6 +22,10 @@ the wrong number of fields are dropped and counted, as the live ``FrameDecoder``
 path itself: :class:`protocol.uart.framing.FrameDecoder` and
 :func:`protocol.uart.messages.decode_status`, so it is parsed in one place.
 
+The simulator's ``$TRUTH`` sentence (docs/protocol-uart.md, a simulator extension) is joined
+by tick like ``$R``: ``truth[:, 0:12]`` holds the true joint angles, joint rates, camera
+attitude and base attitude (NaN where a sample has none, as on every real device).
+
 An integer sentence is one :class:`IntSentence` (type and the divisor of each value
 field); :data:`TELEMETRY_TYPES` lists the types that are telemetry rather than replies.
 """
@@ -63,8 +67,14 @@ _PER_RAD_S = float(round(1 / RATE_LSB_RAD_S))
 T_SENTENCE = IntSentence(b"T", (_PER_RAD,) * 3 + (_PER_RAD_S,) * 6 + (_PER_RAD,) * 3 + (1.0,) * 3)
 #: ``$R``: theta_ref (rad), omega_ref (rad/s)
 R_SENTENCE = IntSentence(b"R", (_PER_RAD,) * 3 + (_PER_RAD_S,) * 3)
+#: ``$TRUTH`` (simulator only): true theta (rad), omega (rad/s), camera and base attitude (rad)
+TRUTH_SENTENCE = IntSentence(b"TRUTH", (_PER_RAD,) * 3 + (_PER_RAD_S,) * 3 + (_PER_RAD,) * 6)
+#: the columns of ``DecodedFrames.truth``, in :class:`protocol.types.TruthSample` order
+TRUTH_COLUMNS: tuple[str, ...] = tuple(
+    f"{name}_{axis}" for name in ("true_theta_rad", "true_omega_rad_s", "true_camera_attitude_rad",
+                                  "true_base_attitude_rad") for axis in ("yaw", "roll", "pitch"))
 #: frame types that are telemetry (the rest are replies, kept as events)
-TELEMETRY_TYPES: tuple[bytes, ...] = (b"T", b"R", b"S")
+TELEMETRY_TYPES: tuple[bytes, ...] = (b"T", b"R", b"S", b"TRUTH")
 N_VALUES = len(T_SENTENCE.divisors) + len(R_SENTENCE.divisors)  # 21
 #: longest integer field accepted (int64 holds 18 digits whatever their value)
 MAX_INT_DIGITS = 18
@@ -111,6 +121,8 @@ class DecodedFrames:
     status: list[tuple[float, int, str, bool, float, int, int]] = field(default_factory=list)
     #: (t, tick, mode, motors_on, vbat_v, rx_bad, tx_drop)
     bad_frames: int = 0
+    #: (n, 12) float64: the ``$TRUTH`` of each row (:data:`TRUTH_COLUMNS`), NaN where none
+    truth: np.ndarray = field(default_factory=lambda: np.zeros((0, len(TRUTH_SENTENCE.divisors))))
 
 
 _HEXVAL = np.full(256, -1, np.int16)
@@ -258,21 +270,24 @@ def decode_frames(index: FrameIndex) -> DecodedFrames:
     dropped.
     """
     t_idx = frames_of_type(index, T_SENTENCE.type)
-    r_idx = frames_of_type(index, R_SENTENCE.type)
     t_keep, t_vals = decode_int_sentence(index, T_SENTENCE, t_idx)
-    r_keep, r_vals = decode_int_sentence(index, R_SENTENCE, r_idx)
     tick = unwrap_ticks(t_vals[:, 0])
     values = np.full((tick.size, N_VALUES), np.nan)
     values[:, :15] = t_vals[:, 1:] / np.array(T_SENTENCE.divisors)
-    rows, hit = join_by_tick(tick, t_keep, r_keep, r_vals[:, 0])
-    values[rows, 15:] = r_vals[hit, 1:] / np.array(R_SENTENCE.divisors)
+    bad = t_idx.size - t_keep.size
+    truth = np.full((tick.size, len(TRUTH_SENTENCE.divisors)), np.nan)
+    for sentence, out in ((R_SENTENCE, values[:, 15:]), (TRUTH_SENTENCE, truth)):
+        idx = frames_of_type(index, sentence.type)
+        keep, vals = decode_int_sentence(index, sentence, idx)
+        rows, hit = join_by_tick(tick, t_keep, keep, vals[:, 0])
+        out[rows] = vals[hit, 1:] / np.array(sentence.divisors)
+        bad += idx.size - keep.size
     status, bad_status = decode_status_frames(index)
-    bad = (t_idx.size - t_keep.size) + (r_idx.size - r_keep.size) + bad_status
-    return DecodedFrames(tick, index.t_s[t_keep], values, t_keep, status, bad)
+    return DecodedFrames(tick, index.t_s[t_keep], values, t_keep, status, bad + bad_status, truth)
 
 
 __all__ = [
-    "MAX_INT_DIGITS", "N_VALUES", "R_SENTENCE", "TELEMETRY_TYPES", "T_SENTENCE",
+    "MAX_INT_DIGITS", "N_VALUES", "R_SENTENCE", "TELEMETRY_TYPES", "TRUTH_COLUMNS", "TRUTH_SENTENCE", "T_SENTENCE",
     "DecodedFrames", "FrameIndex", "IntSentence",
     "decode_frames", "decode_int_sentence", "decode_status_frames", "frames_of_type", "join_by_tick",
     "telemetry_mask", "unwrap_ticks",

@@ -19,6 +19,7 @@ Grammar (``../shared/protocol/uart-v1.md``; readings chosen in ``docs/protocol-u
     $CAL                                         $ACK,CAL       after ~1 s; host waits 2 s
     $SAVE | $LOAD | $DEFAULTS | $STOP            $ACK,<TYPE>
     $SIM,BASE,<axis>,<amp_rad>,<freq_hz>         $ACK,SIM       simulator only
+    $SIM,TRUTH,<0|1>                             $ACK,SIM       simulator only: $TRUTH off/on
     any command                                  $NAK,<TYPE>,<UNKNOWN|FIELDS|RANGE|MODE|BUSY|UNSUPPORTED>
     axis = YAW | ROLL | PITCH; vectors are (yaw, roll, pitch)
 
@@ -26,6 +27,8 @@ Grammar (``../shared/protocol/uart-v1.md``; readings chosen in ``docs/protocol-u
     $T,<tick>,th1,th2,th3,om1,om2,om3,gy_yaw,gy_roll,gy_pitch,at_yaw,at_roll,at_pitch,u1,u2,u3
     $R,<tick>,thr1,thr2,thr3,omr1,omr2,omr3
     $S,<tick>,<mode>,<motors 0|1>,<vbat_mV>,<rx_bad>,<tx_drop>
+    $TRUTH,<tick>,th1,th2,th3,om1,om2,om3,cam_yaw,cam_roll,cam_pitch,base_yaw,base_roll,base_pitch
+                                                 simulator only: the true state, with each $T
 
 Example: ``$PING*10\\r\\n`` ; ``$ACK,MODE*..``; ``$NAK,GAIN,RANGE*..``.
 
@@ -60,6 +63,7 @@ from protocol.types import (
     ReferenceSample,
     StatusSample,
     TelemetrySample,
+    TruthSample,
     Vec3,
     sim_base_in_range,
 )
@@ -204,10 +208,23 @@ class SimBase(Command):
         return ("BASE", self.axis, format_number(self.amplitude_rad), format_number(self.freq_hz))
 
 
+@dataclass(frozen=True)
+class SimTruth(Command):
+    """Simulator only: send the ``$TRUTH`` sentence with each telemetry sample (or stop)."""
+
+    TYPE: ClassVar[str] = "SIM"
+    enabled: bool
+
+    def fields(self) -> tuple[str, ...]:
+        return ("TRUTH", "1" if self.enabled else "0")
+
+
+#: the command class of each TYPE (``SIM`` also stands for :class:`SimTruth`, by its sub-command)
 COMMAND_TYPES: dict[str, type[Command]] = {
     c.TYPE: c for c in (Ping, Mode, Setpoint, GainSet, GainQuery, LimQuery, TRate, Cal, Save, Load, Defaults,
                         Stop, SimBase)
 }
+
 
 
 # -- device -> host replies ------------------------------------------------------------------
@@ -267,7 +284,7 @@ class LimReply:
 
 
 Reply = Pong | Ack | Nak | GainReply | LimReply
-DeviceMessage = Reply | TelemetrySample | ReferenceSample | StatusSample
+DeviceMessage = Reply | TelemetrySample | ReferenceSample | StatusSample | TruthSample
 
 
 def _gain_fields(key: GainKey, gain: Gain, number=format_number) -> tuple[str, ...]:
@@ -275,7 +292,7 @@ def _gain_fields(key: GainKey, gain: Gain, number=format_number) -> tuple[str, .
     return (key.loop, key.axis, key.direction, number(gain.K), number(gain.Ti_s), number(gain.Td_s))
 
 
-def encode(message: Command | Reply | TelemetrySample | ReferenceSample | StatusSample) -> bytes:
+def encode(message: Command | Reply | TelemetrySample | ReferenceSample | StatusSample | TruthSample) -> bytes:
     """Frame any message of this module, or a telemetry sample, as bytes."""
     if isinstance(message, TelemetrySample):
         return encode_telemetry_t(message.tick, message.theta_rad, message.omega_rad_s, message.gyro_rad_s,
@@ -285,6 +302,9 @@ def encode(message: Command | Reply | TelemetrySample | ReferenceSample | Status
     if isinstance(message, StatusSample):
         return encode_status(message.tick, message.mode, message.motors_on, message.vbat_v, message.rx_bad,
                              message.tx_drop)
+    if isinstance(message, TruthSample):
+        return encode_truth(message.tick, message.theta_rad, message.omega_rad_s, message.camera_attitude_rad,
+                            message.base_attitude_rad)
     return message.encode()
 
 
@@ -355,6 +375,18 @@ def encode_telemetry_r(tick: int, theta_ref_rad: Sequence[float], omega_ref_rad_
     return encode_frame_unchecked(f"R,{tick & 0xFFFFFFFF},{a[0]},{a[1]},{a[2]},{r[0]},{r[1]},{r[2]}")
 
 
+def encode_truth(tick: int, theta_rad: Sequence[float], omega_rad_s: Sequence[float],
+                 camera_attitude_rad: Sequence[float], base_attitude_rad: Sequence[float]) -> bytes:
+    """``$TRUTH`` (simulator only) from SI values: angles wrapped to +/-pi in 1e-4 rad, rates in
+    1e-4 rad/s saturated like ``$T``; at most 110 bytes."""
+    pi, tau, k, sat = _PI, _TWO_PI, _PER_ANGLE_LSB, RATE_SAT_LSB
+    a = [round(((x + pi) % tau - pi) * k) for x in (*theta_rad, *camera_attitude_rad, *base_attitude_rad)]
+    r = [v if -sat <= (v := round(x * _PER_RATE_LSB)) <= sat else (sat if v > 0 else -sat) for x in omega_rad_s]
+    return encode_frame_unchecked(
+        f"TRUTH,{tick & 0xFFFFFFFF},{a[0]},{a[1]},{a[2]},{r[0]},{r[1]},{r[2]},{a[3]},{a[4]},{a[5]},"
+        f"{a[6]},{a[7]},{a[8]}")
+
+
 def encode_status(tick: int, mode: str, motors_on: bool, vbat_v: float, rx_bad: int, tx_drop: int) -> bytes:
     """``$S``; counters wrap at 32 bits (clarification 10), battery in mV."""
     if mode not in MODES:
@@ -391,9 +423,10 @@ def _gain_key(type_: str, f: tuple[str, ...]) -> GainKey:
     return GainKey(_name(type_, f[0], LOOPS), _name(type_, f[1], AXES), _name(type_, f[2], DIRECTIONS))
 
 
-# Number of fields of each command (SIM is checked after its sub-command).
+# Number of fields of each command; SIM's depends on its sub-command.
 _FIELD_COUNTS = {"PING": 0, "MODE": 1, "SP": 4, "GAIN": 6, "GAIN?": 3, "LIM?": 1, "TRATE": 1, "CAL": 0,
-                 "SAVE": 0, "LOAD": 0, "DEFAULTS": 0, "STOP": 0, "SIM": 4}
+                 "SAVE": 0, "LOAD": 0, "DEFAULTS": 0, "STOP": 0, "SIM": None}
+_SIM_FIELD_COUNTS = {"BASE": 4, "TRUTH": 2}
 
 
 def decode_command(frame: Frame) -> Command:
@@ -412,12 +445,16 @@ def decode_command(frame: Frame) -> Command:
         ``command`` = the frame's TYPE, ``code`` = the NAK code to answer with.
     """
     t, f = frame.type, frame.fields
-    count = _FIELD_COUNTS.get(t)
-    if count is None:
+    if t not in _FIELD_COUNTS:
         raise CommandRejected(t, NakCode.UNKNOWN.value, "unknown command")
     for field in f:
         if len(field) > MAX_FIELD_CHARS:
             raise CommandRejected(t, NakCode.FIELDS.value, f"field longer than {MAX_FIELD_CHARS} characters")
+    count = _FIELD_COUNTS[t]
+    if t == "SIM":
+        count = _SIM_FIELD_COUNTS.get(f[0] if f else "")
+        if count is None:
+            raise CommandRejected(t, NakCode.FIELDS.value, f"unknown SIM sub-command {f[0] if f else ''!r}")
     if len(f) != count:
         raise CommandRejected(t, NakCode.FIELDS.value, f"expected {count} fields, got {len(f)}")
     if t == "PING":
@@ -450,9 +487,9 @@ def decode_command(frame: Frame) -> Command:
         if not 0 <= hz <= TRATE_MAX_HZ or f[0].startswith("-"):  # "-0" too: a minus sign is RANGE
             raise CommandRejected(t, NakCode.RANGE.value, f"rate outside 0..{TRATE_MAX_HZ} Hz")
         return TRate(hz)
+    if t == "SIM" and f[0] == "TRUTH":
+        return SimTruth(_name(t, f[1], ("0", "1")) == "1")
     if t == "SIM":
-        if f[0] != "BASE":
-            raise CommandRejected(t, NakCode.FIELDS.value, f"unknown SIM sub-command {f[0]!r}")
         axis = _name(t, f[1], AXES)
         amp, hz = _num(t, f[2]), _num(t, f[3])
         if not sim_base_in_range(amp, hz):
@@ -515,6 +552,19 @@ def decode_status(fields: Sequence[str]) -> StatusSample:
         raise ProtocolError("$S field is not an integer") from None
 
 
+def decode_truth(fields: Sequence[str]) -> TruthSample:
+    """``$TRUTH`` fields (13, tick first) -> :class:`TruthSample` in SI (simulator only)."""
+    if len(fields) != 13:
+        raise ProtocolError(f"$TRUTH needs 13 fields, got {len(fields)}")
+    try:
+        v = [int(x) for x in fields]
+    except ValueError:
+        raise ProtocolError("$TRUTH field is not an integer") from None
+    a, r = ANGLE_LSB_RAD, RATE_LSB_RAD_S
+    return TruthSample(v[0], (v[1] * a, v[2] * a, v[3] * a), (v[4] * r, v[5] * r, v[6] * r),
+                       (v[7] * a, v[8] * a, v[9] * a), (v[10] * a, v[11] * a, v[12] * a))
+
+
 def decode_reply(frame: Frame) -> DeviceMessage:
     """Parse a device-to-host frame (host side).
 
@@ -530,6 +580,8 @@ def decode_reply(frame: Frame) -> DeviceMessage:
         return decode_telemetry_r(f)
     if t == "S":
         return decode_status(f)
+    if t == "TRUTH":
+        return decode_truth(f)
     try:
         if t == "ACK" and len(f) == 1:
             return Ack(f[0])
@@ -549,8 +601,10 @@ def decode_reply(frame: Frame) -> DeviceMessage:
 __all__ = [
     "COMMAND_TYPES", "PROTOCOL_VERSION", "SIM_BASE_MAX_AMP_RAD", "SIM_BASE_MAX_FREQ_HZ", "TRATE_DIVISORS_HZ",
     "Ack", "Cal", "Command", "Defaults", "DeviceMessage", "GainQuery", "GainReply", "GainSet", "LimQuery",
-    "LimReply", "Load", "Mode", "Nak", "Ping", "Pong", "Reply", "Save", "Setpoint", "SimBase", "Stop", "TRate",
-    "decode_command", "decode_reply", "decode_status", "decode_telemetry_r", "decode_telemetry_t", "encode",
-    "encode_ack", "encode_gain_reply", "encode_lim_reply", "encode_nak", "encode_pong", "encode_rejection",
-    "encode_status", "encode_telemetry_r", "encode_telemetry_t", "round_trate_hz",
+    "LimReply", "Load", "Mode", "Nak", "Ping", "Pong", "Reply", "Save", "Setpoint", "SimBase",
+    "SimTruth", "Stop", "TRate",
+    "decode_command", "decode_reply", "decode_status", "decode_telemetry_r", "decode_telemetry_t", "decode_truth",
+    "encode", "encode_ack", "encode_gain_reply", "encode_lim_reply", "encode_nak", "encode_pong",
+    "encode_rejection", "encode_status", "encode_telemetry_r", "encode_telemetry_t", "encode_truth",
+    "round_trate_hz",
 ]

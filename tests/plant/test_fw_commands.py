@@ -30,7 +30,7 @@ def ask(dev, type_, *fields, ticks=1):
     dev.uart_write(encode_frame_unchecked(",".join((type_, *fields))))  # unchecked: over-long fields too
     dev.advance_ticks(ticks)
     frames = FrameDecoder().feed(dev.uart_read())
-    return [(f.type, f.fields) for f in frames if f.type not in ("T", "R", "S")]
+    return [(f.type, f.fields) for f in frames if f.type not in ("T", "R", "S", "TRUTH")]
 
 
 def test_ping_and_readbacks(dev):

@@ -10,7 +10,8 @@ from protocol.uart.framing import FrameDecoder
 
 def replies(dev, ticks=1):
     dev.advance_ticks(ticks)
-    return [(f.type, f.fields) for f in FrameDecoder().feed(dev.uart_read()) if f.type not in ("T", "R", "S")]
+    frames = FrameDecoder().feed(dev.uart_read())
+    return [(f.type, f.fields) for f in frames if f.type not in ("T", "R", "S", "TRUTH")]
 
 
 def telemetry_ticks(data: bytes) -> list[int]:

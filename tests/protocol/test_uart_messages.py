@@ -5,7 +5,7 @@ import math
 import pytest
 
 from protocol.errors import CommandRejected, ProtocolError
-from protocol.types import Gain, GainKey, NakCode, ReferenceSample, StatusSample, TelemetrySample
+from protocol.types import Gain, GainKey, NakCode, ReferenceSample, StatusSample, TelemetrySample, TruthSample
 from protocol.uart import FrameDecoder, checksum, encode_frame
 from protocol.uart import messages as m
 
@@ -210,3 +210,25 @@ def test_decode_reply_rejects_malformed(raw_body):
 def test_round_trate():
     assert [m.round_trate_hz(h) for h in (0, 1, 3, 7, 15, 30, 50, 75, 99, 100)] == [
         0, 1, 2, 5, 10, 25, 50, 50, 100, 100]
+
+
+def test_truth_sentence_round_trip_worst_case_and_sim_truth_command():
+    t = TruthSample(2**32 - 1, (0.5, -0.25, math.pi + 0.1), (1e9, -1e9, 0.0012), (-3.14159, 0.0, 1.0),
+                    (0.1, -0.2, 0.3))
+    raw = m.encode(t)
+    assert raw.startswith(b"$TRUTH,4294967295,5000,-2500,-30416,999999,-999999,12,-31416,0,10000,1000,")
+    back = m.decode_reply(one_frame(raw))
+    assert isinstance(back, TruthSample) and back.tick == 2**32 - 1
+    assert back.theta_rad == pytest.approx((0.5, -0.25, math.pi + 0.1 - 2 * math.pi), abs=1e-4)
+    assert back.omega_rad_s == pytest.approx((99.9999, -99.9999, 0.0012))
+    assert back.base_attitude_rad == pytest.approx((0.1, -0.2, 0.3))
+    worst = m.encode_truth(2**32 - 1, (-3.14159,) * 3, (-1e9,) * 3, (-3.14159,) * 3, (-3.14159,) * 3)
+    assert len(worst) <= 110
+    for on in (True, False):
+        assert m.decode_command(one_frame(m.SimTruth(on).encode())) == m.SimTruth(on)
+    for fields in (("TRUTH",), ("TRUTH", "2"), ("TRUTH", "1", "0"), ("TRUTH", "on")):
+        with pytest.raises(CommandRejected) as exc:
+            m.decode_command(cmd_frame("SIM", *fields))
+        assert exc.value.code == "FIELDS"
+    with pytest.raises(ProtocolError):
+        m.decode_reply(cmd_frame("TRUTH", "1", "2"))
