@@ -508,14 +508,19 @@ def _float(text: str) -> float:
     return value
 
 
+def _int_fields(type_: str, fields: Sequence[str], count: int) -> list[int]:
+    """The integer fields of a telemetry sentence; ProtocolError for a wrong count or form."""
+    if len(fields) != count:
+        raise ProtocolError(f"${type_} needs {count} fields, got {len(fields)}")
+    try:
+        return [int(x) for x in fields]
+    except ValueError:
+        raise ProtocolError(f"${type_} field is not an integer") from None
+
+
 def decode_telemetry_t(fields: Sequence[str]) -> TelemetrySample:
     """``$T`` fields (16, tick first) -> :class:`TelemetrySample` in SI; tick is raw 32-bit."""
-    if len(fields) != 16:
-        raise ProtocolError(f"$T needs 16 fields, got {len(fields)}")
-    try:
-        v = [int(x) for x in fields]
-    except ValueError:
-        raise ProtocolError("$T field is not an integer") from None
+    v = _int_fields("T", fields, 16)
     a, r = ANGLE_LSB_RAD, RATE_LSB_RAD_S
     return TelemetrySample(
         v[0],
@@ -529,12 +534,7 @@ def decode_telemetry_t(fields: Sequence[str]) -> TelemetrySample:
 
 def decode_telemetry_r(fields: Sequence[str]) -> ReferenceSample:
     """``$R`` fields (7) -> :class:`ReferenceSample` in SI."""
-    if len(fields) != 7:
-        raise ProtocolError(f"$R needs 7 fields, got {len(fields)}")
-    try:
-        v = [int(x) for x in fields]
-    except ValueError:
-        raise ProtocolError("$R field is not an integer") from None
+    v = _int_fields("R", fields, 7)
     a, r = ANGLE_LSB_RAD, RATE_LSB_RAD_S
     return ReferenceSample(v[0], (v[1] * a, v[2] * a, v[3] * a), (v[4] * r, v[5] * r, v[6] * r))
 
@@ -554,12 +554,7 @@ def decode_status(fields: Sequence[str]) -> StatusSample:
 
 def decode_truth(fields: Sequence[str]) -> TruthSample:
     """``$TRUTH`` fields (13, tick first) -> :class:`TruthSample` in SI (simulator only)."""
-    if len(fields) != 13:
-        raise ProtocolError(f"$TRUTH needs 13 fields, got {len(fields)}")
-    try:
-        v = [int(x) for x in fields]
-    except ValueError:
-        raise ProtocolError("$TRUTH field is not an integer") from None
+    v = _int_fields("TRUTH", fields, 13)
     a, r = ANGLE_LSB_RAD, RATE_LSB_RAD_S
     return TruthSample(v[0], (v[1] * a, v[2] * a, v[3] * a), (v[4] * r, v[5] * r, v[6] * r),
                        (v[7] * a, v[8] * a, v[9] * a), (v[10] * a, v[11] * a, v[12] * a))
