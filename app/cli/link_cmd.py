@@ -22,10 +22,10 @@ import time
 
 from app.cli import CliError
 from app.cli.mav_args import add_signing_arg, signing_kwargs
+from protocol.types import TICK_HZ
 
 DEFAULT_LINK = "sim"
 DEFAULT_BAUD = 921600
-TICK_HZ = 100
 
 
 #: wait/sleep of the monitor (tests replace them with a simulated clock)
@@ -84,8 +84,9 @@ def _pipe_safe(func):
 
 
 def _link_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--link", default=DEFAULT_LINK,
-                        help="sim (default), uart:<pyserial URL or device path>, mavlink:<connection>")
+    from app.core.links import known_links
+
+    parser.add_argument("--link", default=DEFAULT_LINK, help=f"{known_links()} (default {DEFAULT_LINK})")
     parser.add_argument("--baud", type=int, default=DEFAULT_BAUD, help="UART baud rate (default 921600)")
     parser.add_argument("--log-dir", default=None, metavar="DIR",
                         help="folder of the recorded session (default: the data dir, $KARDAN_DATA_DIR/sessions)")

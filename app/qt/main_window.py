@@ -122,7 +122,8 @@ class MainWindow(QMainWindow):
         return dock
 
     def _add_optional_panels(self) -> None:
-        """Panels that need a simulator, the plant's kinematics or other engineers' modules."""
+        """Panels that need a simulator, the plant's kinematics, a replay or the runs folder; the
+        window works without any of them."""
         try:
             from app.qt.pose_view import PoseView
 
@@ -133,7 +134,7 @@ class MainWindow(QMainWindow):
         self._follow_link_kind()
         self.replay_panel = None
         self.runs_panel = None
-        try:  # the test/replay engineer's panels; the window works without them
+        try:
             from app.qt.replay_panel import ReplayPanel
 
             if ReplayPanel.applies_to(self.session.link):
