@@ -15,14 +15,44 @@ from protocol.types import Gain, GainKey
 
 #: half-ranges kept clear of the joint limits (rad): yaw, roll, pitch
 RANGE_RAD = (1.2, 0.6, 0.9)
-#: the stable variant of the factory (seed hardware) set: POS pitch K 20 instead of 40
+#: the stable variant of the seed hardware set: POS pitch K 20 instead of 40
 STABLE_POS_PITCH_K = 20.0
+SEED_POS_K = 40.0
+
+
+def seed_hardware_gains() -> dict[GainKey, Gain]:
+    """Seed Table 3.1 hardware column for VEL, position K = 40 on every axis (Ti = Td = 0)."""
+    from plant.fw_gains import SEED_HARDWARE_VEL
+
+    out = {}
+    for axis in ("YAW", "ROLL", "PITCH"):
+        for d, suffix in (("P", "pos"), ("N", "neg")):
+            k, ti = SEED_HARDWARE_VEL[f"{axis.lower()}_{suffix}"]
+            out[GainKey("VEL", axis, d)] = Gain(k, ti, 0.0)
+            out[GainKey("POS", axis, d)] = Gain(SEED_POS_K, 0.0, 0.0)
+    return out
+
+
+def stable_gains() -> dict[GainKey, Gain]:
+    """The seed hardware set with POS pitch K = 20 (both directions): no pitch limit cycle."""
+    out = seed_hardware_gains()
+    for d in ("P", "N"):
+        out[GainKey("POS", "PITCH", d)] = Gain(STABLE_POS_PITCH_K, 0.0, 0.0)
+    return out
+
+
+#: gain sets of the analysis tests: None = the device's own (factory) set
+GAIN_SETS = {"factory": None, "seed-hardware": seed_hardware_gains, "stable": stable_gains}
+
+
+def apply_gains(client, gains: dict[GainKey, Gain] | None) -> None:
+    for key, gain in (gains or {}).items():
+        client.set_gain(key, gain)
 
 
 def apply_stable_gains(client) -> None:
-    """POS pitch K = 20 (both directions) on top of whatever set the client has."""
-    for d in ("P", "N"):
-        client.set_gain(GainKey("POS", "PITCH", d), Gain(STABLE_POS_PITCH_K, 0.0, 0.0))
+    """:func:`stable_gains` on the client."""
+    apply_gains(client, stable_gains())
 
 
 def drive_random_jpos(client, duration_s: float = 60.0, *, seed: int = 0,
@@ -74,15 +104,14 @@ def drive_random_jvel(client, duration_s: float = 20.0, *, seed: int = 0,
         k += hold
 
 
-def record_random_session(folder, duration_s: float, *, seed: int, stable: bool = False):
-    """Record a lock-step sim session (``seed``) of :func:`drive_random_jpos` into ``folder``;
-    ``stable`` applies :func:`apply_stable_gains` first.  Returns the session path."""
+def record_random_session(folder, duration_s: float, *, seed: int, gains: dict[GainKey, Gain] | None = None):
+    """Record a lock-step sim session (``seed``) of :func:`drive_random_jpos` into ``folder``,
+    with ``gains`` applied first (None: the factory set).  Returns the session path."""
     from app.core.links import open_client
 
     client = open_client("sim", seed=seed, log_dir=folder)
     try:
-        if stable:
-            apply_stable_gains(client)
+        apply_gains(client, gains)
         client.set_telemetry_rate(100)
         drive_random_jpos(client, duration_s, seed=seed)
     finally:

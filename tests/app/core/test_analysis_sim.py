@@ -2,10 +2,13 @@
 
 A program sends random JPOS steps for 60 s while the session records; ``kardan analyse``
 on that session must give the rise time (within 20 %) and overshoot (within 5 percentage
-points) of ``kardan test step`` on the same gimbal and gains, on every axis, for the
-factory (= seed hardware) set and for its stable variant (POS pitch K = 20).  On the
-seed hardware set the pitch joint limit-cycles (README: about +/-5 deg near 8-9 Hz): the
-spectra at rest show the peak and the buzz numbers show it; on the stable set neither.
+points) of scripted step tests (the engine of ``kardan test step``, +45 and -45 deg: the
+log steps both ways) on the same gimbal and gains, on every axis, for the factory set,
+the seed hardware set (seed Table 3.1 hardware column, position K = 40) and its stable
+variant (POS pitch K = 20).  On the seed hardware set the pitch joint limit-cycles
+(README: about +/-5 deg near 8-9 Hz): the spectra at rest show the peak and the buzz
+numbers show it; on the stable set (and a factory set that differs from the seed
+hardware set) neither does.
 """
 
 from __future__ import annotations
@@ -13,43 +16,42 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from app.core.experiments import TestEngine, TestSpec
 from app.core.links import open_client
+from plant.fw_gains import factory_gains
 from tests.support.cli import run
-from tests.support.random_setpoints import apply_stable_gains, record_random_session
+from tests.support.random_setpoints import GAIN_SETS, apply_gains, record_random_session, seed_hardware_gains
 
 AXES = ("yaw", "roll", "pitch")
 SEED = 3
 
 
-def _step_tests(stable: bool, capsys, folder) -> dict[str, dict]:
-    """``kardan test step --axis A`` (default +45 deg) per axis; the stable set through the same
-    engine with the gains applied first (the CLI has no gains option)."""
-    if not stable:
-        out = {}
-        for axis in AXES:
-            code, text, _ = run(capsys, "test", "step", "--axis", axis, "--seed", str(SEED), "--json", "--no-plot",
-                                "--log-dir", str(folder))
-            assert code in (0, 1)
-            out[axis] = json.loads(text)
-        return out
+@pytest.fixture(scope="module", params=list(GAIN_SETS))
+def case(request, tmp_path_factory):
+    """(set name, its gains or None, session path): one 60 s random-setpoint session per gain set."""
+    make = GAIN_SETS[request.param]
+    gains = make() if make else None
+    folder = tmp_path_factory.mktemp(f"analysis-{request.param}")
+    return request.param, gains, str(record_random_session(folder, 60.0, seed=SEED, gains=gains))
+
+
+def _step_tests(gains) -> dict[str, dict[str, float]]:
+    """Mean rise time and overshoot of the +45 and -45 deg scripted position steps, per axis."""
     client = open_client("sim", seed=SEED, record=False)
     try:
-        apply_stable_gains(client)
+        apply_gains(client, gains)
         engine = TestEngine(client)
-        return {a: engine.run(TestSpec("step", axis=a, loop="pos", amplitude_rad=math.radians(45))).metrics
-                for a in AXES}
+        out = {}
+        for axis in AXES:
+            m = [engine.run(TestSpec("step", axis=axis, loop="pos", amplitude_rad=math.radians(a))).metrics
+                 for a in (45.0, -45.0)]
+            out[axis] = {k: float(np.mean([x[k] for x in m])) for k in ("rise_time_s", "overshoot_pct")}
+        return out
     finally:
         client.close()
-
-
-@pytest.fixture(scope="module", params=[False, True], ids=["seed-hardware", "stable"])
-def case(request, tmp_path_factory):
-    """(stable?, folder, session path): one 60 s random-setpoint session per gain set."""
-    folder = tmp_path_factory.mktemp("analysis-sim")
-    return request.param, folder, str(record_random_session(folder, 60.0, seed=SEED, stable=request.param))
 
 
 def _analyse(capsys, session: str, *extra) -> dict:
@@ -59,27 +61,41 @@ def _analyse(capsys, session: str, *extra) -> dict:
 
 
 def test_analyse_agrees_with_the_scripted_step_test(case, capsys):
-    stable, folder, session = case
+    _name, gains, session = case
     doc = _analyse(capsys, session)
-    steps = _step_tests(stable, capsys, folder)
+    steps = _step_tests(gains)
     for axis in AXES:
         est = doc["axes"][axis]["step_response"]
         ref = steps[axis]
         assert est["windows_used"] >= 40, (axis, est["windows_rejected"])
-        assert est["rise_time_s"] == pytest.approx(ref["rise_time_s"], rel=0.20), axis
-        assert abs(est["overshoot_pct"] - ref["overshoot_pct"]) <= 5.0, (axis, est["overshoot_pct"],
-                                                                        ref["overshoot_pct"])
+        assert est["rise_time_s"] == pytest.approx(ref["rise_time_s"], rel=0.20), (axis, est["rise_time_s"], ref)
+        assert abs(est["overshoot_pct"] - ref["overshoot_pct"]) <= 5.0, (axis, est["overshoot_pct"], ref)
+
+
+def test_the_cli_step_test_is_the_engine(tmp_path, capsys):
+    """The scripted reference above is what ``kardan test step`` prints (factory set, seed 3; the
+    CLI's recorder reads the gains first, so the noise differs by a few ticks)."""
+    code, text, _ = run(capsys, "test", "step", "--axis", "roll", "--seed", str(SEED), "--json", "--no-plot",
+                        "--log-dir", str(tmp_path))
+    assert code in (0, 1)
+    client = open_client("sim", seed=SEED, record=False)
+    try:
+        m = TestEngine(client).run(TestSpec("step", axis="roll", loop="pos", amplitude_rad=math.radians(45))).metrics
+    finally:
+        client.close()
+    assert json.loads(text)["rise_time_s"] == pytest.approx(m["rise_time_s"], abs=0.005)
 
 
 def test_pitch_limit_cycle_shows_in_spectra_and_buzz_only_on_the_seed_set(case, capsys):
-    stable, _folder, session = case
+    name, gains, session = case
     doc = _analyse(capsys, session, "--axis", "pitch")
     pitch = doc["axes"]["pitch"]
     assert list(doc["axes"]) == ["pitch"]
     buzz = pitch["buzz"]
     assert buzz["rest_s"] > 20
     peaks = {q: pitch["spectra"][q]["rest"]["peaks"] for q in ("gyro", "encoder_rate", "duty")}
-    if not stable:
+    seed_set = gains == seed_hardware_gains() or (gains is None and factory_gains() == seed_hardware_gains())
+    if seed_set:
         for q, p in peaks.items():
             assert 6.0 <= p[0]["freq_hz"] <= 11.0, (q, p[0])  # the largest peak at rest: the limit cycle
         assert peaks["gyro"][0]["level_db"] > 0  # > 1 (rad/s)^2/Hz
@@ -88,5 +104,5 @@ def test_pitch_limit_cycle_shows_in_spectra_and_buzz_only_on_the_seed_set(case, 
     else:
         for q in ("gyro", "encoder_rate"):
             near = [p for p in peaks[q] if 6.0 <= p["freq_hz"] <= 11.0]
-            assert all(p["level_db"] < -20 for p in near), (q, near)
-        assert buzz["joint_p2p_counts"] < 3 and buzz["duty_rms_permille"] < 100
+            assert all(p["level_db"] < -20 for p in near), (name, q, near)
+        assert buzz["joint_p2p_counts"] < 3 and buzz["duty_rms_permille"] < 100, (name, buzz)
