@@ -162,15 +162,17 @@ def load_test_file(path: str | Path) -> tuple[dict[str, Any], list[TestSpec]]:
 class Series:
     """Telemetry of a span as arrays (ticks unwrapped, values quantised to 1e-4).
 
-    Attributes ``tick`` (n,), ``theta``, ``omega``, ``gyro``, ``att`` (n, 3) SI and
-    ``theta_ref``, ``omega_ref`` (n, 3; NaN where no ``$R`` of that tick was seen).
+    Attributes ``tick`` (n,), ``theta``, ``omega``, ``gyro``, ``att`` (n, 3) SI,
+    ``theta_ref``, ``omega_ref`` (n, 3; NaN where no ``$R`` of that tick was seen) and
+    ``motor`` (n, 3 permille, or None when not given).
     """
 
-    def __init__(self, tick, theta, omega, gyro, att, theta_ref, omega_ref):
+    def __init__(self, tick, theta, omega, gyro, att, theta_ref, omega_ref, motor=None):
         q = _quantise
         self.tick = np.asarray(tick, np.int64)
         self.theta, self.omega, self.gyro, self.att = q(theta), q(omega), q(gyro), q(att)
         self.theta_ref, self.omega_ref = q(theta_ref), q(omega_ref)
+        self.motor = None if motor is None else np.asarray(motor, float).reshape(-1, 3)
 
     def __len__(self) -> int:
         return int(self.tick.size)
@@ -178,7 +180,7 @@ class Series:
     def window(self, tick_from: int, tick_to: int) -> Series:
         sel = (self.tick >= tick_from) & (self.tick <= tick_to)
         return Series(self.tick[sel], self.theta[sel], self.omega[sel], self.gyro[sel], self.att[sel],
-                      self.theta_ref[sel], self.omega_ref[sel])
+                      self.theta_ref[sel], self.omega_ref[sel], None if self.motor is None else self.motor[sel])
 
     @classmethod
     def from_samples(cls, telemetry: list, references: list) -> Series:
@@ -197,7 +199,7 @@ class Series:
         tref = np.array([refs[k].theta_ref_rad if k in refs else nan3 for k in ticks], float).reshape(-1, 3)
         oref = np.array([refs[k].omega_ref_rad_s if k in refs else nan3 for k in ticks], float).reshape(-1, 3)
         return cls(ticks, arr("theta_rad"), arr("omega_rad_s"), arr("gyro_rad_s"), arr("attitude_rad"),
-                   tref, oref)
+                   tref, oref, arr("motor_permille"))
 
     @classmethod
     def from_telemetry(cls, telem) -> Series:
@@ -208,7 +210,7 @@ class Series:
             return np.column_stack([c[f"{q}_{a}_{u}"] for a in ("yaw", "roll", "pitch")])
 
         return cls(c["tick"], trio("theta", "rad"), trio("omega", "rad_s"), trio("gyro", "rad_s"),
-                   trio("att", "rad"), trio("theta_ref", "rad"), trio("omega_ref", "rad_s"))
+                   trio("att", "rad"), trio("theta_ref", "rad"), trio("omega_ref", "rad_s"), trio("motor", "permille"))
 
 
 def _quantise(x) -> np.ndarray:

@@ -81,6 +81,11 @@ def analyse_step(series, spec: TestSpec, tick_step: int, start_value: float) -> 
         f"peak_value_{ang}": sm.peak_value * DEG,
     }
     metrics.update(_residuals(t, post, i, spec.loop))
+    if spec.loop != "vel" and post.motor is not None:  # buzz at rest after the step (docs/analysis.md)
+        from app.core.analysis.buzz import step_buzz_metrics
+
+        metrics.update(step_buzz_metrics(t, post.motor[:, i], post.theta[:, i],
+                                         ref(post) if spec.loop == "pos" else None))
     r = ref(post)
     series_out = {"t_s": t, "y": y * DEG, "ref": np.where(np.isnan(r), np.nan, r * DEG),
                   "target": np.full(t.size, target * DEG)}

@@ -106,3 +106,23 @@ def test_pitch_limit_cycle_shows_in_spectra_and_buzz_only_on_the_seed_set(case, 
             near = [p for p in peaks[q] if 6.0 <= p["freq_hz"] <= 11.0]
             assert all(p["level_db"] < -20 for p in near), (name, q, near)
         assert buzz["joint_p2p_counts"] < 3 and buzz["duty_rms_permille"] < 100, (name, buzz)
+
+
+def test_step_test_metrics_carry_the_buzz_so_a_humming_tune_fails_a_limit():
+    from tests.support.random_setpoints import stable_gains
+
+    out = {}
+    for name, gains in (("seed", seed_hardware_gains()), ("stable", stable_gains())):
+        client = open_client("sim", seed=SEED, record=False)
+        try:
+            apply_gains(client, gains)
+            spec = TestSpec("step", axis="pitch", loop="pos", amplitude_rad=math.radians(45),
+                            limits={"buzz_joint_p2p_counts": {"max": 4.0}})
+            out[name] = TestEngine(client).run(spec)
+        finally:
+            client.close()
+    seed, stable = out["seed"], out["stable"]
+    assert seed.metrics["buzz_joint_p2p_counts"] > 15 and seed.metrics["buzz_duty_rms_permille"] > 300
+    assert seed.metrics["buzz_sign_flips_per_s"] > 12  # twice the limit cycle's ~9 Hz, less a few
+    assert not seed.passed and "buzz_joint_p2p_counts" in seed.failures[0]
+    assert stable.metrics["buzz_joint_p2p_counts"] < 3 and stable.passed
