@@ -1,5 +1,7 @@
 """``open_client`` link strings, the Link registry, the sim transports' pacings and the real-time runner."""
 
+import time
+
 import pytest
 
 from app.core import recording as rec
@@ -17,11 +19,12 @@ from app.core.links import (
 from app.core.sim_control import SimControl
 from plant.device import SimulatedGimbal
 from plant.params import SEED_FAITHFUL_PARAMS_PATH
-from plant.realtime import RealtimeRunner
+from plant.realtime import BATCH_TICKS, RealtimeRunner
 from protocol.client import GimbalClient
 from protocol.errors import LinkError
 from protocol.links import LockstepTransport, pipe_pair
 from protocol.uart.client import UartClient
+from tests.support.wait import wait_until
 
 
 def test_unknown_link_lists_the_known_ones():
@@ -89,11 +92,17 @@ def test_runner_speed_pause_and_errors():
     dev = SimulatedGimbal(seed=1)
     r = RealtimeRunner(dev, 50.0).start()
     try:
+        assert wait_until(lambda: dev.ticks >= 10)  # it runs without being asked
         r.pause()
         assert r.paused
+        paused_at = dev.ticks
+        time.sleep(0.5)  # 2500 ticks at 50x if the pause did nothing
+        assert dev.ticks - paused_at <= BATCH_TICKS  # at most the batch that was under way
+        frozen = dev.ticks
         r.speed = 100.0
         r.resume()
         assert r.speed == 100.0 and not r.paused
+        assert wait_until(lambda: dev.ticks >= frozen + 50)  # and runs again
     finally:
         r.stop()
     assert not r.running

@@ -11,6 +11,7 @@ from app.core.gains import GainState
 from app.core.session import Session
 from app.core.settings import Settings
 from app.qt.main_window import MainWindow
+from app.qt.pose_view import pose_points, project
 from protocol.types import TERMS, Gain, GainKey
 from tests.support.fake_client import FakeClient, FakeOpener
 
@@ -131,6 +132,16 @@ def test_sim_end_to_end(qtbot, sim_window):
     sp.send_button.click()
     qtbot.waitUntil(lambda: abs(session.store.snapshot().channel("theta_rad.PITCH")[1][-1]
                                 - math.radians(15.0)) < math.radians(2.0), timeout=15_000)
+    # the 3D view draws that pose: its joint angles, its label, and a camera line moved off the rest pose
+    pv = w.pose_view
+    w.docks["3D view"].show()
+    w.docks["3D view"].raise_()
+    qtbot.waitUntil(lambda: pv.isVisible() and abs(pv.theta_rad[2] - math.radians(15.0)) < math.radians(2.5),
+                    timeout=10_000)
+    assert "pitch +1" in pv.label.text() and "(grey: reference)" in pv.label.text()
+    drawn = np.column_stack(pv.lines[-1].getData())  # the camera outline
+    np.testing.assert_allclose(drawn, project(pose_points(pv.params, pv.theta_rad)[-1]), equal_nan=True)
+    assert np.nanmax(np.abs(drawn - project(pose_points(pv.params, np.zeros(3))[-1]))) > 1e-3  # not at rest
     w.stop_button.click()
     qtbot.waitUntil(lambda: session.last_status is not None and session.last_status.mode == "IDLE"
                     and not session.last_status.motors_on, timeout=10_000)
@@ -155,8 +166,7 @@ def test_sim_panel_reaches_the_device(qtbot, sim_window):
     panel.stop_base()
     qtbot.waitUntil(lambda: not dev.base_moving(), timeout=5000)
     assert not any("error" in m.lower() for m in w.messages), w.messages
-    # the pose view follows the joints
-    assert w.pose_view is not None
+    assert w.pose_view is not None  # (test_sim_end_to_end checks that it draws the joints)
 
 
 def test_rejection_reason_is_one_line(qtbot):
