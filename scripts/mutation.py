@@ -36,28 +36,26 @@ ROOT = Path(__file__).resolve().parent.parent
 #: modules directly; slow real-time end-to-end tests are left out (a mutant would cost minutes).
 TARGETS: dict[str, tuple[list[str], list[str]]] = {
     "protocol-uart": (["protocol/uart/*.py"],
-                      ["tests/protocol/test_uart_codec.py", "tests/protocol/test_uart_framing.py",
-                       "tests/protocol/test_uart_messages.py", "tests/protocol/test_uart_client.py",
-                       "tests/protocol/test_uart_links.py", "tests/plant/test_fw_commands.py"]),
+                      ["tests/protocol/test_uart_*.py", "tests/plant/test_fw_commands.py",
+                       "tests/app/core/test_recording.py"]),  # the recorder's tests drive the batch decoder
     "protocol-mavlink": (["protocol/mavlink/*.py"],
-                         ["tests/protocol/test_mav_codec.py", "tests/protocol/test_mav_links.py",
-                          "tests/plant/test_mav_server.py"]),
+                         ["tests/protocol/test_mav_*.py", "tests/plant/test_mav_server.py"]),
     "protocol-core": (["protocol/types.py", "protocol/errors.py", "protocol/links.py", "protocol/client.py"],
                       ["tests/protocol", "tests/app/core/test_session.py"]),
     "firmware": (["plant/firmware.py", "plant/firmware_*.py", "plant/fw_*.py", "plant/firmware/*.py"],
-                 ["tests/plant/test_fw_commands.py", "tests/plant/test_fw_blocks.py",
+                 ["tests/plant/test_fw_*.py", "tests/plant/test_controller.py",
                   "tests/integration/test_uart_closed_loop.py", "tests/integration/test_uart_factory_gains.py"]),
     "estimator": (["plant/estimator.py"],
                   ["tests/plant/test_fw_blocks.py", "tests/integration/test_uart_closed_loop.py"]),
     "controller": (["plant/controller.py"],
-                   ["tests/plant/test_fw_blocks.py", "tests/plant/test_fw_commands.py",
-                    "tests/integration/test_uart_closed_loop.py"]),
+                   ["tests/plant/test_controller.py", "tests/plant/test_fw_blocks.py",
+                    "tests/plant/test_fw_commands.py"]),
     "metrics": (["app/core/metrics.py"],
                 ["tests/app/core/test_metrics.py", "tests/app/core/test_experiments.py"]),
     "gains": (["app/core/gains.py"],
               ["tests/app/core/test_gains_model.py", "tests/app/core/test_session.py",
                "tests/app/qt/test_qt_gains.py"]),
-    "recorder": (["app/core/recording.py"],
+    "recorder": (["app/core/recording.py", "app/core/kdlog.py"],
                  ["tests/app/core/test_recording.py", "tests/app/core/test_replay.py"]),
 }
 
@@ -79,18 +77,35 @@ def modules_of(patterns: list[str], files: list[str]) -> list[str]:
     return sorted(f for f in files if f.endswith(".py") and any(fnmatch.fnmatch(f, p) for p in patterns))
 
 
+def tests_of(patterns: list[str], files: list[str]) -> list[str]:
+    """Test files (globs expanded against the tree) and folders, as pytest arguments."""
+    out = []
+    for p in patterns:
+        if any(ch in p for ch in "*?["):
+            out += sorted(f for f in files if fnmatch.fnmatch(f, p))
+        elif (ROOT / p).exists():
+            out.append(p)
+    return out
+
+
 def toml_list(items: list[str]) -> str:
     return "[" + ", ".join(json.dumps(i) for i in items) + "]"
 
 
-def prepare(work: Path, files: list[str], modules: list[str], tests: list[str]) -> None:
-    """A scratch copy of the tree with a [tool.mutmut] section for one target."""
+def snapshot(dst: Path, files: list[str]) -> None:
+    """Copy the tree once, so that edits made while a long run goes on do not mix in."""
+    if dst.exists():
+        shutil.rmtree(dst)
+    for f in files:
+        (dst / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / f, dst / f)
+
+
+def prepare(work: Path, tree: Path, modules: list[str], tests: list[str]) -> None:
+    """A scratch copy of the snapshot with a [tool.mutmut] section for one target."""
     if work.exists():
         shutil.rmtree(work)
-    for f in files:
-        dst = work / f
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(ROOT / f, dst)
+    shutil.copytree(tree, work)
     with (work / "pyproject.toml").open("a") as fh:
         fh.write("\n[tool.mutmut]\n"
                  f"source_paths = {toml_list(['app', 'plant', 'protocol'])}\n"
@@ -100,14 +115,21 @@ def prepare(work: Path, files: list[str], modules: list[str], tests: list[str]) 
                  f"pytest_add_cli_args = {toml_list(PYTEST_ARGS)}\n")
 
 
-def mutmut(work: Path, *args: str, capture: bool = True) -> str:
+def mutmut(work: Path, *args: str, log: Path | None = None) -> str:
+    """Run mutmut in ``work``; its output goes to ``log`` if given (a long run), else is returned."""
     cmd = ["nice", "-n", "19", sys.executable, "-m", "mutmut", *args]
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen", PYTHONDONTWRITEBYTECODE="1")
-    proc = subprocess.run(cmd, cwd=work, env=env, capture_output=capture, text=True)
+    if log is not None:
+        with log.open("w") as fh:
+            proc = subprocess.run(cmd, cwd=work, env=env, stdout=fh, stderr=subprocess.STDOUT, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"mutmut {' '.join(args)} failed in {work} (exit {proc.returncode}); see {log}")
+        return ""
+    proc = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True)
     if proc.returncode != 0:
-        tail = (proc.stderr or proc.stdout or "")[-2000:] if capture else ""
+        tail = (proc.stderr or proc.stdout or "")[-2000:]
         raise RuntimeError(f"mutmut {' '.join(args)} failed in {work} (exit {proc.returncode}): {tail}")
-    return proc.stdout if capture else ""
+    return proc.stdout
 
 
 def tally(results: str) -> dict[str, dict[str, int]]:
@@ -128,16 +150,17 @@ def kill_rate(counts: dict[str, int]) -> tuple[int, int]:
 
 
 def run_target(name: str, work_root: Path, out: Path, jobs: int, files: list[str]) -> dict:
+    """Mutate one target in its own copy of the snapshot ``work_root/tree``."""
     patterns, tests = TARGETS[name]
     modules = modules_of(patterns, files)
-    tests = [t for t in tests if (ROOT / t).exists()]
+    tests = tests_of(tests, files)
     if not modules:
         raise SystemExit(f"mutation: target {name}: no module matches {patterns}")
     work = work_root / name
-    prepare(work, files, modules, tests)
+    prepare(work, work_root / "tree", modules, tests)
     t0 = time.monotonic()
     print(f"== {name}: {', '.join(modules)} <- {' '.join(tests)}", flush=True)
-    mutmut(work, "run", "--max-children", str(jobs))
+    mutmut(work, "run", "--max-children", str(jobs), log=out / f"{name}-run.log")
     results = mutmut(work, "results", "--all", "true")
     per = tally(results)
     survivors = [line.strip().rpartition(": ")[0] for line in results.splitlines()
@@ -181,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     files = tree_files(ROOT)
     if args.list:
         for name, (patterns, tests) in TARGETS.items():
-            print(f"{name}: {' '.join(modules_of(patterns, files))} <- {' '.join(tests)}")
+            print(f"{name}: {' '.join(modules_of(patterns, files))} <- {' '.join(tests_of(tests, files))}")
         return 0
     try:
         import mutmut  # noqa: F401
@@ -189,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         print("mutation: mutmut is not installed: pip install -e '.[mutation]'", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
+    snapshot(args.work / "tree", files)
     runs = []
     for name in args.targets or list(TARGETS):
         runs.append(run_target(name, args.work, args.out, args.jobs, files))
