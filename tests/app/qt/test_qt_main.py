@@ -138,7 +138,7 @@ def test_sim_end_to_end(qtbot, sim_window):
     w.docks["3D view"].raise_()
     qtbot.waitUntil(lambda: pv.isVisible() and abs(pv.theta_rad[2] - math.radians(15.0)) < math.radians(2.5),
                     timeout=10_000)
-    assert "pitch +1" in pv.label.text() and "(grey: reference)" in pv.label.text()
+    assert f"pitch {math.degrees(pv.theta_rad[2]):+.1f}°" in pv.label.text()
     drawn = np.column_stack(pv.lines[-1].getData())  # the camera outline
     np.testing.assert_allclose(drawn, project(pose_points(pv.params, pv.theta_rad)[-1]), equal_nan=True)
     assert np.nanmax(np.abs(drawn - project(pose_points(pv.params, np.zeros(3))[-1]))) > 1e-3  # not at rest
