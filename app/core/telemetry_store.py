@@ -14,9 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.types import AXES, ReferenceSample, TelemetrySample
-
-TICK_S = 0.01  # one control-loop tick (100 Hz)
+from protocol.types import AXES, TICK_S, ReferenceSample, TelemetrySample
 
 # Column names carry their SI unit; order is the order of the fields in $T / $R.
 TELEMETRY_CHANNELS: tuple[str, ...] = tuple(

@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from app.core.kdlog import FORMAT_VERSION, KIND_EVENT, KIND_META, KIND_RX, MAGIC, chunk_bytes, encode_json
+from protocol.types import TICK_S
 from protocol.uart.codec import encode_frame_unchecked
-
-TICK_S = 0.01  # one control-loop tick (100 Hz)
 
 
 def synthetic_frames(n_samples: int, *, seed: int = 0, tick0: int = 0, t0_s: float = 0.0

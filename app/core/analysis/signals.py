@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.types import TICK_S
+
 AXES = ("yaw", "roll", "pitch")
-TICK_S = 0.01
 #: encoder counts per joint revolution (10-bit, seed (3.6)); joint peak-to-peak is given in counts
 ENCODER_COUNTS_PER_REV = 1024
 #: "at rest": the reference has not changed for at least this long

@@ -15,9 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from protocol.types import AXES
+from protocol.types import AXES, TICK_S
 
-TICK_S = 0.01
 DEG = 180.0 / math.pi
 
 
