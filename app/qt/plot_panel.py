@@ -6,6 +6,14 @@ downsampling cannot keep up with long windows).  X axes are linked, only the bot
 draws tick labels, and ``updateMatrix()`` follows ``setXRange`` so a frame paints once.
 X is time relative to the newest sample (0 at the right edge): the axes then stay still
 while the data scroll, so no axis re-ticks on a live frame; the readout gives device time.
+
+Idle cost (a window left open on a gimbal at rest): a frame is drawn only when a sample
+arrived or the view changed; a curve whose drawing would not change (a flat signal at the
+same level over the same span, to the pixel: a motor at 0, a constant reference) keeps its
+data, so its plot is not repainted; curves are bare ``PlotCurveItem``s told their bounds
+(no pass over the data for the scene's bounding rects), solid, 1 px, no antialiasing; the
+axes (and their grid lines) paint from a pixmap cache until their ticks change; nothing is
+drawn while the window is minimised.
 """
 
 from __future__ import annotations
@@ -15,10 +23,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import Qt, QTimer, Signal
+from PySide6.QtCore import QRectF, Qt, QTimer, Signal
 from PySide6.QtWidgets import (
     QCheckBox,
     QFileDialog,
+    QGraphicsItem,
     QHBoxLayout,
     QLabel,
     QMenu,
@@ -71,6 +80,75 @@ MIN_SPAN = {"angle": 1.0, "rate": 5.0, "motor": 50.0}  # display units: flat sig
 N_BINS = 900  # upper bound on the min/max pairs per curve (bins follow the plot's pixel width)
 
 
+class _Curve(pg.PlotCurveItem):
+    """A bare curve given its data with their bounds and its pixel size (the panel has all
+    three from the decimation and the view), so neither setting data nor the scene's
+    bounding-rect queries make a pass over the arrays or map pixels through the view."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self._bounds: tuple[tuple[float, float], tuple[float, float]] | None = None
+        self._pad = (0.0, 0.0)
+        self._rect: QRectF | None = None
+
+    def set_curve(self, x: np.ndarray, y: np.ndarray, y_lo: float, y_hi: float, pad: tuple[float, float]) -> None:
+        """New data (float arrays of one length; ``y_lo``/``y_hi`` their finite min and max, or
+        NaN) and the size of 2 px in data units, for the bounding rect."""
+        ok = x.size and math.isfinite(y_lo) and math.isfinite(y_hi)
+        self._bounds = ((float(x[0]), float(x[-1])), (y_lo, y_hi)) if ok else None
+        self._pad = pad
+        # what PlotCurveItem.updateData does for plain 1-D float data, without its option parsing
+        self.xData, self.yData = x, y
+        self.invalidateBounds()
+        self.prepareGeometryChange()
+        self.informViewBoundsChanged()
+        self.path = self.fillPath = self._fillPathList = self._mouseShape = None
+        self._lineSegmentsRendered = False
+        self.update()
+
+    @property
+    def pad(self) -> tuple[float, float]:
+        return self._pad
+
+    def set_pad(self, pad: tuple[float, float]) -> None:
+        if pad != self._pad:
+            self.prepareGeometryChange()
+            self._pad = pad
+            self._rect = None
+
+    def invalidateBounds(self) -> None:  # noqa: N802 (pyqtgraph's name)
+        super().invalidateBounds()
+        self._rect = None
+
+    def dataBounds(self, ax, frac=1.0, orthoRange=None):  # noqa: N802, N803 (pyqtgraph's names)
+        if self._bounds is not None and frac >= 1.0 and orthoRange is None:
+            return self._bounds[ax]
+        return super().dataBounds(ax, frac, orthoRange)
+
+    def boundingRect(self) -> QRectF:  # noqa: N802 (Qt's name)
+        if self._bounds is None:
+            return super().boundingRect()
+        if self._rect is None:
+            (x0, x1), (y0, y1) = self._bounds
+            px, py = self._pad
+            self._rect = QRectF(x0 - px, y0 - py, x1 - x0 + 2 * px, y1 - y0 + 2 * py)
+        return self._rect
+
+
+def _row_min_max(data: np.ndarray) -> tuple[list[float], list[float]]:
+    """Min and max of each row as floats (NaN for empty rows)."""
+    if data.shape[1] == 0:
+        return [math.nan] * data.shape[0], [math.nan] * data.shape[0]
+    return data.min(axis=1).tolist(), data.max(axis=1).tolist()
+
+
+def _scales(stream: str) -> np.ndarray:
+    """SI -> display factor of each row of a stream, as a column for broadcasting."""
+    channels = TELEMETRY_CHANNELS if stream == "telemetry" else REFERENCE_CHANNELS
+    by_quantity = {sig.quantity: sig.scale for sig in SIGNALS if sig.stream == stream}
+    return np.array([by_quantity.get(c.split(".")[0], 1.0) for c in channels])[:, None]
+
+
 def _rows(stream: str) -> dict[str, int]:
     channels = TELEMETRY_CHANNELS if stream == "telemetry" else REFERENCE_CHANNELS
     return {name: i for i, name in enumerate(channels)}
@@ -96,10 +174,16 @@ class PlotPanel(QWidget):
         self.autoscale = True
         self.hidden: set[str] = set()
         self.frames = 0
+        self.curve_updates = 0  # setData calls made (the rest were skipped as unchanged)
         self._frozen: Snapshot | None = None
+        self._last_frame: tuple | None = None   # what the last frame drew, to skip a repeat
+        self._flat: dict[tuple[str, str], tuple[float, float, float]] = {}  # curve -> (level, x0, x1)
         self._y_ranges: dict[tuple[str, str], tuple[float, float]] = {}
         self._tel_rows = _rows("telemetry")
         self._ref_rows = _rows("reference")
+        self._tel_scale = _scales("telemetry")
+        self._ref_scale = _scales("reference")
+        self._pad_cache: tuple | None = None
         self._build()
         self._timer = QTimer(self)
         self._timer.timeout.connect(self.redraw)
@@ -166,6 +250,8 @@ class PlotPanel(QWidget):
                 for side in ("left", "bottom"):
                     # "(x0.001)" on a deg axis misleads, and re-labelling costs every frame
                     plot.getAxis(side).enableAutoSIPrefix(False)
+                    # ticks and grid change only with the range: blit them, do not repaint them
+                    plot.getAxis(side).setCacheMode(QGraphicsItem.CacheMode.DeviceCoordinateCache)
                 plot.setMenuEnabled(False)
                 plot.hideButtons()
                 if row == 0:
@@ -186,10 +272,12 @@ class PlotPanel(QWidget):
                 for sig in SIGNALS:
                     if sig.column != column:
                         continue
-                    # solid pens only: a dashed pen on dense min/max data costs 40 % of a frame
+                    # solid 1 px pens, no antialiasing: a dashed or smoothed pen on dense
+                    # min/max data costs 40 % of a frame
                     pen = pg.mkPen(sig.color, width=1)
-                    curve = plot.plot(pen=pen, name=sig.label if legend is not None else None,
-                                      skipFiniteCheck=True)
+                    curve = _Curve(pen=pen, name=sig.label if legend is not None else None,
+                                   skipFiniteCheck=True, antialias=False)
+                    plot.addItem(curve)
                     self.curves[(sig.name, axis)] = curve
                 cursor = pg.InfiniteLine(angle=90, movable=True, pen=pg.mkPen("#ffffff", width=1))
                 cursor.setVisible(False)
@@ -197,6 +285,7 @@ class PlotPanel(QWidget):
                 plot.addItem(cursor, ignoreBounds=True)
                 self.cursors.append(cursor)
                 self.plots[(axis, column)] = plot
+                plot.getViewBox().sigYRangeChanged.connect(self._y_range_changed)
         self._master = master
         self._panning = False
         self._t0 = 0.0  # device time of x = 0 (the newest sample drawn)
@@ -228,9 +317,11 @@ class PlotPanel(QWidget):
             self.hidden.add(name)
         if self.signal_actions[name].isChecked() != visible:
             self.signal_actions[name].setChecked(visible)
-        for (sig_name, _axis), curve in self.curves.items():
+        for (sig_name, axis), curve in self.curves.items():
             if sig_name == name:
                 curve.setVisible(visible)
+                self._flat.pop((sig_name, axis), None)  # its data are stale: set them again
+        self._last_frame = None
         if self.paused:
             self._draw(self._frozen_range())
 
@@ -268,13 +359,22 @@ class PlotPanel(QWidget):
 
     # -- drawing ------------------------------------------------------------------------
     def redraw(self) -> None:
-        """One frame: pull the live window (no-op when paused, the frozen copy stays)."""
-        if self.paused:
+        """One frame: pull the live window.
+
+        A no-op when paused (the frozen copy stays), while the window is minimised, and when
+        neither the data nor the view changed since the last frame.
+        """
+        if self.paused or self.window().isMinimized():
             return
         t_end = self.store.last_t()
         if t_end is None:
             return
+        key = (t_end, self.window_s, self.autoscale, self._master.getViewBox().width(),
+               self._master.getViewBox().height())
+        if key == self._last_frame:
+            return
         self._draw((t_end - self.window_s, t_end))
+        self._last_frame = key
 
     def visible_range(self) -> tuple[float, float]:
         """The time window in view, in device time (s)."""
@@ -311,24 +411,29 @@ class PlotPanel(QWidget):
             t, tel = minmax_decimate(snap.t_s, snap.telemetry, n_bins)
             tr, ref = minmax_decimate(snap.t_ref_s, snap.reference, n_bins)
         t, tr = t - self._t0, tr - self._t0
+        # display units for all rows at once, and every row's min and max in one pass each
+        tel, ref = tel * self._tel_scale, ref * self._ref_scale
+        tel_lo, tel_hi, ref_lo, ref_hi = (*_row_min_max(tel), *_row_min_max(ref))
+        # a flat curve redrawn over the same span to within a pixel would paint the same pixels
+        px_s = (hi - lo) / max(1.0, float(self._master.getViewBox().width()))
+        pads = self._pads(px_s)
         bounds: dict[tuple[str, str], list[float]] = {}
         for sig in SIGNALS:
             if sig.name in self.hidden:
                 continue
-            rows, tt, data = ((self._tel_rows, t, tel) if sig.stream == "telemetry"
-                              else (self._ref_rows, tr, ref))
+            rows, tt, data, d_lo, d_hi = ((self._tel_rows, t, tel, tel_lo, tel_hi) if sig.stream == "telemetry"
+                                          else (self._ref_rows, tr, ref, ref_lo, ref_hi))
             for axis in AXES:
-                y = data[rows[f"{sig.quantity}.{axis}"]]
-                if sig.scale != 1.0:
-                    y = y * sig.scale
-                self.curves[(sig.name, axis)].setData(tt, y)
+                row = rows[f"{sig.quantity}.{axis}"]
+                y, y_lo, y_hi = data[row], d_lo[row], d_hi[row]
+                self._set_curve((sig.name, axis), tt, y, y_lo, y_hi, px_s, pads[(axis, sig.column)])
                 if y.size:
                     b = bounds.setdefault((axis, sig.column), [math.inf, -math.inf])
-                    b[0], b[1] = min(b[0], float(y.min())), max(b[1], float(y.max()))
+                    b[0], b[1] = min(b[0], y_lo), max(b[1], y_hi)
         if self.autoscale:
             self._autoscale(bounds)
-        if set_range:
-            vb = self._master.getViewBox()
+        vb = self._master.getViewBox()
+        if set_range and vb.viewRange()[0] != [lo - self._t0, hi - self._t0]:  # live: (-window, 0) holds
             self._panning = True  # our own range change is not a user pan
             try:
                 vb.setXRange(lo - self._t0, hi - self._t0, padding=0.0)
@@ -337,6 +442,36 @@ class PlotPanel(QWidget):
             vb.updateMatrix()  # else the X change and the data change paint twice
         self.frames += 1
         self.redrawn.emit()
+
+    def _pads(self, px_s: float) -> dict[tuple[str, str], tuple[float, float]]:
+        """2 px in data units per plot (x, y): the margin of a curve's bounding rect for its pen.
+        Kept until a Y range, the plot size or the time per pixel changes."""
+        size = (self.graphics.width(), self.graphics.height())
+        if self._pad_cache is None or self._pad_cache[0] != (px_s, size):
+            out = {}
+            for key, plot in self.plots.items():
+                vb = plot.getViewBox()
+                y0, y1 = vb.viewRange()[1]
+                out[key] = (2.0 * px_s, 2.0 * (y1 - y0) / max(1.0, float(vb.height())))
+            self._pad_cache = ((px_s, size), out)
+        return self._pad_cache[1]
+
+    def _y_range_changed(self, *_args) -> None:
+        self._pad_cache = None
+
+    def _set_curve(self, key, x: np.ndarray, y: np.ndarray, y_lo: float, y_hi: float, px_s: float,
+                   pad: tuple[float, float]) -> None:
+        """Give a curve its new data, unless it is flat at the level and span already drawn."""
+        old = self._flat.get(key)
+        if y_lo == y_hi and x.size:  # flat (NaN compares unequal: never flat)
+            x0, x1 = float(x[0]), float(x[-1])
+            if old is not None and old[0] == y_lo and abs(old[1] - x0) < px_s and abs(old[2] - x1) < px_s:
+                return
+            self._flat[key] = (y_lo, x0, x1)
+        elif old is not None:
+            del self._flat[key]
+        self.curves[key].set_curve(x, y, y_lo, y_hi, pad)
+        self.curve_updates += 1
 
     def _autoscale(self, bounds: dict) -> None:
         """Fit Y to the data, with hysteresis: a range that still fits and is not much too
@@ -353,7 +488,14 @@ class PlotPanel(QWidget):
                 continue
             new = (lo - 0.08 * span, hi + 0.08 * span)
             self._y_ranges[key] = new
-            self.plots[key].getViewBox().setYRange(*new, padding=0.0)
+            vb = self.plots[key].getViewBox()
+            vb.setYRange(*new, padding=0.0)
+            # the curves' bounding-rect margins follow the new pixel size
+            py = 2.0 * (new[1] - new[0]) / max(1.0, float(vb.height()))
+            for sig in SIGNALS:
+                if sig.column == key[1]:
+                    curve = self.curves[(sig.name, key[0])]
+                    curve.set_pad((curve.pad[0], py))
 
     # -- cursor readout -----------------------------------------------------------------------
     def _cursor_moved(self, line) -> None:

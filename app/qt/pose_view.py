@@ -2,6 +2,10 @@
 wireframe, from the newest joint angles and references (``plant.kinematics``).
 
 Drawn with plain pyqtgraph lines: OpenGL under Xvfb is 2-5x slower (TOOLCHAIN.md).
+The view refreshes at ``refresh_ms`` while the gimbal moves; a pose that moved less than
+:data:`STILL_RAD` is not redrawn, and after :data:`STILL_AFTER_S` without motion the view
+polls at ``IDLE_REFRESH_MS`` only, back to full rate on the first motion.  Nothing is drawn
+while the view is hidden or its window minimised.
 """
 
 from __future__ import annotations
@@ -16,6 +20,9 @@ from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
 from plant import kinematics as kin  # the lead's kinematics: the view shows the model's geometry
 
 BODY_COLOURS = ("#9aa4b0", "#4da6ff", "#33cc66", "#ff9933")  # base, yaw link, roll link, cradle
+STILL_RAD = math.radians(0.05)  # below a pixel of the view (about 20 cm across 300 px)
+STILL_AFTER_S = 1.0
+IDLE_REFRESH_MS = 500
 
 
 def pose_points(params, theta) -> list[np.ndarray]:
@@ -78,6 +85,10 @@ class PoseView(QWidget):
         self.store = store
         self.params = params
         self.theta_rad = np.zeros(3)
+        self.refresh_ms = int(refresh_ms)
+        self.draws = 0  # poses drawn (for tests and the bench)
+        self._drawn: tuple[np.ndarray, np.ndarray | None] | None = None
+        self._still_s = 0.0
         self.plot = pg.PlotWidget()
         self.plot.setBackground("#101418")
         self.plot.setAspectLocked(True)
@@ -109,8 +120,8 @@ class PoseView(QWidget):
             self._timer.start(refresh_ms)
 
     def refresh(self) -> None:
-        if not self.isVisible():
-            return  # a hidden tab costs nothing
+        if not self.isVisible() or self.window().isMinimized():
+            return  # a hidden tab or a minimised window costs nothing
         t = self.store.last_t()
         if t is None:
             return
@@ -119,7 +130,29 @@ class PoseView(QWidget):
             return
         theta = snap.telemetry[0:3, -1]
         ref = snap.reference[0:3, -1] if snap.t_ref_s.size else None
-        self.set_pose(theta, ref)
+        if self._moved(theta, ref):
+            self._still_s = 0.0
+            self._set_rate(self.refresh_ms)
+            self.set_pose(theta, ref)
+        else:
+            self._still_s += self._timer.interval() / 1000.0
+            if self._still_s >= STILL_AFTER_S:
+                self._set_rate(max(self.refresh_ms, IDLE_REFRESH_MS))
+
+    def _moved(self, theta, ref) -> bool:
+        """Whether the pose (or its reference ghost) differs from the one drawn by STILL_RAD or more."""
+        if self._drawn is None:
+            return True
+        d_theta, d_ref = self._drawn
+        if not np.all(np.abs(np.asarray(theta) - d_theta) < STILL_RAD):
+            return True
+        if (ref is None) != (d_ref is None):
+            return True
+        return ref is not None and not np.all(np.abs(np.asarray(ref) - d_ref) < STILL_RAD)
+
+    def _set_rate(self, ms: int) -> None:
+        if self._timer.isActive() and self._timer.interval() != ms:
+            self._timer.setInterval(ms)
 
     def set_pose(self, theta_rad, theta_ref_rad=None) -> None:
         """Draw the pose of ``theta_rad`` (and a grey ghost at the reference, if given)."""
@@ -131,6 +164,9 @@ class PoseView(QWidget):
             for ghost, pts in zip(self.ghosts, pose_points(self.params, theta_ref_rad), strict=True):
                 xy = project(pts)
                 ghost.setData(xy[:, 0], xy[:, 1])
+        self._drawn = (self.theta_rad.copy(),
+                       None if theta_ref_rad is None else np.asarray(theta_ref_rad, dtype=float).copy())
+        self.draws += 1
         deg = np.degrees(self.theta_rad)
         self.label.setText(f"yaw {deg[0]:+.1f}°  roll {deg[1]:+.1f}°  pitch {deg[2]:+.1f}°"
                            + ("   (grey: reference)" if theta_ref_rad is not None else ""))

@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from PySide6.QtCore import Qt
 
 from app.core.telemetry_store import TelemetryStore
 from app.qt.plot_panel import N_BINS, PlotPanel
@@ -116,7 +117,14 @@ def test_timer_pulls_frames(qtbot):
     fill(store, 100)
     p = PlotPanel(store, redraw_ms=10)
     qtbot.addWidget(p)
-    qtbot.waitUntil(lambda: p.frames >= 3, timeout=3000)
+    tick = [100]
+
+    def new_sample_then_check():
+        tick[0] += 1
+        fill(store, 1, start=tick[0])  # frames are drawn for new data only
+        return p.frames >= 3
+
+    qtbot.waitUntil(new_sample_then_check, timeout=3000)
 
 
 def test_panning_while_paused_draws_the_frozen_data_in_view(panel):
@@ -129,3 +137,123 @@ def test_panning_while_paused_draws_the_frozen_data_in_view(panel):
     assert p.visible_range() == pytest.approx((2.0, 6.0))
     x, _ = p.curves[("theta", "YAW")].getData()
     assert x[0] + 30.0 == pytest.approx(2.0, abs=0.02) and x[-1] + 30.0 == pytest.approx(6.0, abs=0.02)
+
+
+# -- idle cost -------------------------------------------------------------------------------
+
+def test_no_new_data_no_frame_and_flat_curves_keep_their_data(panel):
+    store, p = panel
+    fill(store, 1500)
+    p.redraw()
+    assert p.frames == 1
+    p.redraw()  # nothing arrived, the view did not change
+    assert p.frames == 1
+    flat = p.curves[("motor", "YAW")]  # 100 permille all along
+    x_before = flat.getData()[0]
+    updates = p.curve_updates
+    fill(store, 2, start=1501)
+    p.redraw()
+    assert p.frames == 2
+    # the moving yaw angle and its attitude twin were set again; the flat curves were not
+    assert p.curve_updates - updates == 2
+    assert flat.getData()[0] is x_before
+    _, y = p.curves[("theta", "YAW")].getData()
+    assert np.isclose(y[-2:], math.degrees(0.5 * math.sin(15.02))).any()  # the newest bin's min/max pair
+    # a flat signal that changes level is drawn at once
+    store.append_telemetry(TelemetrySample(1503, (0.0, 0.1, -0.2), (1.0, 0.0, 0.0), (0.0, 0.0, 0.3),
+                                           (0.0, 0.1, -0.2), (250.0, 0.0, -500.0)))
+    p.redraw()
+    assert p.curves[("motor", "YAW")].getData()[1].max() == pytest.approx(250.0)
+
+
+def test_flat_curve_redrawn_when_its_span_grows(panel):
+    store, p = panel
+    fill(store, 200)  # 2 s of a 10 s window: the flat lines grow leftwards until it fills
+    p.redraw()
+    x0 = p.curves[("motor", "ROLL")].getData()[0][0]
+    fill(store, 100, start=201)
+    p.redraw()
+    assert p.curves[("motor", "ROLL")].getData()[0][0] < x0 - 0.9
+
+
+def test_hidden_signal_shown_again_gets_fresh_data(panel):
+    store, p = panel
+    fill(store, 1500)
+    p.redraw()
+    p.set_signal_visible("motor", False)
+    fill(store, 500, start=1501)
+    p.redraw()
+    p.set_signal_visible("motor", True)
+    p.redraw()
+    x, _ = p.curves[("motor", "PITCH")].getData()
+    assert x[-1] == pytest.approx(0.0) and x[0] == pytest.approx(-10.0, abs=0.05)
+
+
+def test_nothing_drawn_while_minimised(qtbot, panel):
+    store, p = panel
+    fill(store, 500)
+    p.show()
+    p.redraw()
+    frames = p.frames
+    p.setWindowState(Qt.WindowState.WindowMinimized)
+    qtbot.waitUntil(p.isMinimized, timeout=2000)
+    fill(store, 100, start=501)
+    p.redraw()
+    assert p.frames == frames
+    p.setWindowState(Qt.WindowState.WindowNoState)
+    qtbot.waitUntil(lambda: not p.isMinimized(), timeout=2000)
+    p.redraw()
+    assert p.frames == frames + 1
+    assert p.visible_range()[1] == pytest.approx(6.0)
+
+
+def test_curves_are_plain_solid_unsmoothed_and_axes_cached(panel):
+    from PySide6.QtWidgets import QGraphicsItem
+
+    _, p = panel
+    for curve in p.curves.values():
+        assert curve.opts["antialias"] is False
+        assert curve.opts["pen"].style() == Qt.PenStyle.SolidLine and curve.opts["pen"].width() <= 1
+    axis = p.plots[("ROLL", "rate")].getAxis("left")
+    assert axis.cacheMode() == QGraphicsItem.CacheMode.DeviceCoordinateCache
+
+
+def test_curve_bounds_come_from_the_panel_not_a_scan(panel):
+    store, p = panel
+    fill(store, 1500)
+    p.redraw()
+    curve = p.curves[("theta", "YAW")]
+    x, y = curve.getData()
+    assert curve.dataBounds(0) == (pytest.approx(x[0]), pytest.approx(x[-1]))
+    assert curve.dataBounds(1) == (pytest.approx(float(y.min())), pytest.approx(float(y.max())))
+
+
+def test_pose_view_skips_a_still_pose_and_slows_down_until_it_moves(qtbot):
+    from app.qt.pose_view import IDLE_REFRESH_MS, PoseView
+
+    store = TelemetryStore(1000)
+    view = PoseView(store, refresh_ms=100)
+    qtbot.addWidget(view)
+    view.show()
+
+    def sample(tick, theta):
+        store.append_telemetry(TelemetrySample(tick, theta, (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0)))
+        store.append_reference(ReferenceSample(tick, (0.0, 0.0, 0.0), (0, 0, 0)))
+
+    sample(1, (0.2, 0.0, 0.0))
+    view.refresh()
+    draws = view.draws
+    for tick in range(2, 13):  # 1.1 s at rest (encoder noise far below a pixel)
+        sample(tick, (0.2 + 1e-5 * (tick % 2), 0.0, 0.0))
+        view.refresh()
+    assert view.draws == draws  # nothing moved: nothing redrawn
+    assert view._timer.interval() == IDLE_REFRESH_MS
+    sample(13, (0.3, 0.0, 0.0))
+    view.refresh()
+    assert view.draws == draws + 1 and view.theta_rad[0] == pytest.approx(0.3)
+    assert view._timer.interval() == 100  # full rate again on the first motion
+    view.setWindowState(Qt.WindowState.WindowMinimized)
+    qtbot.waitUntil(view.isMinimized, timeout=2000)
+    sample(14, (0.6, 0.0, 0.0))
+    view.refresh()
+    assert view.draws == draws + 1  # minimised: not drawn
