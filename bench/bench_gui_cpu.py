@@ -5,9 +5,9 @@ does) in its own process under Xvfb, lets it warm up, then reads the process's C
 (user + system, all threads, from ``/proc/<pid>/stat``) over the measuring time and the plot
 frames drawn in it.  Cases:
 
-* ``uart``: the window on ``uart:socket://127.0.0.1:PORT`` to a ``kardan sim --uart tcp:0``
-  device in another process, 100 Hz telemetry, the gimbal at rest (IDLE) -- the window's CPU
-  alone;
+* ``uart``: the window on ``uart:/dev/pts/N`` to a ``kardan sim --uart pty`` device in
+  another process (a pty reports how many bytes wait, as a serial port does), 100 Hz
+  telemetry, the gimbal at rest (IDLE) -- the window's CPU alone;
 * ``sim``: the window on ``sim`` (the simulated gimbal runs inside the window's process),
   100 Hz telemetry, at rest.
 
@@ -99,17 +99,17 @@ def _env(tree: Path, config: str) -> dict[str, str]:
 
 
 def start_device(tree: Path, env: dict[str, str]) -> tuple[subprocess.Popen, str]:
-    """``kardan sim --uart tcp:0`` of ``tree``; returns the process and the link to it."""
-    proc = subprocess.Popen([sys.executable, "-m", "app", "sim", "--uart", "tcp:0"], cwd=tree, env=env,
+    """``kardan sim --uart pty`` of ``tree``; returns the process and the link to it."""
+    proc = subprocess.Popen([sys.executable, "-m", "app", "sim", "--uart", "pty"], cwd=tree, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = proc.stdout.readline()
-    m = re.search(r"socket://\S+", line)
+    m = re.search(r"uart: (\S+)", line)
     if m is None:
         proc.kill()
         sys.exit(f"bench_gui_cpu: the device did not say where it listens: {line!r}")
     # keep reading its output so the device never blocks on a full pipe
     threading.Thread(target=proc.stdout.read, daemon=True).start()
-    return proc, "uart:" + m.group(0)
+    return proc, "uart:" + m.group(1)
 
 
 def measure(tree: Path, case: str, warmup_s: float, seconds: float) -> dict:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import QRectF, Qt, QTimer, Signal
+from PySide6.QtGui import QPainter
 from PySide6.QtWidgets import (
     QCheckBox,
     QFileDialog,
@@ -90,6 +91,7 @@ class _Curve(pg.PlotCurveItem):
         self._bounds: tuple[tuple[float, float], tuple[float, float]] | None = None
         self._pad = (0.0, 0.0)
         self._rect: QRectF | None = None
+        self._poly = None
 
     def set_curve(self, x: np.ndarray, y: np.ndarray, y_lo: float, y_hi: float, pad: tuple[float, float]) -> None:
         """New data (float arrays of one length; ``y_lo``/``y_hi`` their finite min and max, or
@@ -104,7 +106,20 @@ class _Curve(pg.PlotCurveItem):
         self.informViewBoundsChanged()
         self.path = self.fillPath = self._fillPathList = self._mouseShape = None
         self._lineSegmentsRendered = False
+        self._poly = None
         self.update()
+
+    def paint(self, p, opt, widget) -> None:
+        """One polyline, 1 px, not antialiased (PlotCurveItem's own paint for data with gaps)."""
+        x = self.xData
+        if self._bounds is None or x is None or len(x) == 0:
+            super().paint(p, opt, widget)
+            return
+        if self._poly is None:
+            self._poly = pg.functions.arrayToQPolygonF(x, self.yData)
+        p.setRenderHint(QPainter.RenderHint.Antialiasing, False)
+        p.setPen(self.opts["pen"])
+        p.drawPolyline(self._poly)
 
     @property
     def pad(self) -> tuple[float, float]:
@@ -133,6 +148,24 @@ class _Curve(pg.PlotCurveItem):
             px, py = self._pad
             self._rect = QRectF(x0 - px, y0 - py, x1 - x0 + 2 * px, y1 - y0 + 2 * py)
         return self._rect
+
+
+class _Axis(pg.AxisItem):
+    """An axis whose bounding rect (its own area, and the view under it for the grid lines) is
+    kept while neither geometry changes: the scene asks for it several times per paint."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._br_key: tuple | None = None
+        self._br = QRectF()
+
+    def boundingRect(self) -> QRectF:  # noqa: N802 (Qt's name)
+        view = self.linkedView()
+        key = (self.geometry(), None if view is None else view.geometry(), self.grid)
+        if key != self._br_key:
+            self._br = super().boundingRect()
+            self._br_key = key
+        return self._br
 
 
 def _row_min_max(data: np.ndarray) -> tuple[list[float], list[float]]:
@@ -242,7 +275,8 @@ class PlotPanel(QWidget):
         master = None
         for row, axis in enumerate(AXES):
             for col, (column, title, unit) in enumerate(COLUMNS):
-                plot = self.graphics.addPlot(row=row, col=col)
+                plot = self.graphics.addPlot(row=row, col=col,
+                                             axisItems={"left": _Axis("left"), "bottom": _Axis("bottom")})
                 # x grid lines would make every axis re-tick on each scrolled frame
                 plot.showGrid(x=row == len(AXES) - 1, y=True, alpha=0.25)
                 plot.getAxis("left").setLabel(f"{axis.lower()} {title} [{unit}]")
