@@ -36,7 +36,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_plot import start_xvfb  # noqa: E402
+from bench_plot import start_xvfb, stop_xvfb  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BASELINE_TAG = "baseline-pre-structure"
@@ -197,9 +197,7 @@ def main() -> int:
     finally:
         if old is not None:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
-        if xvfb is not None:
-            xvfb.terminate()
-            xvfb.wait(5)
+        stop_xvfb(xvfb)
     return 0
 
 

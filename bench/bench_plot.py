@@ -52,6 +52,13 @@ def start_xvfb(size: str) -> subprocess.Popen | None:
     return proc
 
 
+def stop_xvfb(proc: subprocess.Popen | None) -> None:
+    """End the Xvfb that :func:`start_xvfb` started (None: there was a display already)."""
+    if proc is not None:
+        proc.terminate()
+        proc.wait(5)
+
+
 def synthetic(n: int, rows: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     t = np.arange(n) / RATE_HZ
@@ -156,9 +163,7 @@ def main() -> int:
             naive = run_naive(app, n, args.seconds, (w, h))
             print(f"{name:<8}{n:>14,}{panel:>12.1f}{naive:>12.1f}{panel / naive:>7.1f}x")
     finally:
-        if xvfb is not None:
-            xvfb.terminate()
-            xvfb.wait(5)
+        stop_xvfb(xvfb)
     return 0
 
 
