@@ -360,3 +360,21 @@ def test_open_to_network_warning():
     assert open_to_network_warning("udpin:0.0.0.0:14560", KEY) is None
     assert open_to_network_warning("udpin:127.0.0.1:14560", None) is None
     assert open_to_network_warning("udpout:10.0.0.5:14550", None) is None
+
+
+def test_peer_table_is_bounded(udp_ls, monkeypatch):
+    import plant.mavgimbal.link
+
+    monkeypatch.setattr(plant.mavgimbal.link, "MAX_PEERS", 4)
+    first = [udp_ls.peer(200, 100 + i) for i in range(4)]
+    for p in first:
+        p.send(p.mav.heartbeat_encode(6, 8, 0, 0, 0))
+    assert udp_ls.until(lambda: all(p.of("HEARTBEAT") for p in first))
+    late = udp_ls.peer(200, 120)
+    late.send(late.mav.heartbeat_encode(6, 8, 0, 0, 0))
+    assert udp_ls.until(lambda: udp_ls.server.link.dropped_peers == 1, max_ticks=50)
+    udp_ls.run(50)
+    assert late.got == [] and len(udp_ls.server.peers) == 4
+    udp_ls.run(600)  # the four are forgotten: room again
+    late.send(late.mav.heartbeat_encode(6, 8, 0, 0, 0))
+    assert udp_ls.until(lambda: late.of("HEARTBEAT"))
