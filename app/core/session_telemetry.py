@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.core.kdlog import KIND_EVENT, KIND_META, KIND_NAMES, KIND_RX, KIND_TX, Session
+from protocol.types import TICK_HZ
 
 _AX = ("yaw", "roll", "pitch")
 #: decoded telemetry columns, in ``$T`` then ``$R`` field order, units in the names
@@ -28,7 +29,6 @@ R_COLUMNS: tuple[str, ...] = tuple(
 COLUMNS: tuple[str, ...] = ("t_s", "tick", "t_rx_s", *T_COLUMNS, *R_COLUMNS)
 STATUS_COLUMNS = ("t_s", "tick", "mode", "motors", "vbat_v", "rx_bad", "tx_drop")
 PROTOCOLS = ("uart", "mavlink")
-_TICKS_PER_S = 100.0  # the device's control loop
 
 
 @dataclass(frozen=True)
@@ -128,7 +128,7 @@ def _telemetry(tick: np.ndarray, t_rx_s: np.ndarray, values: np.ndarray, bad: in
     """Columns from unwrapped ticks, receive times and the 21 values (both protocols)."""
     if tick0 is None:
         tick0 = int(tick[0]) if tick.size else 0
-    cols: dict[str, np.ndarray] = {"t_s": (tick - tick0) / _TICKS_PER_S, "tick": tick, "t_rx_s": t_rx_s - t0_mono}
+    cols: dict[str, np.ndarray] = {"t_s": (tick - tick0) / TICK_HZ, "tick": tick, "t_rx_s": t_rx_s - t0_mono}
     for j, name in enumerate((*T_COLUMNS, *R_COLUMNS)):
         cols[name] = values[:, j]
     telem = Telemetry(cols, {}, [], bad, protocol=protocol)
@@ -147,7 +147,7 @@ def decode_telemetry(session: Session) -> Telemetry:
     """
     if session_protocol(session, strict=False) == "mavlink":
         return _decode_mavlink(session)
-    from protocol.uart.decode import FrameIndex, decode_frames, telemetry_mask
+    from protocol.uart.decode import FrameIndex, decode_frames
 
     rx = np.nonzero(session.kind == KIND_RX)[0]
     index = FrameIndex(session.raw, session.offset[rx], session.length[rx], session.t_s[rx])
@@ -155,8 +155,7 @@ def decode_telemetry(session: Session) -> Telemetry:
     t0_mono = float(session.t_s[0]) if len(session) else 0.0
     telem = _telemetry(dec.tick, dec.t_rx_s, dec.values, dec.bad_frames, "uart", t0_mono)
     telem.status = _status_columns(dec.status, telem, from_tick=False)
-    replies = rx[~telemetry_mask(index)]
-    telem.events = _collect_events(session, telem, replies)
+    telem.events = _collect_events(session, telem, rx[dec.other])
     return telem
 
 
@@ -186,7 +185,7 @@ def _status_columns(rows: list[tuple], telem: Telemetry, *, from_tick: bool, tic
     if not rows:
         return {n: np.zeros(0) for n in STATUS_COLUMNS}
     tick = np.array([r[1] for r in rows], np.int64)
-    t_s = (tick - tick0) / _TICKS_PER_S if from_tick else telem.to_device_time(np.array([r[0] for r in rows]))
+    t_s = (tick - tick0) / TICK_HZ if from_tick else telem.to_device_time(np.array([r[0] for r in rows]))
     out = {"t_s": t_s, "tick": tick, "mode": np.array([r[2] for r in rows]),
            "motors": np.array([int(r[3]) for r in rows])}
     for k, name in enumerate(STATUS_COLUMNS[4:], start=4):

@@ -123,6 +123,8 @@ class DecodedFrames:
     bad_frames: int = 0
     #: (n, 12) float64: the ``$TRUTH`` of each row (:data:`TRUTH_COLUMNS`), NaN where none
     truth: np.ndarray = field(default_factory=lambda: np.zeros((0, len(TRUTH_SENTENCE.divisors))))
+    #: int64: the frames that are not of a :data:`TELEMETRY_TYPES` type (replies and the like)
+    other: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 _HEXVAL = np.full(256, -1, np.int16)
@@ -141,14 +143,6 @@ def frames_of_type(index: FrameIndex, type_: bytes) -> np.ndarray:
     for k, ch in enumerate(type_ + b","):
         ok &= b[off + 1 + k] == ch
     return sel[ok]
-
-
-def telemetry_mask(index: FrameIndex) -> np.ndarray:
-    """True for frames that start like one of :data:`TELEMETRY_TYPES` (``$T,`` ...)."""
-    mask = np.zeros(len(index), bool)
-    for type_ in TELEMETRY_TYPES:
-        mask[frames_of_type(index, type_)] = True
-    return mask
 
 
 def decode_int_sentence(index: FrameIndex, sentence: IntSentence,
@@ -245,12 +239,14 @@ def join_by_tick(tick: np.ndarray, t_idx: np.ndarray, idx: np.ndarray, raw_tick:
     return order[at[hit]], hit
 
 
-def decode_status_frames(index: FrameIndex) -> tuple[list[tuple], int]:
-    """``$S`` frames through the live frame decoder and :func:`decode_status`:
-    ``(rows (t, tick, mode, motors_on, vbat_v, rx_bad, tx_drop), frames dropped)``."""
+def decode_status_frames(index: FrameIndex, idx: np.ndarray | None = None) -> tuple[list[tuple], int]:
+    """``$S`` frames (among ``idx``, or all) through the live frame decoder and
+    :func:`decode_status`: ``(rows (t, tick, mode, motors_on, vbat_v, rx_bad, tx_drop),
+    frames dropped)``."""
     rows, bad = [], 0
-    for k in frames_of_type(index, b"S").tolist():
-        frames = FrameDecoder().feed(index.frame(k))  # one record is one whole frame
+    decoder = FrameDecoder()
+    for k in (frames_of_type(index, b"S") if idx is None else idx).tolist():
+        frames = decoder.feed(index.frame(k))  # a frame ends in the record that holds its '\n'
         try:
             if len(frames) != 1:
                 raise ProtocolError("not one valid frame")
@@ -269,7 +265,8 @@ def decode_frames(index: FrameIndex) -> DecodedFrames:
     ``values[:, 15:21]`` (NaN where none).  ``bad_frames`` counts the telemetry frames
     dropped.
     """
-    t_idx = frames_of_type(index, T_SENTENCE.type)
+    typed = {type_: frames_of_type(index, type_) for type_ in TELEMETRY_TYPES}
+    t_idx = typed[T_SENTENCE.type]
     t_keep, t_vals = decode_int_sentence(index, T_SENTENCE, t_idx)
     tick = unwrap_ticks(t_vals[:, 0])
     values = np.full((tick.size, N_VALUES), np.nan)
@@ -277,18 +274,22 @@ def decode_frames(index: FrameIndex) -> DecodedFrames:
     bad = t_idx.size - t_keep.size
     truth = np.full((tick.size, len(TRUTH_SENTENCE.divisors)), np.nan)
     for sentence, out in ((R_SENTENCE, values[:, 15:]), (TRUTH_SENTENCE, truth)):
-        idx = frames_of_type(index, sentence.type)
+        idx = typed[sentence.type]
         keep, vals = decode_int_sentence(index, sentence, idx)
         rows, hit = join_by_tick(tick, t_keep, keep, vals[:, 0])
         out[rows] = vals[hit, 1:] / np.array(sentence.divisors)
         bad += idx.size - keep.size
-    status, bad_status = decode_status_frames(index)
-    return DecodedFrames(tick, index.t_s[t_keep], values, t_keep, status, bad + bad_status, truth)
+    status, bad_status = decode_status_frames(index, typed[b"S"])
+    is_telemetry = np.zeros(len(index), bool)
+    for found in typed.values():
+        is_telemetry[found] = True
+    return DecodedFrames(tick, index.t_s[t_keep], values, t_keep, status, bad + bad_status, truth,
+                         np.nonzero(~is_telemetry)[0])
 
 
 __all__ = [
     "MAX_INT_DIGITS", "N_VALUES", "R_SENTENCE", "TELEMETRY_TYPES", "TRUTH_COLUMNS", "TRUTH_SENTENCE", "T_SENTENCE",
     "DecodedFrames", "FrameIndex", "IntSentence",
     "decode_frames", "decode_int_sentence", "decode_status_frames", "frames_of_type", "join_by_tick",
-    "telemetry_mask", "unwrap_ticks",
+    "unwrap_ticks",
 ]
