@@ -95,7 +95,11 @@ def run_step(args: argparse.Namespace) -> int:
     print(f"  speed before step   {start:+.4f} rad/s")
     print(f"  steady speed        {steady:+.4f} rad/s  (mean of the last 20 % of the run)")
     print(f"  63 % rise time      {tau_s * 1e3:.1f} ms")
-    print(f"  final angle         {post[-1, 2 + k]:+.4f} rad (the model has no mechanical stops)")
+    final_rad = float(post[-1, 2 + k])
+    stop = params.end_stops[k]
+    at_stop = " (at its mechanical end stop)" if not stop.min_rad < final_rad < stop.max_rad else ""
+    print(f"  final angle         {final_rad:+.4f} rad{at_stop}, end stops {stop.min_rad:+.3f} .. "
+          f"{stop.max_rad:+.3f} rad")
     if args.csv:
         try:
             with open(args.csv, "w", newline="") as fh:
