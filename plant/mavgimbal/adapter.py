@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from protocol.types import AXES, ReferenceSample, StatusSample, TelemetrySample
+from protocol.types import AXES, ReferenceSample, StatusSample, TelemetrySample, TruthSample
 
 
 class DeviceAdapter:
@@ -72,6 +72,15 @@ class DeviceAdapter:
         fw = self.fw
         return StatusSample(fw.tick_count, fw.mode, fw.motors_on, fw.vbat_mv / 1000.0, fw.rx_bad & 0xFFFFFFFF,
                             fw.tx_drop & 0xFFFFFFFF)
+
+    def truth(self) -> TruthSample | None:
+        """The simulator's true state of this tick (None while the device's truth is switched off)."""
+        if not self.device.truth_enabled:
+            return None
+        sim = self.device.sim
+        camera, base = sim.true_attitudes_rad()
+        return TruthSample(self.fw.tick_count, tuple(sim.theta_rad.tolist()), tuple(sim.omega_rad_s.tolist()),
+                           tuple(camera), tuple(base))
 
     def joint_limits_rad(self) -> dict[str, tuple[float, float]]:
         return {axis: tuple(lim) for axis, lim in zip(AXES, self.fw.limits_rad, strict=True)}

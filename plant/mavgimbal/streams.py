@@ -85,6 +85,8 @@ class Streams:
             if due is None or tick >= due or due - tick > interval:  # (re)align after start or changes
                 self.send_message(msg_id)
                 self._next_due[msg_id] = tick + interval
+                if msg_id == MSG_DEBUG_FLOAT_ARRAY:
+                    self._send_truth()  # the same tick's true state right behind its KDN_TLM
         if tick % 100 == 0:
             self.server.link.send_streams(self._status_array())
 
@@ -227,6 +229,15 @@ class Streams:
         return self.tx.debug_float_array_encode(
             int(tlm.tick) * codec.TICK_US, codec.TLM_ARRAY_NAME.encode(), codec.TLM_ARRAY_ID,
             data + [0.0] * (58 - len(data)))
+
+    def _send_truth(self) -> None:
+        truth = self.dev.truth()
+        if truth is None:
+            return
+        data = [*truth.theta_rad, *truth.omega_rad_s, *truth.camera_attitude_rad, *truth.base_attitude_rad]
+        self.server.link.send_streams(self.tx.debug_float_array_encode(
+            int(truth.tick) * codec.TICK_US, codec.TRUTH_ARRAY_NAME.encode(), codec.TRUTH_ARRAY_ID,
+            data + [0.0] * (58 - len(data))))
 
     def _status_array(self):
         st = self.dev.status()

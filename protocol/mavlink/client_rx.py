@@ -18,7 +18,7 @@ from protocol.mavlink import codec, params
 from protocol.mavlink.codec import mav2
 from protocol.mavlink.signing import setup_signing
 from protocol.mavlink.transport import MavTransport
-from protocol.types import MODES, DeviceInfo, Gain, ReferenceSample, StatusSample, TelemetrySample
+from protocol.types import MODES, DeviceInfo, Gain, ReferenceSample, StatusSample, TelemetrySample, TruthSample
 
 log = logging.getLogger(__name__)
 
@@ -202,6 +202,9 @@ class ClientReceiver:
             self._emit("reference", ref)
             self._tlm_mono = time.monotonic()
             self._set_tick(tick)
+        elif name == codec.TRUTH_ARRAY_NAME and msg.array_id == codec.TRUTH_ARRAY_ID:
+            # simulated gimbal only: the true state behind the KDN_TLM of the same tick
+            self._emit("truth", TruthSample(tick, tuple(d[0:3]), tuple(d[3:6]), tuple(d[6:9]), tuple(d[9:12])))
         elif name == codec.STATUS_ARRAY_NAME and msg.array_id == codec.STATUS_ARRAY_ID:
             mode_i = int(d[0])
             mode = MODES[mode_i] if 0 <= mode_i < len(MODES) else "?"

@@ -65,6 +65,17 @@ TLM_FIELDS: tuple[str, ...] = (
     "theta_ref_yaw", "theta_ref_roll", "theta_ref_pitch",
     "omega_ref_yaw", "omega_ref_roll", "omega_ref_pitch",
 )
+#: DEBUG_FLOAT_ARRAY with the simulator's true state, right after each KDN_TLM (simulated gimbal
+#: only; UART's ``$TRUTH``).
+TRUTH_ARRAY_NAME = "KDN_TRU"
+TRUTH_ARRAY_ID = 3
+#: layout of the KDN_TRU ``data`` array (rad, rad/s; attitudes (yaw, roll, pitch), Z-X-Y)
+TRUTH_FIELDS: tuple[str, ...] = (
+    "true_theta_yaw", "true_theta_roll", "true_theta_pitch",
+    "true_omega_yaw", "true_omega_roll", "true_omega_pitch",
+    "true_cam_yaw", "true_cam_roll", "true_cam_pitch",
+    "true_base_yaw", "true_base_roll", "true_base_pitch",
+)
 #: layout of KDN_STS ``data``: mode index into protocol.types.MODES, motors 0/1, vbat V, counters.
 STATUS_FIELDS: tuple[str, ...] = ("mode", "motors_on", "vbat_v", "rx_bad", "tx_drop")
 TICK_US = round(TICK_S * 1_000_000)  # one 100 Hz control tick in microseconds

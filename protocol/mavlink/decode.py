@@ -8,6 +8,10 @@ session like a UART one:
 * ``values[:, 0:15]`` are the ``$T`` columns (theta, omega, gyro, attitude, motor; each
   yaw, roll, pitch) and ``values[:, 15:21]`` the ``$R`` columns (theta_ref, omega_ref),
   SI units, from ``DEBUG_FLOAT_ARRAY`` ``KDN_TLM`` (see ``docs/mavlink.md``);
+* ``truth[:, 0:12]``: the simulated gimbal's true state (``KDN_TRU``, codec.TRUTH_FIELDS
+  order: joint angles, joint rates, camera attitude, base attitude), one row per telemetry
+  row, NaN where no truth came with that tick (as the UART decoder's ``truth``); its frames
+  are also listed as text, like every frame but KDN_TLM / KDN_STS;
 * ``status`` rows from ``KDN_STS``;
 * every other frame as one line of text, for the event list.
 """
@@ -23,6 +27,7 @@ from protocol.mavlink import codec
 from protocol.types import MODES
 
 N_VALUES = len(codec.TLM_FIELDS)  # 21
+N_TRUTH = len(codec.TRUTH_FIELDS)  # 12
 
 
 @dataclass
@@ -37,6 +42,8 @@ class DecodedFrames:
     messages: list[tuple[float, str, str]] = field(default_factory=list)
     #: (t, "rx"/"tx", text) of every frame that is not KDN_TLM / KDN_STS
     bad_frames: int = 0
+    #: (n, 12) float64 true state of each telemetry row's tick (NaN: none), codec.TRUTH_FIELDS order
+    truth: np.ndarray = field(default_factory=lambda: np.zeros((0, N_TRUTH)))
 
 
 def _name(msg) -> str:
@@ -57,6 +64,7 @@ def decode_frames(records: Iterable[tuple[float, str, bytes]], *, text_messages:
     ticks: list[int] = []
     times: list[float] = []
     rows: list[list[float]] = []
+    truth: dict[int, list[float]] = {}
     out = DecodedFrames(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, N_VALUES)))
     for t_s, direction, frame in records:
         parser = parsers.get(direction)
@@ -71,6 +79,8 @@ def decode_frames(records: Iterable[tuple[float, str, bytes]], *, text_messages:
                     times.append(float(t_s))
                     rows.append(list(msg.data[:N_VALUES]))
                     continue
+                if name == codec.TRUTH_ARRAY_NAME and msg.array_id == codec.TRUTH_ARRAY_ID:
+                    truth[int(msg.time_usec // codec.TICK_US)] = list(msg.data[:N_TRUTH])  # and its text
                 if name == codec.STATUS_ARRAY_NAME and msg.array_id == codec.STATUS_ARRAY_ID:
                     d = msg.data
                     mode = MODES[int(d[0])] if 0 <= int(d[0]) < len(MODES) else "?"
@@ -84,4 +94,8 @@ def decode_frames(records: Iterable[tuple[float, str, bytes]], *, text_messages:
         out.tick = np.array(ticks, np.int64)
         out.t_rx_s = np.array(times, float)
         out.values = np.array(rows, float)
+        out.truth = np.full((len(rows), N_TRUTH), np.nan)
+        for i, tick in enumerate(ticks):
+            if tick in truth:
+                out.truth[i] = truth[tick]
     return out
