@@ -144,14 +144,13 @@ class AnalyseRunner:
 
     def _run(self, session, t_from: float, t_to: float, axis: str) -> None:
         from app.core.analysis import analyse
-        from app.core.analysis.signals import from_columns
+        from app.core.analysis.signals import from_session
         from app.core.recording import decode_telemetry
 
         try:
             with self._lock:
                 if self._signals is None:
-                    telem = decode_telemetry(session)
-                    self._signals = from_columns(telem.columns, protocol=telem.protocol, path=str(session.path))
+                    self._signals = from_session(session, decode_telemetry(session))
             result = analyse(self._signals, axes=(axis,), t_from_s=t_from, t_to_s=t_to if t_to > t_from else None)
             self._relay.done.emit((result, axis), None)
         except (ValueError, OSError) as exc:

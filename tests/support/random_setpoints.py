@@ -117,3 +117,38 @@ def record_random_session(folder, duration_s: float, *, seed: int, gains: dict[G
     finally:
         client.close()
     return client.recorder.path
+
+
+#: camera attitude half-ranges kept inside what the joints reach (rad): yaw, roll, pitch
+ATT_RANGE_RAD = (0.8, 0.4, 0.6)
+
+
+def drive_random_att(client, duration_s: float = 30.0, *, seed: int = 0,
+                     amplitude_deg: tuple[float, float] = (25.0, 45.0),
+                     hold_s: tuple[float, float] = (1.5, 3.5)) -> int:
+    """Random camera-attitude steps (``ATT``, e.g. over MAVLink) per axis, the setpoint streamed
+    every 0.2 s as a ground station does; returns how many setpoints the gimbal refused."""
+    from protocol.errors import CommandRejected
+
+    rng = np.random.default_rng(seed)
+    target = np.zeros(3)
+    next_change = np.zeros(3, int)
+    refused = 0
+    n = int(round(duration_s * 100))
+    k = 0
+    while k < n:
+        for a in range(3):
+            if k >= next_change[a]:
+                step = math.radians(rng.uniform(*amplitude_deg)) * rng.choice([-1.0, 1.0])
+                if abs(target[a] + step) > ATT_RANGE_RAD[a]:
+                    step = -step
+                target[a] += step
+                next_change[a] = k + int(rng.uniform(*hold_s) * 100)
+        try:
+            client.set_setpoint("ATT", tuple(float(v) for v in target))
+        except CommandRejected:
+            refused += 1
+        ticks = int(max(1, min(next_change.min() - k, n - k, 20)))
+        client.wait_ticks(ticks)
+        k += ticks
+    return refused

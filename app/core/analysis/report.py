@@ -11,7 +11,7 @@ from app.core.analysis.deconvolution import METHOD, DeconvolutionOptions, StepEs
 from app.core.analysis.signals import AXES, REST_AFTER_S, AnalysisError, SessionSignals, load_signals
 from app.core.analysis.spectra import REGIMES, Spectrum, SpectrumOptions, axis_spectra
 
-LOOPS = {"pos": ("theta_ref", "theta"), "vel": ("omega_ref", "omega")}
+LOOPS = ("pos", "vel")  # quantities: SessionSignals.reference_pair
 
 
 @dataclass
@@ -41,6 +41,7 @@ class Analysis:
             "session": sig.path,
             "protocol": sig.protocol,
             "loop": self.loop,
+            "reference": "{} -> {}".format(*self.signals.reference_pair(self.loop)),
             "span_s": [round(self.span_s[0], 4), round(self.span_s[1], 4)],
             "duration_s": round(sig.duration_s, 4),
             "fs_hz": sig.fs_hz,
@@ -101,13 +102,13 @@ def analyse(sig: SessionSignals, *, axes: tuple[str, ...] = AXES, loop: str = "p
                             "give a longer span")
     so = step_options or DeconvolutionOptions.for_loop(loop)
     po = spectrum_options or SpectrumOptions()
-    ref_q, y_q = LOOPS[loop]
+    ref_q, y_q = span.reference_pair(loop)
     out: dict[str, AxisAnalysis] = {}
     for a in axes:
         ref = span.axis(ref_q, a)
         est = estimate_step_response(ref, span.axis(y_q, a), span.fs_hz, so, t0_s=float(span.t_s[0]))
         if not (ref == ref).any():
-            est.notes.append(f"no {ref_q} in this session (no $R / KDN_TLM reference recorded)")
+            est.notes.append(f"no {ref_q} in this session (no reference recorded)")
         out[a] = AxisAnalysis(a, est, axis_spectra(span, a, po), axis_buzz(span, a))
     return Analysis(span, loop, out, so, po, (float(span.t_s[0]), float(span.t_s[-1])))
 

@@ -78,12 +78,24 @@ class SessionSignals:
         return SessionSignals(self.t_s[sel], {k: v[sel] for k, v in self.data.items()}, self.fs_hz,
                               self.protocol, self.path, self.filled, list(self.warnings))
 
-    def rest_mask(self, axis: str, rest_after_s: float = REST_AFTER_S) -> np.ndarray:
-        """True where ``axis``'s position reference has not changed for ``rest_after_s``.
+    @property
+    def commanded_attitude(self) -> bool:
+        """True for a MAVLink session with attitude setpoints (``att_cmd`` in ``data``)."""
+        return "att_cmd" in self.data and bool(np.isfinite(self.data["att_cmd"]).any())
 
-        Samples without a reference are never at rest.
+    def reference_pair(self, loop: str) -> tuple[str, str]:
+        """``(reference, response)`` quantities of a loop: ``pos`` is theta_ref -> theta, or on a
+        MAVLink session with attitude setpoints the commanded -> the estimated camera attitude;
+        ``vel`` is omega_ref -> omega."""
+        if loop == "vel":
+            return "omega_ref", "omega"
+        return ("att_cmd", "att") if self.commanded_attitude else ("theta_ref", "theta")
+
+    def rest_mask(self, axis: str, rest_after_s: float = REST_AFTER_S) -> np.ndarray:
+        """True where ``axis``'s position reference (:meth:`reference_pair`) has not changed for
+        ``rest_after_s``.  Samples without a reference are never at rest.
         """
-        return rest_mask(self.axis("theta_ref", axis), self.fs_hz, rest_after_s)
+        return rest_mask(self.axis(self.reference_pair("pos")[0], axis), self.fs_hz, rest_after_s)
 
 
 def rest_mask(ref: np.ndarray, fs_hz: float, rest_after_s: float = REST_AFTER_S) -> np.ndarray:
@@ -134,10 +146,46 @@ def load_signals(path: str | Path) -> SessionSignals:
 
     path = session_path(path)
     session = open_session(path)
-    telem = decode_telemetry(session)
-    sig = from_columns(telem.columns, protocol=telem.protocol, path=str(path))
+    return from_session(session, decode_telemetry(session))
+
+
+def from_session(session, telem) -> SessionSignals:
+    """Regrid an opened session's decoded telemetry; a MAVLink session also gets ``att_cmd``."""
+    sig = from_columns(telem.columns, protocol=telem.protocol, path=str(session.path))
     sig.warnings = list(session.warnings) + sig.warnings
+    if telem.protocol == "mavlink":
+        t_cmd, alpha = commanded_attitudes(session, telem)
+        if t_cmd.size:
+            t0 = float(telem.columns["t_s"][0]) if len(telem) else 0.0
+            at = np.searchsorted(t_cmd - t0, sig.t_s + 1e-9, side="right") - 1
+            cmd = np.where((at >= 0)[:, None], alpha[np.clip(at, 0, None)], np.nan)
+            sig.data["att_cmd"] = cmd
     return sig
+
+
+#: MAVLink setpoint messages whose quaternion is a commanded camera attitude
+ATTITUDE_SETPOINTS = ("GIMBAL_MANAGER_SET_ATTITUDE", "GIMBAL_DEVICE_SET_ATTITUDE")
+
+
+def commanded_attitudes(session, telem) -> tuple[np.ndarray, np.ndarray]:
+    """``(t_s, alpha[n, 3])`` of every attitude setpoint the session sent (device time; rad yaw,
+    roll, pitch).  A setpoint without a quaternion (rates only) is NaN: no attitude held."""
+    from app.core.recording import KIND_TX
+    from protocol.mavlink import codec
+
+    parser = codec.MavParser()
+    times, rows = [], []
+    for t, _kind, payload in session.frames((KIND_TX,)):
+        for msg in parser.feed(payload):
+            if msg.get_type() not in ATTITUDE_SETPOINTS:
+                continue
+            q = [float(v) for v in msg.q]
+            ok = all(math.isfinite(v) for v in q) and any(q)
+            rows.append(codec.alpha_from_matrix(codec.matrix_from_quat(q)) if ok else (math.nan,) * 3)
+            times.append(t)
+    if not times:
+        return np.zeros(0), np.zeros((0, 3))
+    return np.asarray(telem.to_device_time(np.array(times)), float), np.array(rows, float)
 
 
 def from_columns(columns: dict[str, np.ndarray], *, protocol: str = "uart", path: str = "") -> SessionSignals:
