@@ -302,3 +302,15 @@ def test_recording_commands_take_log_dir(capsys, tmp_path, argv):
     assert code == 0, err
     sessions = list((tmp_path / "logs").glob("*.kdlog"))
     assert len(sessions) == 1 and sessions[0].name.endswith("-sim.kdlog")
+
+
+def test_gui_takes_log_dir_and_refuses_a_bad_link(capsys, monkeypatch, tmp_path):
+    import app.qt.app as qt_app
+
+    seen = {}
+    monkeypatch.setattr(qt_app, "run", lambda link, **kw: seen.update(link=link, **kw) or 0)
+    code, out, err = run(capsys, "gui", "--link", "uart:/dev/ttyX", "--log-dir", str(tmp_path))
+    assert code == 0, err
+    assert seen["link"] == "uart:/dev/ttyX" and seen["log_dir"] == str(tmp_path)
+    code, out, err = run(capsys, "gui", "--link", "mavlink:udpin:0.0.0.0:70000")
+    assert code == 2 and "--link" in err and "70000" in err and err.count("\n") == 1
