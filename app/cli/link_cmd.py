@@ -135,7 +135,7 @@ class _Client:
     def __enter__(self):
         link = parse_link_arg(self.args.link)
         kwargs = signing_kwargs(self.args)
-        if getattr(self.args, "log_dir", None) is not None:
+        if self.args.log_dir is not None:  # every parser built with _link_args has it
             kwargs["log_dir"] = self.args.log_dir
         if not self.take_control and link.traits.mavlink_ids:
             # a command that only looks must not take gimbal-manager control from whoever has it
