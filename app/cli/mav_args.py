@@ -39,7 +39,7 @@ def signing_key_of(args, *, link: str | None = None) -> bytes | None:
         raise CliError(f"--signing-key {exc}") from None
 
 
-def signing_kwargs(args) -> dict:
+def signing_kwargs(args, *, link: str | None = None) -> dict:
     """``{"signing_key": key}`` for ``open_client`` when ``--signing-key`` was given, else {}."""
-    key = signing_key_of(args)
+    key = signing_key_of(args, link=link)
     return {} if key is None else {"signing_key": key}

@@ -25,6 +25,7 @@ import sys
 
 from app.cli import CliError
 from app.cli.link_cmd import parse_link_arg
+from app.cli.mav_args import add_signing_arg, signing_kwargs
 
 
 def register(sub) -> None:
@@ -34,6 +35,7 @@ def register(sub) -> None:
 
     def common(q: argparse.ArgumentParser) -> None:
         q.add_argument("--link", default=None, help="link string (default: sim, or the test file's meta.link)")
+        add_signing_arg(q)
         q.add_argument("--seed", type=int, default=0, help="simulator seed (sim link only; default 0)")
         q.add_argument("--json", action="store_true", help="print the metrics as one JSON object on stdout")
         q.add_argument("--log-dir", default=None, help="folder of the session files (default: the data dir)")
@@ -196,6 +198,7 @@ def _open(args):
     params = inspect.signature(open_client).parameters
     if "log_dir" in params:
         kw["log_dir"] = args.log_dir
+    kw.update(signing_kwargs(args, link=link))
     client = open_client(link, **kw)
     recorder = getattr(client, "recorder", None)
     own = recorder is None
