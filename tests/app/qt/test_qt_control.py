@@ -91,7 +91,9 @@ def connect_to(qtbot, w, link):
         qtbot.waitUntil(lambda: w.session.state == "disconnected", timeout=3000)
     bar.link_box.setCurrentText(link)
     bar.connect_button.click()
-    qtbot.waitUntil(lambda: w.session.state == "connected", timeout=3000)
+    # the window has handled the state events too (they reach it queued, after the worker's change)
+    qtbot.waitUntil(lambda: w.session.state == "connected" and "● connected<" in bar.state_label.text(),
+                    timeout=3000)
 
 
 def test_simulator_panel_follows_the_link_kind(qtbot):
