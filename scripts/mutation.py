@@ -60,8 +60,10 @@ TARGETS: dict[str, tuple[list[str], list[str]]] = {
 }
 
 #: pytest options of every mutant run: file order (a mutant's verdict must not depend on a
-#: shuffle), stop at the first failure (a killed mutant needs no more tests)
-PYTEST_ARGS = ["-p", "no:randomly", "-p", "no:cacheprovider", "-x", "-q"]
+#: shuffle), stop at the first failure (a killed mutant needs no more tests), no pytest-timeout
+#: (mutmut times each mutant itself; the first run in a fresh copy JIT-compiles the plant's
+#: numba kernels, minutes on a loaded machine)
+PYTEST_ARGS = ["-p", "no:randomly", "-p", "no:cacheprovider", "-p", "no:timeout", "-x", "-q"]
 #: what tests read besides the code (parameter presets, test files, gain sets, docs)
 ALSO_COPY = ["assets", "docs", "README.md", "bench", "scripts"]
 NAME_RE = re.compile(r"^(?P<module>.+?)\.x[_ǁ]")
