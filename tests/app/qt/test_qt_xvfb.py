@@ -72,9 +72,13 @@ def test_real_app_plots_and_screenshot_is_not_blank(xserver, tmp_path):
             assert time.monotonic() < end, "no plotted data within 60 s"
             time.sleep(0.1)
         root = tmp_path / "root.png"
+        root_shot_live = False
         if shutil.which("import"):
             subprocess.run(["import", "-display", xserver, "-window", "root", str(root)], check=True,
                            timeout=30)
+            # the app quits KARDAN_QUIT_AFTER_S after its start, not after its screenshot: on a
+            # loaded machine the window may be gone before the root grab, which then shows nothing
+            root_shot_live = app.poll() is None
         out, _ = app.communicate(timeout=60)
     finally:
         if app.poll() is None:
@@ -89,6 +93,6 @@ def test_real_app_plots_and_screenshot_is_not_blank(xserver, tmp_path):
     for rgb in ((0xDD, 0x55, 0xDD), (0xFF, 0x99, 0x33)):
         hits = np.all(np.abs(window.astype(int) - rgb) < 12, axis=2).sum()
         assert hits > 100, f"pen colour {rgb} drawn on only {hits} pixels"
-    if root.exists():
+    if root_shot_live:
         assert_not_blank(png_pixels(root))
     assert (tmp_path / "config" / "gui.toml").exists()  # settings were saved on quit
