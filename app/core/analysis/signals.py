@@ -157,10 +157,43 @@ def from_session(session, telem) -> SessionSignals:
         t_cmd, alpha = commanded_attitudes(session, telem)
         if t_cmd.size:
             t0 = float(telem.columns["t_s"][0]) if len(telem) else 0.0
-            at = np.searchsorted(t_cmd - t0, sig.t_s + 1e-9, side="right") - 1
+            t_cmd, alpha = _snap_to_reference(t_cmd - t0, alpha, sig)
+            at = np.searchsorted(t_cmd, sig.t_s + 1e-9, side="right") - 1
             cmd = np.where((at >= 0)[:, None], alpha[np.clip(at, 0, None)], np.nan)
             sig.data["att_cmd"] = cmd
     return sig
+
+
+#: a commanded attitude change is placed on the joint reference's jump within this (s)
+SNAP_S = 0.3
+#: smallest commanded change (rad, summed over the axes) that is looked for in the reference
+SNAP_MIN_RAD = math.radians(0.5)
+
+
+def _snap_to_reference(t_cmd: np.ndarray, alpha: np.ndarray, sig: SessionSignals):
+    """Keep the setpoints that change the attitude and time each by the gimbal's own record.
+
+    A setpoint's device time comes from the host clock (when it was sent) mapped through the
+    telemetry's receive times, which network and scheduling delays smear by several ticks.
+    The tick the gimbal acted on it is where its joint reference (``KDN_TLM``) jumps: a
+    change of the commanded attitude is moved to the largest jump of the reference within
+    :data:`SNAP_S` when that jump is at least half the commanded change.
+    """
+    prev = np.vstack([np.full((1, 3), np.nan), alpha[:-1]])
+    same = np.all((alpha == prev) | (np.isnan(alpha) & np.isnan(prev)), axis=1)
+    t_cmd, alpha, prev = t_cmd[~same], alpha[~same], prev[~same]
+    ref = sig.data["theta_ref"]
+    jump = np.nan_to_num(np.abs(np.diff(ref, axis=0, prepend=ref[:1])).sum(axis=1))
+    change = np.nan_to_num(np.abs(alpha - prev)).sum(axis=1)
+    t_out = t_cmd.copy()
+    for i in np.nonzero(change >= SNAP_MIN_RAD)[0].tolist():
+        lo, hi = np.searchsorted(sig.t_s, [t_cmd[i] - SNAP_S, t_cmd[i] + SNAP_S])
+        if hi > lo:
+            k = lo + int(np.argmax(jump[lo:hi]))
+            if jump[k] >= 0.5 * change[i]:
+                t_out[i] = sig.t_s[k] - 0.5 / sig.fs_hz  # in force from sample k on
+    order = np.argsort(t_out, kind="stable")
+    return t_out[order], alpha[order]
 
 
 #: MAVLink setpoint messages whose quaternion is a commanded camera attitude

@@ -157,3 +157,18 @@ def test_regrid_fills_missing_ticks_and_rejects_empty():
     assert sig.fs_hz == 100.0 and sig.t_s[-1] == pytest.approx(0.04)
     with pytest.raises(AnalysisError, match="fewer than 2"):
         from_columns({k: v[:1] for k, v in cols.items()})
+
+
+def test_commanded_attitude_changes_are_timed_by_the_reference_jump():
+    from app.core.analysis.signals import SessionSignals, _snap_to_reference
+
+    t = np.arange(300) / FS
+    ref = np.zeros((300, 3))
+    ref[100:, 2] = 0.5 + 0.001 * np.sin(t[100:] * 40)  # the gimbal acted at t = 1.00 s; ATT wobble
+    sig = SessionSignals(t, {"theta_ref": ref}, FS)
+    # host-timed: the change maps to 1.15 s, its repeats to 1.35 / 1.55 s; a tiny change at 2.5 s
+    t_cmd = np.array([0.0, 1.15, 1.35, 1.55, 2.5])
+    alpha = np.array([[0, 0, 0], [0, 0, 0.5], [0, 0, 0.5], [0, 0, 0.5], [0, 0, 0.501]], float)
+    t_out, a_out = _snap_to_reference(t_cmd, alpha, sig)
+    assert a_out[:, 2].tolist() == [0.0, 0.5, 0.501]  # repeats dropped
+    assert t_out[1] == pytest.approx(0.995) and t_out[0] == 0.0 and t_out[2] == 2.5
