@@ -42,8 +42,9 @@ ROOT = Path(__file__).resolve().parents[1]
 BASELINE_TAG = "baseline-pre-structure"
 SIZE = (1280, 800)
 
-# Runs inside the measured process, in the tree under test (works on the baseline's API too).
-DRIVER = r"""
+# The start of every measured process: the window as ``kardan gui`` opens it, in the tree under
+# test (argv: link, telemetry Hz, warm-up s, measured s, width, height; the baseline's API too).
+WINDOW = r"""
 import json, os, sys, time
 from PySide6.QtCore import QTimer
 from PySide6.QtWidgets import QApplication
@@ -61,6 +62,9 @@ window = MainWindow(session, Settings())
 window.resize(w, h)
 window.show()
 session.connect()
+"""
+
+DRIVER = WINDOW + r"""
 tick = os.sysconf("SC_CLK_TCK")
 
 def cpu_s():
@@ -90,10 +94,11 @@ os._exit(0)
 """
 
 
-def _env(tree: Path, config: str) -> dict[str, str]:
+def bench_env(tree: Path, config: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(tree)
     env["KARDAN_CONFIG_DIR"] = config  # fresh settings: no saved window state or rates
+    env["KARDAN_DATA_DIR"] = config    # and the session recordings go there too
     env.pop("QT_QPA_PLATFORM", None)
     return env
 
@@ -114,7 +119,7 @@ def start_device(tree: Path, env: dict[str, str]) -> tuple[subprocess.Popen, str
 
 def measure(tree: Path, case: str, warmup_s: float, seconds: float) -> dict:
     with tempfile.TemporaryDirectory(prefix="kardan-bench-") as config:
-        env = _env(tree, config)
+        env = bench_env(tree, config)
         device = None
         link = "sim"
         if case == "uart":
@@ -143,7 +148,7 @@ PRIME = ("from plant.device import SimulatedGimbal\n"
 
 def prime(tree: Path) -> None:
     """Compile (and cache) the tree's numba kernels, so no run measures a compilation."""
-    subprocess.run([sys.executable, "-c", PRIME], cwd=tree, env=_env(tree, tempfile.gettempdir()), check=True,
+    subprocess.run([sys.executable, "-c", PRIME], cwd=tree, env=bench_env(tree, tempfile.gettempdir()), check=True,
                    capture_output=True, timeout=600)
 
 
