@@ -15,7 +15,9 @@ frames drawn in it.  Cases:
 temporary git worktree (removed afterwards).  Old and new run one after the other,
 interleaved, ``--repeat`` times per case, and the medians are reported: the machine is
 shared, so absolute figures move with its load but the ratio of neighbours holds.
-Goal: new <= 25 % of one core at the same ~30 fps.
+Goal: new <= 25 % of one core at the same ~30 fps.  A loaded machine may not give the old
+code its 30 fps (its CPU share is then capped by the machine, not by its needs): the CPU
+milliseconds per drawn frame are printed too, and ``old @30`` is that times 30 frames.
 
     .venv/bin/python bench/bench_gui_cpu.py [--seconds 30] [--warmup 10] [--repeat 3]
 """
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import signal
@@ -152,6 +155,11 @@ def prime(tree: Path) -> None:
                    capture_output=True, timeout=600)
 
 
+def ms_per_frame(r: dict) -> float:
+    """CPU milliseconds per plot frame drawn."""
+    return 10.0 * r["cpu_pct"] / r["fps"] if r["fps"] > 0 else math.inf
+
+
 def baseline_tree(tmp: Path) -> Path:
     path = tmp / "baseline"
     subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), BASELINE_TAG],
@@ -186,19 +194,20 @@ def main() -> int:
                 for name, tree in trees.items():
                     r = measure(tree, case, args.warmup, args.seconds)
                     results.setdefault((case, name), []).append(r)
-                    print(f"  run {rep + 1} {case:<5}{name:<4} {r['cpu_pct']:6.1f} % CPU {r['fps']:6.1f} fps",
-                          flush=True)
-        print(f"{'case':<6}{'tree':<6}{'CPU % of a core':>16}{'fps':>8}")
+                    print(f"  run {rep + 1} {case:<5}{name:<4} {r['cpu_pct']:6.1f} % CPU {r['fps']:6.1f} fps "
+                          f"{ms_per_frame(r):6.1f} ms/frame", flush=True)
+        print(f"{'case':<6}{'tree':<8}{'CPU % of a core':>16}{'fps':>8}{'CPU ms/frame':>14}")
         for case in cases:
+            med = {}
             for name in trees:
                 rs = results[(case, name)]
-                cpu = statistics.median(r["cpu_pct"] for r in rs)
-                fps = statistics.median(r["fps"] for r in rs)
-                print(f"{case:<6}{name:<6}{cpu:>16.1f}{fps:>8.1f}")
+                med[name] = [statistics.median(f(r) for r in rs)
+                             for f in (lambda r: r["cpu_pct"], lambda r: r["fps"], ms_per_frame)]
+                print(f"{case:<6}{name:<8}{med[name][0]:>16.1f}{med[name][1]:>8.1f}{med[name][2]:>14.1f}")
             if "old" in trees:
-                new = statistics.median(r["cpu_pct"] for r in results[(case, "new")])
-                was = statistics.median(r["cpu_pct"] for r in results[(case, "old")])
-                print(f"{case:<6}{'ratio':<6}{new / was:>16.2f}")
+                print(f"{case:<6}{'old @30':<8}{med['old'][2] * 30 / 10:>16.1f}{30.0:>8.1f}")
+                print(f"{case:<6}{'ratio':<8}{med['new'][0] / med['old'][0]:>16.2f}{'':>8}"
+                      f"{med['new'][2] / med['old'][2]:>14.2f}")
     finally:
         if old is not None:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)

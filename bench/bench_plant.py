@@ -19,7 +19,9 @@ from plant.simulator import Simulator
 
 
 def kernel_rtf(seconds: float = 20.0) -> float:
-    sim = Simulator(seed=1)
+    # free joints (no end stops): 20 s of duty would park them on their stops, where
+    # stiction can hold all three and the step becomes the cheap "nothing moves" path
+    sim = Simulator(seed=1, end_stops=False)
     sim.set_duty_permille((300, -400, 200))
     sim.set_base_motion("PITCH", 0.1745, 5.0)
     sim.step_and_read(10)  # compile / warm up

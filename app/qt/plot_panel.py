@@ -92,6 +92,7 @@ class _Curve(pg.PlotCurveItem):
         self._pad = (0.0, 0.0)
         self._rect: QRectF | None = None
         self._poly = None
+        self._poly_buf = None
 
     def set_curve(self, x: np.ndarray, y: np.ndarray, y_lo: float, y_hi: float, pad: tuple[float, float]) -> None:
         """New data (float arrays of one length; ``y_lo``/``y_hi`` their finite min and max, or
@@ -100,10 +101,10 @@ class _Curve(pg.PlotCurveItem):
         self._bounds = ((float(x[0]), float(x[-1])), (y_lo, y_hi)) if ok else None
         self._pad = pad
         # what PlotCurveItem.updateData does for plain 1-D float data, without its option parsing
+        # and without telling the view box (its auto-range is off: the panel scales Y itself)
         self.xData, self.yData = x, y
         self.invalidateBounds()
         self.prepareGeometryChange()
-        self.informViewBoundsChanged()
         self.path = self.fillPath = self._fillPathList = self._mouseShape = None
         self._lineSegmentsRendered = False
         self._poly = None
@@ -116,7 +117,14 @@ class _Curve(pg.PlotCurveItem):
             super().paint(p, opt, widget)
             return
         if self._poly is None:
-            self._poly = pg.functions.arrayToQPolygonF(x, self.yData)
+            n = len(x)
+            if self._poly_buf is None or len(self._poly_buf[0]) != n:  # reused while the length holds
+                poly = pg.functions.create_qpolygonf(n)
+                self._poly_buf = (poly, pg.functions.ndarray_from_qpolygonf(poly))
+            poly, xy = self._poly_buf
+            xy[:, 0] = x
+            xy[:, 1] = self.yData
+            self._poly = poly
         p.setRenderHint(QPainter.RenderHint.Antialiasing, False)
         p.setPen(self.opts["pen"])
         p.drawPolyline(self._poly)
@@ -303,6 +311,8 @@ class PlotPanel(QWidget):
                 plot.disableAutoRange()  # Y is scaled by _autoscale from the decimated data
                 legend = (plot.addLegend(offset=(4, 4), labelTextSize="7pt", brush=(16, 20, 24, 190))
                           if row == 0 else None)
+                if legend is not None:  # it lies over the curves: blit it when they repaint
+                    legend.setCacheMode(QGraphicsItem.CacheMode.DeviceCoordinateCache)
                 for sig in SIGNALS:
                     if sig.column != column:
                         continue
@@ -313,6 +323,10 @@ class PlotPanel(QWidget):
                                    skipFiniteCheck=True, antialias=False)
                     plot.addItem(curve)
                     self.curves[(sig.name, axis)] = curve
+                if legend is not None:
+                    for sample, label in legend.items:
+                        sample.setCacheMode(QGraphicsItem.CacheMode.DeviceCoordinateCache)
+                        label.setCacheMode(QGraphicsItem.CacheMode.DeviceCoordinateCache)
                 cursor = pg.InfiniteLine(angle=90, movable=True, pen=pg.mkPen("#ffffff", width=1))
                 cursor.setVisible(False)
                 cursor.sigPositionChanged.connect(self._cursor_moved)

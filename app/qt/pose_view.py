@@ -20,7 +20,9 @@ from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
 from plant import kinematics as kin  # the lead's kinematics: the view shows the model's geometry
 
 BODY_COLOURS = ("#9aa4b0", "#4da6ff", "#33cc66", "#ff9933")  # base, yaw link, roll link, cradle
-STILL_RAD = math.radians(0.05)  # below a pixel of the view (about 20 cm across 300 px)
+# above the encoder's flicker at rest (half a 0.35 deg count through the EMA), and about a
+# pixel at the 12 cm links even in a large view
+STILL_RAD = math.radians(0.3)
 STILL_AFTER_S = 1.0
 IDLE_REFRESH_MS = 500
 
