@@ -8,6 +8,8 @@ Every case simulates the same device seconds and prints its real-time factor
 plant alone (10 physics steps + one sensor read + a duty write per 10 ms tick, no
 firmware).  Goal of issue 3: the closed loop (plant + sensors + firmware + telemetry
 encoding) at >= 200x.  Shared machines vary by +/-20 %: read the ratios, not the absolutes.
+The cases send what a real device sends; the simulator-only ``$TRUTH`` sentence (on by
+default on the simulated gimbal) is switched off there and measured in cases of its own.
 """
 
 from __future__ import annotations
@@ -136,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                 sim.set_duty_permille((0, 0, 0))
         return run
 
-    def device(mode: str, *, fixed_point: bool = False, trate: int = 50, base: bool = False):
-        dev = SimulatedGimbal(seed=1, fixed_point=fixed_point)
+    def device(mode: str, *, fixed_point: bool = False, trate: int = 50, base: bool = False, truth: bool = False):
+        dev = SimulatedGimbal(seed=1, fixed_point=fixed_point, truth=truth)
         dev.uart_write(encode_frame("TRATE", (str(trate),)))
         if base:
             dev.uart_write(encode_frame("SIM", ("BASE", "PITCH", "0.1745", "5")))
@@ -152,8 +154,9 @@ def main(argv: list[str] | None = None) -> int:
             dev.uart_read()  # what a host would take off the wire
         return run
 
-    def client_lockstep():
+    def client_lockstep(truth: bool = False):
         c = open_client("sim", seed=1, record=False)  # recording is bench_session's business
+        c.sim_truth(truth)
         c.set_setpoint("ATT", (0.1, 0.05, -0.1))
 
         def run():
@@ -168,9 +171,12 @@ def main(argv: list[str] | None = None) -> int:
         ("closed loop ATT + 5 Hz base, 100 Hz", device("ATT", trate=100, base=True)),
         ("closed loop ATT, IQ24 fixed point", device("ATT", fixed_point=True)),
         ("closed loop IDLE, telemetry off", device("IDLE", trate=0)),
+        ("closed loop JPOS, 50 Hz + $TRUTH (sim only)", device("JPOS", truth=True)),
     ]
     run_client, client = client_lockstep()
+    run_truth, client_truth = client_lockstep(truth=True)
     cases.append(("lock-step sim link incl. UartClient decode", run_client))
+    cases.append(("... the same + $TRUTH (sim only)", run_truth))
     print(f"closed-loop bench: {args.seconds:g} device s per case, best of {args.repeats}")
     ref = None
     cases[0][1]()  # warm-up (JIT-compiled kernels, caches)
@@ -183,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name:45s} {rtf:8.0f}x real time  {us_tick:6.1f} us/tick  {rtf / ref:5.2f} of reference")
     finally:
         client.close()
+        client_truth.close()
     return 0
 
 
