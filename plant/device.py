@@ -234,8 +234,9 @@ class SimulatedGimbal:
                         self._queue(reply)
                     uart.outbox.clear()
                 room = self.tx_buffer_bytes - self._tx_bytes + self._tx_head_sent
-                if uart.telemetry_due():
-                    t, r = uart.encode_t(), uart.encode_r()
+                pair = uart.telemetry_pair()
+                if pair is not None:
+                    t, r = pair
                     if len(t) + len(r) <= room:
                         txq.append(t)
                         txq.append(r)

@@ -134,14 +134,12 @@ class FirmwareUart:
         return msg.encode_ack(c.TYPE)
 
     # -- telemetry --------------------------------------------------------------------------
-    def telemetry_due(self) -> bool:
-        """True when the ``$TRATE`` schedule sends ``$T`` + ``$R`` at this tick."""
-        hz = self.fw.trate_hz
-        return hz != 0 and self.fw.tick_count % (TICK_HZ // hz) == 0
-
-    def encode_t(self) -> bytes:
-        """``$T`` of the present state (angles wrapped, rates saturated)."""
+    def telemetry_pair(self) -> tuple[bytes, bytes] | None:
+        """``$T`` and ``$R`` of this tick when the ``$TRATE`` schedule sends them, else None."""
         fw = self.fw
+        hz = fw.trate_hz
+        if hz == 0 or fw.tick_count % (TICK_HZ // hz):
+            return None
         e0, e1, e2 = fw.enc
         if fw.fixed_point:
             th = (e0.theta_rad, e1.theta_rad, e2.theta_rad)
@@ -150,12 +148,8 @@ class FirmwareUart:
             th = (e0.theta, e1.theta, e2.theta)
             om = (e0.omega, e1.omega, e2.omega)
         imu = fw.imu
-        return msg.encode_telemetry_t(fw.tick_count, th, om, imu.rate_rad_s, imu.alpha_rad, fw.motor_permille)
-
-    def encode_r(self) -> bytes:
-        """``$R``: the joint references of this tick."""
-        fw = self.fw
-        return msg.encode_telemetry_r(fw.tick_count, fw.theta_ref_rad, fw.omega_ref_rad_s)
+        return msg.encode_telemetry_pair(fw.tick_count, th, om, imu.rate_rad_s, imu.alpha_rad, fw.motor_permille,
+                                         fw.theta_ref_rad, fw.omega_ref_rad_s)
 
     def encode_s(self) -> bytes:
         """``$S``: mode, motors, battery and the 32-bit receive/transmit drop counters."""

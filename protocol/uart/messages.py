@@ -375,6 +375,30 @@ def encode_telemetry_r(tick: int, theta_ref_rad: Sequence[float], omega_ref_rad_
     return encode_frame_unchecked(f"R,{tick & 0xFFFFFFFF},{a[0]},{a[1]},{a[2]},{r[0]},{r[1]},{r[2]}")
 
 
+def encode_telemetry_pair(
+    tick: int,
+    theta_rad: Sequence[float],
+    omega_rad_s: Sequence[float],
+    gyro_rad_s: Sequence[float],
+    attitude_rad: Sequence[float],
+    motor_permille: Sequence[float],
+    theta_ref_rad: Sequence[float],
+    omega_ref_rad_s: Sequence[float],
+) -> tuple[bytes, bytes]:
+    """The ``$T`` and ``$R`` frames of one sample, equal to :func:`encode_telemetry_t` and
+    :func:`encode_telemetry_r` of the same values, in one pass (the device's hot path)."""
+    pi, tau, k, sat, dsat = _PI, _TWO_PI, _PER_ANGLE_LSB, RATE_SAT_LSB, DUTY_SAT_PERMILLE
+    a = [round(((x + pi) % tau - pi) * k) for x in (*theta_rad, *attitude_rad, *theta_ref_rad)]
+    r = [v if -sat <= (v := round(x * _PER_RATE_LSB)) <= sat else (sat if v > 0 else -sat)
+         for x in (*omega_rad_s, *gyro_rad_s, *omega_ref_rad_s)]
+    u = [v if -dsat <= (v := round(x)) <= dsat else (dsat if v > 0 else -dsat) for x in motor_permille]
+    tk = tick & 0xFFFFFFFF
+    return (encode_frame_unchecked(
+        f"T,{tk},{a[0]},{a[1]},{a[2]},{r[0]},{r[1]},{r[2]},{r[3]},{r[4]},{r[5]},{a[3]},{a[4]},{a[5]},"
+        f"{u[0]},{u[1]},{u[2]}"),
+        encode_frame_unchecked(f"R,{tk},{a[6]},{a[7]},{a[8]},{r[6]},{r[7]},{r[8]}"))
+
+
 def encode_truth(tick: int, theta_rad: Sequence[float], omega_rad_s: Sequence[float],
                  camera_attitude_rad: Sequence[float], base_attitude_rad: Sequence[float]) -> bytes:
     """``$TRUTH`` (simulator only) from SI values: angles wrapped to +/-pi in 1e-4 rad, rates in
@@ -600,6 +624,6 @@ __all__ = [
     "SimTruth", "Stop", "TRate",
     "decode_command", "decode_reply", "decode_status", "decode_telemetry_r", "decode_telemetry_t", "decode_truth",
     "encode", "encode_ack", "encode_gain_reply", "encode_lim_reply", "encode_nak", "encode_pong",
-    "encode_rejection", "encode_status", "encode_telemetry_r", "encode_telemetry_t", "encode_truth",
-    "round_trate_hz",
+    "encode_rejection", "encode_status", "encode_telemetry_pair", "encode_telemetry_r", "encode_telemetry_t",
+    "encode_truth", "round_trate_hz",
 ]

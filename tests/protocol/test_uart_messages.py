@@ -232,3 +232,16 @@ def test_truth_sentence_round_trip_worst_case_and_sim_truth_command():
         assert exc.value.code == "FIELDS"
     with pytest.raises(ProtocolError):
         m.decode_reply(cmd_frame("TRUTH", "1", "2"))
+
+
+def test_telemetry_pair_equals_the_two_sentence_encoders():
+    import random
+
+    rng = random.Random(4)
+    for _ in range(200):
+        vec = [tuple(rng.choice((rng.uniform(-8, 8), rng.uniform(-1e9, 1e9))) for _ in range(3)) for _ in range(7)]
+        motor = tuple(rng.uniform(-3000, 3000) for _ in range(3))
+        tick = rng.randrange(2**33)
+        pair = m.encode_telemetry_pair(tick, vec[0], vec[1], vec[2], vec[3], motor, vec[4], vec[5])
+        assert pair == (m.encode_telemetry_t(tick, vec[0], vec[1], vec[2], vec[3], motor),
+                        m.encode_telemetry_r(tick, vec[4], vec[5]))
