@@ -179,6 +179,11 @@ class PeerLink:
             return False
         return peer.configured or tick - peer.heard_tick <= PEER_TIMEOUT_TICKS
 
+    def addresses(self) -> list[tuple]:
+        """The addresses of the peers known now (a snapshot)."""
+        with self._peers_lock:
+            return list(self.peers)
+
     def expire(self, tick: int) -> None:
         """Forget the peers silent for longer than :data:`PEER_TIMEOUT_TICKS`."""
         with self._peers_lock:

@@ -71,6 +71,8 @@ class GimbalManager:
         last = self._last_note.get(sender)
         if why.startswith("no control") and last is not None and self.server.tick - last < NOT_IN_CONTROL_NOTE_TICKS:
             return
+        if len(self._last_note) > 256:  # many senders (spoofed ids): the table stays small
+            self._last_note.clear()
         self._last_note[sender] = self.server.tick
         self.server.note(f"KDN REJECT {sender[0]}/{sender[1]} stream {why}", peer)
 
@@ -80,7 +82,7 @@ class GimbalManager:
             return True  # unset: the only gimbal we have
         return int(round(value)) in (0, GIMBAL_DEVICE_ID, own_compid)
 
-    def _cmd_configure(self, p, sender, peer) -> None:
+    def cmd_configure(self, p, sender, peer) -> None:
         if not self._device_id_ok(p[6], self.server.component_id):
             raise Reject(DENIED, "gimbal device id")
         self.primary = self._resolve_control(p[0], p[1], self.primary, sender)
@@ -188,7 +190,7 @@ class GimbalManager:
             self._apply_rates(0.0, pitch_rate, yaw_rate)
         self.mount_mode = mav2.MAV_MOUNT_MODE_MAVLINK_TARGETING
 
-    def _cmd_pitchyaw(self, p, sender, peer) -> None:
+    def cmd_pitchyaw(self, p, sender, peer) -> None:
         if not self._device_id_ok(p[6], self.server.component_id):
             raise Reject(DENIED, "gimbal device id")
         self.require_control(sender)
@@ -208,11 +210,11 @@ class GimbalManager:
         except CommandRejected as exc:
             self._stream_rejected(sender, exc.code, peer)
 
-    def _on_set_pitchyaw(self, msg, sender, peer) -> None:
+    def on_set_pitchyaw(self, msg, sender, peer) -> None:
         self._stream(msg, sender, peer, lambda: self._pitchyaw(msg.pitch, msg.yaw, msg.pitch_rate, msg.yaw_rate,
                                                           msg.flags))
 
-    def _on_manual_control(self, msg, sender, peer) -> None:
+    def on_manual_control(self, msg, sender, peer) -> None:
         self._stream(msg, sender, peer, lambda: self._manual(msg))
 
     def _manual(self, msg) -> None:
@@ -232,7 +234,7 @@ class GimbalManager:
         self._pitchyaw(scale(msg.pitch, "PITCH"), scale(msg.yaw, "YAW"),
                        msg.pitch_rate * MANUAL_RATE_RAD_S, msg.yaw_rate * MANUAL_RATE_RAD_S, msg.flags)
 
-    def _on_set_attitude(self, msg, sender, peer) -> None:
+    def on_set_attitude(self, msg, sender, peer) -> None:
         self._stream(msg, sender, peer, lambda: self._set_attitude(msg))
 
     def _set_attitude(self, msg) -> None:
@@ -288,12 +290,12 @@ class GimbalManager:
         else:
             raise Reject(DENIED, f"mount mode {mode}")
 
-    def _cmd_mount_control(self, p, sender, peer) -> None:
+    def cmd_mount_control(self, p, sender, peer) -> None:
         self.require_control(sender)
         mode = int(p[6]) if math.isfinite(p[6]) else mav2.MAV_MOUNT_MODE_MAVLINK_TARGETING
         self._mount(p[0], p[1], p[2], mode)
 
-    def _cmd_mount_configure(self, p, sender, peer) -> None:
+    def cmd_mount_configure(self, p, sender, peer) -> None:
         self.require_control(sender)
         mode = int(p[0]) if math.isfinite(p[0]) else -1
         if mode not in (mav2.MAV_MOUNT_MODE_RETRACT, mav2.MAV_MOUNT_MODE_NEUTRAL,
@@ -303,15 +305,15 @@ class GimbalManager:
             self._mount(NAN, NAN, NAN, mode)
         self.mount_mode = mode
 
-    def _on_mount_control(self, msg, sender, peer) -> None:
+    def on_mount_control(self, msg, sender, peer) -> None:
         self._stream(msg, sender, peer, lambda: self._mount(msg.input_a / 100.0, msg.input_b / 100.0,
                                                       msg.input_c / 100.0, mav2.MAV_MOUNT_MODE_MAVLINK_TARGETING))
 
-    def _on_mount_configure(self, msg, sender, peer) -> None:
-        self._stream(msg, sender, peer, lambda: self._cmd_mount_configure([msg.mount_mode, 0, 0, 0, 0, 0, 0], sender,
+    def on_mount_configure(self, msg, sender, peer) -> None:
+        self._stream(msg, sender, peer, lambda: self.cmd_mount_configure([msg.mount_mode, 0, 0, 0, 0, 0, 0], sender,
                                                                     peer))
 
-    def _cmd_arm_disarm(self, p, sender, peer) -> None:
+    def cmd_arm_disarm(self, p, sender, peer) -> None:
         self.require_control(sender)
         if p[0] == 0:
             self._apply_flags_only(FLAG_RETRACT)

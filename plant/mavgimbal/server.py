@@ -112,21 +112,21 @@ class MavlinkGimbalServer:
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command,
             "COMMAND_INT": self._on_command,
-            "GIMBAL_MANAGER_SET_ATTITUDE": self.manager._on_set_attitude,
-            "GIMBAL_MANAGER_SET_PITCHYAW": self.manager._on_set_pitchyaw,
-            "GIMBAL_MANAGER_SET_MANUAL_CONTROL": self.manager._on_manual_control,
-            "MOUNT_CONTROL": self.manager._on_mount_control,
-            "MOUNT_CONFIGURE": self.manager._on_mount_configure,
+            "GIMBAL_MANAGER_SET_ATTITUDE": self.manager.on_set_attitude,
+            "GIMBAL_MANAGER_SET_PITCHYAW": self.manager.on_set_pitchyaw,
+            "GIMBAL_MANAGER_SET_MANUAL_CONTROL": self.manager.on_manual_control,
+            "MOUNT_CONTROL": self.manager.on_mount_control,
+            "MOUNT_CONFIGURE": self.manager.on_mount_configure,
             "PARAM_REQUEST_LIST": self.params.on_request_list,
             "PARAM_REQUEST_READ": self.params.on_request_read,
             "PARAM_SET": self.params.on_set,
         }
         self._commands: dict[int, Callable] = {
-            CMD_CONFIGURE: self.manager._cmd_configure,
-            CMD_PITCHYAW: self.manager._cmd_pitchyaw,
-            CMD_MOUNT_CONTROL: self.manager._cmd_mount_control,
-            CMD_MOUNT_CONFIGURE: self.manager._cmd_mount_configure,
-            CMD_ARM_DISARM: self.manager._cmd_arm_disarm,
+            CMD_CONFIGURE: self.manager.cmd_configure,
+            CMD_PITCHYAW: self.manager.cmd_pitchyaw,
+            CMD_MOUNT_CONTROL: self.manager.cmd_mount_control,
+            CMD_MOUNT_CONFIGURE: self.manager.cmd_mount_configure,
+            CMD_ARM_DISARM: self.manager.cmd_arm_disarm,
             CMD_REQUEST_MESSAGE: self.streams.cmd_request_message,
             CMD_REQUEST_CAPABILITIES: self.streams.cmd_request_capabilities,
             CMD_SET_INTERVAL: self.streams.cmd_set_interval,
@@ -177,8 +177,7 @@ class MavlinkGimbalServer:
     @property
     def peers(self) -> list:
         """Addresses of the peers known now (a snapshot)."""
-        with self.link._peers_lock:
-            return list(self.link.peers)
+        return self.link.addresses()
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> MavlinkGimbalServer:
