@@ -345,13 +345,20 @@ class ReplayClient(GimbalClient):
                 if ev.get("type") == "device":
                     return DeviceInfo(int(ev.get("protocol_version", 2)), str(ev.get("firmware_id")), *ids)
             return DeviceInfo(2, "replay", *ids)
+        from protocol.errors import ProtocolError
+        from protocol.uart.framing import FrameDecoder
+        from protocol.uart.messages import Pong, decode_reply
+
+        decoder = FrameDecoder()  # the live grammar, not a parser of its own
         for _t, _kind, payload in self.session.frames((KIND_RX,)):
             if payload.startswith(b"$PONG,"):
-                fields = payload.rstrip(b"\r\n").rpartition(b"*")[0].split(b",")
-                try:
-                    return DeviceInfo(int(fields[1]), fields[2].decode("ascii", "replace"))
-                except (IndexError, ValueError):
-                    break
+                for frame in decoder.feed(payload):
+                    try:
+                        reply = decode_reply(frame)
+                    except ProtocolError:
+                        continue
+                    if isinstance(reply, Pong):
+                        return DeviceInfo(reply.protocol_version, reply.firmware_id)
         return DeviceInfo(1, "replay")
 
     def set_mode(self, mode: str) -> None:

@@ -154,6 +154,24 @@ def test_a_session_without_gains_cannot_answer_gain_reads(tmp_path):
         client.close()
 
 
+def test_ping_answers_the_first_valid_recorded_pong(tmp_path):
+    from protocol.uart.codec import encode_frame_unchecked
+    from protocol.uart.messages import encode_pong
+
+    r = rec.SessionRecorder(tmp_path / "p.kdlog", meta={"protocol": "uart"})
+    good = encode_pong("kardan-fw-2")
+    r.write_frame("rx", good.replace(b"kardan-fw-2", b"kardan-fw-X"), 1.0)  # checksum no longer fits
+    r.write_frame("rx", encode_frame_unchecked("PONG,one,two"), 1.1)  # valid frame, not a valid PONG
+    r.write_frame("rx", good, 1.2)
+    r.close()
+    client = rp.open_replay_client(r.path, speed=None)
+    try:
+        info = client.ping()
+        assert (info.protocol_version, info.firmware_id) == (1, "kardan-fw-2")
+    finally:
+        client.close()
+
+
 def test_an_empty_mavlink_session_opens_with_nothing_to_play(tmp_path):
     # MAVLink sessions replay through the MAVLink client (test_mavlink_sessions.py)
     r = rec.SessionRecorder(tmp_path / "m.kdlog", meta={"protocol": "mavlink"})
