@@ -147,13 +147,15 @@ def decode_telemetry(session: Session) -> Telemetry:
     """
     if session_protocol(session, strict=False) == "mavlink":
         return _decode_mavlink(session)
-    from protocol.uart.decode import FrameIndex, decode_frames
+    from protocol.uart.decode import TRUTH_COLUMNS, FrameIndex, decode_frames
 
     rx = np.nonzero(session.kind == KIND_RX)[0]
     index = FrameIndex(session.raw, session.offset[rx], session.length[rx], session.t_s[rx])
     dec = decode_frames(index)
     t0_mono = float(session.t_s[0]) if len(session) else 0.0
     telem = _telemetry(dec.tick, dec.t_rx_s, dec.values, dec.bad_frames, "uart", t0_mono)
+    if np.isfinite(dec.truth).any():  # the simulator's $TRUTH, beside COLUMNS (docs/log-format.md)
+        telem.columns.update(zip(TRUTH_COLUMNS, dec.truth.T, strict=True))
     telem.status = _status_columns(dec.status, telem, from_tick=False)
     telem.events = _collect_events(session, telem, rx[dec.other])
     return telem

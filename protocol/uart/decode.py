@@ -70,9 +70,10 @@ R_SENTENCE = IntSentence(b"R", (_PER_RAD,) * 3 + (_PER_RAD_S,) * 3)
 #: ``$TRUTH`` (simulator only): true theta (rad), omega (rad/s), camera and base attitude (rad)
 TRUTH_SENTENCE = IntSentence(b"TRUTH", (_PER_RAD,) * 3 + (_PER_RAD_S,) * 3 + (_PER_RAD,) * 6)
 #: the columns of ``DecodedFrames.truth``, in :class:`protocol.types.TruthSample` order
+#: (named like the session columns: ``true_att_*`` is the camera attitude, ``true_base_att_*`` the base's)
 TRUTH_COLUMNS: tuple[str, ...] = tuple(
-    f"{name}_{axis}" for name in ("true_theta_rad", "true_omega_rad_s", "true_camera_attitude_rad",
-                                  "true_base_attitude_rad") for axis in ("yaw", "roll", "pitch"))
+    f"{q}_{a}_{u}" for q, u in (("true_theta", "rad"), ("true_omega", "rad_s"), ("true_att", "rad"),
+                                ("true_base_att", "rad")) for a in ("yaw", "roll", "pitch"))
 #: frame types that are telemetry (the rest are replies, kept as events)
 TELEMETRY_TYPES: tuple[bytes, ...] = (b"T", b"R", b"S", b"TRUTH")
 N_VALUES = len(T_SENTENCE.divisors) + len(R_SENTENCE.divisors)  # 21

@@ -92,4 +92,22 @@ def test_recorded_truth_decodes_by_tick():
     assert not np.isnan(dec.truth).any() and dec.bad_frames == 0
     last = m.decode_reply([f for f in frames if f.type == "TRUTH"][-1])
     assert dec.truth[-1, 9:12] == pytest.approx(last.base_attitude_rad, abs=1e-12)
-    assert TRUTH_COLUMNS[0] == "true_theta_rad_yaw" and math.isfinite(dec.truth[-1, 0])
+    assert TRUTH_COLUMNS[0] == "true_theta_yaw_rad" and TRUTH_COLUMNS[-1] == "true_base_att_pitch_rad"
+    assert math.isfinite(dec.truth[-1, 0])
+
+
+def test_a_recorded_sim_session_has_the_truth_columns(tmp_path):
+    from app.core import recording as rec
+
+    client = open_client("sim", log_dir=tmp_path)
+    try:
+        client.sim_base("PITCH", 0.1, 2.0)
+        client.wait_ticks(200)
+        path = client.recorder.path
+    finally:
+        client.close()
+    tel = rec.decode_telemetry(rec.open_session(path))
+    base = tel.columns["true_base_att_pitch_rad"]
+    assert base.size == tel.columns["t_s"].size > 90
+    assert np.nanmax(np.abs(base)) == pytest.approx(0.1, abs=0.01)  # the commanded 0.1 rad base sine
+    assert not any(e.get("frame", "").startswith("$TRUTH") for e in tel.events)  # telemetry, not replies
