@@ -26,7 +26,7 @@ Adding a scheme: one module in this package with three functions,
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +88,7 @@ class LinkScheme:
     needs_target: bool = True
 
     def load(self):
+        """The scheme's module (``open_link``, ``check_target``, ``recording_meta``)."""
         return importlib.import_module(self.module)
 
 
@@ -118,7 +119,7 @@ class Link:
 
     scheme: str
     target: str = ""
-    options: tuple[tuple[str, Any], ...] = field(default=(), compare=True)
+    options: tuple[tuple[str, Any], ...] = ()
 
     @classmethod
     def parse(cls, text: str | Link) -> Link:
