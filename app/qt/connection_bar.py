@@ -178,7 +178,7 @@ class ConnectionBar(QWidget):
         self.control_text = text
         shown = text is not None
         if shown:
-            colour = CONTROL_COLOURS[getattr(self.session, "in_control", None)]
+            colour = CONTROL_COLOURS[self.session.in_control]
             self.control_label.setText(f"<span style='color:{colour}'>control: {_html(text)}</span>")
         else:
             self.control_label.setText("")
