@@ -9,7 +9,9 @@ x1, pitch theta3 about y2); z points down; the transforms factor as
 
 Attitudes alpha = (yaw, roll, pitch) use the same intrinsic Z-X'-Y'' order as 0R3 (2.24).
 Camera-frame rates Phi are ordered (yaw, roll, pitch) = about (z3, x3, y3), as in (2.37).
-All functions take and return numpy arrays; angles in rad.
+Functions take and return numpy arrays, except the scalar forms of the Z-X-Y rotation
+(:func:`rot_zxy`, :func:`ik_zxy`: row-major 9-tuples of floats, for the firmware's tick);
+angles in rad.
 """
 
 from __future__ import annotations

@@ -339,3 +339,25 @@ def test_end_stop_reference_is_one_sided_spring_damper(params):
     assert dyn.end_stop_torque(params, (0, 0, stop.max_rad + 1e-4), (0, 0, -2.0))[2] == 0.0
     below = dyn.end_stop_torque(params, (0, 0, stop.min_rad - 0.02), (0, 0, -1.0))
     assert below[2] == pytest.approx(k * 0.02 + c * 1.0)
+
+
+def test_one_zxy_rotation_serves_scalar_vector_and_batched_callers():
+    from app.core import metrics
+    from plant import estimator
+
+    assert metrics.rotation_zxy is kin.rotation_zxy and estimator.rot_zxy is kin.rot_zxy
+    assert metrics.base_attitude_from_imu is kin.base_attitude_from_imu
+    rng = np.random.default_rng(5)
+    angles = rng.uniform(-1.2, 1.2, (20, 3))
+    batched = kin.rotation_zxy(angles)
+    assert batched.shape == (20, 3, 3)
+    for a, r in zip(angles, batched, strict=True):
+        expected = kin.rot_z(a[0]) @ kin.rot_x(a[1]) @ kin.rot_y(a[2])
+        assert np.allclose(r, expected, atol=1e-15)
+        assert np.allclose(np.reshape(kin.rot_zxy(*a), (3, 3)), expected, atol=1e-15)
+        assert np.allclose(kin.ik_zxy(kin.rot_zxy(*a)), a, atol=1e-12)
+    assert np.allclose(kin.euler_zxy_from_rotation(batched), angles, atol=1e-12)
+    theta, base = angles[:10], angles[10:] * 0.3
+    alpha = kin.euler_zxy_from_rotation(kin.rotation_zxy(base) @ kin.rotation_zxy(theta))
+    assert np.allclose(kin.base_attitude_from_imu(alpha, theta), base, atol=1e-12)
+    assert np.allclose(kin.base_attitude_from_imu(alpha[0], theta[0]), base[0], atol=1e-12)
