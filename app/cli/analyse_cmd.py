@@ -82,6 +82,7 @@ def _print(doc: dict) -> None:
     print(f"session:  {doc['session']} ({doc['protocol']})")
     print(f"span:     {doc['span_s'][0]:.2f}..{doc['span_s'][1]:.2f} s, {doc['samples']} samples at "
           f"{doc['fs_hz']:g} Hz")
+    print(f"loop:     {doc['loop']} ({doc['reference']})")
     sp = doc["methods"]["spectra"]
     print(f"spectra:  Welch, {sp['window']} window {sp['nperseg']} samples, {int(sp['overlap'] * 100)} % overlap "
           f"({sp['resolution_hz']:.2f} Hz bins)")

@@ -43,6 +43,7 @@ def test_text_span_axis_and_plots(session, capsys, tmp_path):
                        "--plot", str(png))
     assert code == 0
     assert "roll" in out and "pitch\n" not in out and "span:     2.00..18.00 s" in out
+    assert "loop:     pos (theta_ref -> theta)" in out
     for p in (png, tmp_path / "an-spectra.png", tmp_path / "an-spectrogram.png"):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"plot:     {p}" in out
 
