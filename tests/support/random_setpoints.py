@@ -83,25 +83,24 @@ def drive_random_jpos(client, duration_s: float = 60.0, *, seed: int = 0,
 
 
 def drive_random_jvel(client, duration_s: float = 20.0, *, seed: int = 0,
-                      rate_deg_s: tuple[float, float] = (20.0, 60.0),
+                      rate_deg_s: tuple[float, float] = (30.0, 60.0),
                       hold_s: tuple[float, float] = (0.6, 1.2)) -> None:
-    """Random JVEL steps (all axes together) for ``duration_s``, resent every 0.2 s (JVEL expires
-    after 0.5 s); each rate is signed to keep the integrated position within :data:`RANGE_RAD`."""
+    """JVEL rate steps on all axes together, alternating between rest and a random rate of
+    alternating sign (so the joints swing back), resent every 0.2 s (JVEL expires after 0.5 s)."""
     rng = np.random.default_rng(seed)
-    pos = np.zeros(3)
     n = int(round(duration_s * 100))
-    k = 0
+    k, i, sign = 0, 0, 1.0
     while k < n:
         hold = int(rng.uniform(*hold_s) * 100)
-        rate = np.radians(rng.uniform(*rate_deg_s, 3)) * rng.choice([-1.0, 1.0], 3)
-        travel = rate * hold / 100
-        flip = np.abs(pos + travel) > 0.5 * np.array(RANGE_RAD)
-        rate[flip] *= -1
-        pos += rate * hold / 100
+        rate = np.zeros(3)
+        if i % 2:
+            rate = np.radians(rng.uniform(*rate_deg_s, 3)) * sign
+            sign = -sign
         for j in range(0, hold, 20):
             client.set_setpoint("JVEL", tuple(float(v) for v in rate))
             client.wait_ticks(min(20, hold - j))
         k += hold
+        i += 1
 
 
 def record_random_session(folder, duration_s: float, *, seed: int, gains: dict[GainKey, Gain] | None = None):

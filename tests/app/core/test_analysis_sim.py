@@ -126,3 +126,30 @@ def test_step_test_metrics_carry_the_buzz_so_a_humming_tune_fails_a_limit():
     assert seed.metrics["buzz_sign_flips_per_s"] > 12  # twice the limit cycle's ~9 Hz, less a few
     assert not seed.passed and "buzz_joint_p2p_counts" in seed.failures[0]
     assert stable.metrics["buzz_joint_p2p_counts"] < 3 and stable.passed
+
+
+def test_vel_loop_from_jvel_use(tmp_path, capsys):
+    """Rate steps rest <-> 30-60 deg/s: the rate loop's 3-5 sample rise, within 40 % / 15 points of
+    scripted +/-45 deg/s steps (themselves uncertain by ~25 % at this encoder resolution)."""
+    from tests.support.random_setpoints import drive_random_jvel
+
+    client = open_client("sim", seed=1, log_dir=tmp_path)
+    try:
+        client.set_telemetry_rate(100)
+        drive_random_jvel(client, 20.0, seed=1)
+    finally:
+        client.close()
+    doc = _analyse(capsys, str(client.recorder.path), "--loop", "vel")
+    assert doc["reference"] == "omega_ref -> omega"
+    client = open_client("sim", seed=1, record=False)
+    try:
+        engine = TestEngine(client)
+        for axis in AXES:
+            m = [engine.run(TestSpec("step", axis=axis, loop="vel", amplitude_rad=math.radians(a),
+                                     duration_s=1.5)).metrics for a in (45.0, -45.0)]
+            est = doc["axes"][axis]["step_response"]
+            assert est["windows_used"] >= 40
+            assert est["rise_time_s"] == pytest.approx(np.mean([x["rise_time_s"] for x in m]), rel=0.40), axis
+            assert abs(est["overshoot_pct"] - np.mean([x["overshoot_pct"] for x in m])) <= 15.0, axis
+    finally:
+        client.close()
