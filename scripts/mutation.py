@@ -1,16 +1,17 @@
 #!/usr/bin/env python3
 """Mutation testing of Kardan's core modules with mutmut (slow: run by hand, not in CI).
 
-    .venv/bin/python scripts/mutation.py                    # every target, one after the other
+    .venv/bin/python scripts/mutation.py                    # every target, one mutmut session
     .venv/bin/python scripts/mutation.py gains controller   # some targets
     .venv/bin/python scripts/mutation.py --list             # targets, their modules and tests
 
-Each target is mutated in its own scratch copy of the work tree (the files git tracks plus
-untracked ones it does not ignore, as they are on disk), whose pyproject.toml gets a
-``[tool.mutmut]`` section that mutates only the target's modules and selects only the
-tests relevant to them; mutmut then runs, for each mutant, only the selected tests that
-reach the mutated function.  Everything runs under ``nice -n 19`` with one mutant at a
-time by default (``--jobs``), so a shared machine stays usable.
+The targets are mutated in a scratch copy of the work tree (the files git tracks plus
+untracked ones it does not ignore, as they were on disk at the start), whose pyproject.toml
+gets a ``[tool.mutmut]`` section that mutates only the targets' modules and selects only the
+tests listed for them; mutmut then runs, for each mutant, only the selected tests that reach
+the mutated function.  ``--sample N`` runs a seeded random sample of N mutants per target.
+Everything runs under ``nice -n 19`` with one mutant at a time by default (``--jobs``), so
+a shared machine stays usable.
 
 Results go to ``--out`` (default ``build/mutation``): ``summary.md`` with the kill rate per
 module (killed + timeout over all mutants; "no tests" counts as not killed) and
@@ -22,7 +23,9 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import json
+import math
 import os
+import random
 import re
 import shutil
 import subprocess
@@ -134,58 +137,128 @@ def mutmut(work: Path, *args: str, log: Path | None = None) -> str:
     return proc.stdout
 
 
-def tally(results: str) -> dict[str, dict[str, int]]:
-    """``mutmut results --all true`` -> {module: {status: count}}."""
-    per: dict[str, dict[str, int]] = {}
+def statuses(results: str) -> dict[str, str]:
+    """``mutmut results --all true`` -> {mutant name: status}."""
+    out = {}
     for line in results.splitlines():
         name, sep, status = line.strip().rpartition(": ")
-        m = NAME_RE.match(name) if sep else None
-        if m:
+        if sep and NAME_RE.match(name):
+            out[name] = status
+    return out
+
+
+def tally(results: str) -> dict[str, dict[str, int]]:
+    """``mutmut results --all true`` -> {module: {status: count}} (mutants not run left out)."""
+    per: dict[str, dict[str, int]] = {}
+    for name, status in statuses(results).items():
+        m = NAME_RE.match(name)
+        if status != "not checked":
             counts = per.setdefault(m.group("module"), {})
             counts[status] = counts.get(status, 0) + 1
     return per
 
 
 def kill_rate(counts: dict[str, int]) -> tuple[int, int]:
-    total = sum(v for k, v in counts.items() if k != "skipped")
+    total = sum(v for k, v in counts.items() if k not in ("skipped", "not checked"))
     return counts.get("killed", 0) + counts.get("timeout", 0), total
 
 
-def run_target(name: str, work_root: Path, out: Path, jobs: int, files: list[str]) -> dict:
-    """Mutate one target in its own copy of the snapshot ``work_root/tree``."""
-    patterns, tests = TARGETS[name]
-    modules = modules_of(patterns, files)
-    tests = tests_of(tests, files)
-    if not modules:
-        raise SystemExit(f"mutation: target {name}: no module matches {patterns}")
-    work = work_root / name
-    prepare(work, work_root / "tree", modules, tests)
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % interval of a kill rate measured on a random sample of ``n`` mutants."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def module_file(module: str, files: list[str]) -> str:
+    """``plant.firmware`` -> ``plant/firmware.py`` (or the package's ``__init__.py``)."""
+    path = module.replace(".", "/")
+    return path + ".py" if path + ".py" in files else path + "/__init__.py"
+
+
+def run_targets(names: list[str], work_root: Path, out: Path, jobs: int, files: list[str], sample: int = 0,
+                seed: int = 0) -> list[dict]:
+    """Mutate the targets together in one copy of the snapshot ``work_root/tree``.
+
+    One mutmut session for all of them: the mutants are generated, the tests mapped to the
+    functions they reach and the clean run made once; each mutant then runs only the selected
+    tests that reach its function.  ``sample`` > 0 runs a seeded random sample of that many
+    mutants per target (all of them if it has fewer); its kill rate is then an estimate,
+    reported with its 95 % interval.
+    """
+    modules = {n: modules_of(TARGETS[n][0], files) for n in names}
+    for n, mods in modules.items():
+        if not mods:
+            raise SystemExit(f"mutation: target {n}: no module matches {TARGETS[n][0]}")
+    tests = list(dict.fromkeys(t for n in names for t in tests_of(TARGETS[n][1], files)))
+    owner = {m: n for n, mods in modules.items() for m in mods}
+    work = work_root / "run"
+    prepare(work, work_root / "tree", sorted(owner), tests)
     t0 = time.monotonic()
-    print(f"== {name}: {', '.join(modules)} <- {' '.join(tests)}", flush=True)
-    mutmut(work, "run", "--max-children", str(jobs), log=out / f"{name}-run.log")
-    results = mutmut(work, "results", "--all", "true")
-    per = tally(results)
-    survivors = [line.strip().rpartition(": ")[0] for line in results.splitlines()
-                 if line.strip().endswith((": survived", ": no tests", ": suspicious"))]
-    with (out / f"{name}-survivors.txt").open("w") as fh:
-        for s in survivors:
-            fh.write(mutmut(work, "show", s) + "\n")
+    print(f"== {' '.join(names)}: {len(owner)} modules <- {' '.join(tests)}", flush=True)
+    run_log = out / "run.log"
+    chosen: dict[str, list[str]] = {}
+    population: dict[str, int] = {}
+
+    def target_of(mutant: str) -> str | None:
+        m = NAME_RE.match(mutant)
+        return owner.get(module_file(m.group("module"), files)) if m else None
+
+    if sample > 0:
+        # generate the mutants and the test map only (a filter that matches nothing), then pick
+        try:
+            mutmut(work, "run", "--max-children", str(jobs), "kardan-generate-only", log=out / "generate.log")
+        except RuntimeError:
+            pass  # mutmut stops at "nothing matches" once the mutants and stats are stored
+        every = sorted(statuses(mutmut(work, "results", "--all", "true")))
+        rng = random.Random(seed)
+        for n in names:
+            mine = [m for m in every if target_of(m) == n]
+            population[n] = len(mine)
+            chosen[n] = sorted(rng.sample(mine, min(sample, len(mine))))
+        picked = [m for n in names for m in chosen[n]]
+        if not picked:
+            raise RuntimeError(f"mutmut generated no mutants; see {out / 'generate.log'}")
+        mutmut(work, "run", "--max-children", str(jobs), *picked, log=run_log)
+    else:
+        mutmut(work, "run", "--max-children", str(jobs), log=run_log)
+    final = statuses(mutmut(work, "results", "--all", "true"))
     elapsed = time.monotonic() - t0
-    for module, counts in sorted(per.items()):
-        killed, total = kill_rate(counts)
-        print(f"   {module}: {killed}/{total} killed ({100 * killed / max(total, 1):.1f} %) {counts}", flush=True)
-    print(f"   {len(survivors)} not killed, {elapsed:.0f} s; diffs in {out / (name + '-survivors.txt')}", flush=True)
-    return {"target": name, "modules": per, "seconds": round(elapsed), "tests": tests}
+    runs = []
+    for n in names:
+        mine = {m: st for m, st in final.items() if target_of(m) == n}
+        per = tally("\n".join(f"{m}: {st}" for m, st in mine.items()))
+        survivors = sorted(m for m, st in mine.items() if st in ("survived", "no tests", "suspicious"))
+        with (out / f"{n}-survivors.txt").open("w") as fh:
+            for m in survivors:
+                fh.write(mutmut(work, "show", m) + "\n")
+        for module, counts in sorted(per.items()):
+            killed, total = kill_rate(counts)
+            print(f"   {module}: {killed}/{total} killed ({100 * killed / max(total, 1):.1f} %) {counts}", flush=True)
+        print(f"   {n}: {len(survivors)} not killed; diffs in {out / (n + '-survivors.txt')}", flush=True)
+        runs.append({"target": n, "modules": per, "tests": tests_of(TARGETS[n][1], files),
+                     "sampled": len(chosen.get(n, [])), "population": population.get(n, 0)})
+    print(f"   {elapsed:.0f} s", flush=True)
+    return runs
 
 
 def write_summary(out: Path, runs: list[dict]) -> None:
-    lines = ["| target | module | killed | mutants | kill rate | survived | no tests | timeout |",
+    lines = ["| target | module | killed | mutants run | kill rate | survived | no tests | timeout |",
              "|---|---|---|---|---|---|---|---|"]
     for r in runs:
         for module, counts in sorted(r["modules"].items()):
             killed, total = kill_rate(counts)
-            lines.append(f"| {r['target']} | `{module}` | {killed} | {total} | {100 * killed / max(total, 1):.1f} % | "
+            rate = f"{100 * killed / max(total, 1):.1f} %"
+            if r.get("sampled"):
+                lo, hi = wilson(killed, total)
+                rate += f" ({100 * lo:.0f}-{100 * hi:.0f} %)"
+            lines.append(f"| {r['target']} | `{module}` | {killed} | {total} | {rate} | "
                          f"{counts.get('survived', 0)} | {counts.get('no tests', 0)} | {counts.get('timeout', 0)} |")
+        if r.get("sampled"):
+            lines.append(f"| {r['target']} | (sample) | | {r['sampled']} of {r['population']} | | | | |")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(runs, indent=2) + "\n")
 
@@ -195,6 +268,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("targets", nargs="*", help=f"targets (default: all): {', '.join(TARGETS)}")
     ap.add_argument("--list", action="store_true", help="show the targets and exit")
     ap.add_argument("--jobs", type=int, default=1, help="mutants run at once (default 1)")
+    ap.add_argument("--sample", type=int, default=0, metavar="N",
+                    help="run a seeded random sample of N mutants per target (default: all)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of --sample (default 0)")
     ap.add_argument("--out", type=Path, default=ROOT / "build" / "mutation", help="result folder")
     ap.add_argument("--work", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "kardan-mutation",
                     help="scratch folder for the mutated copies")
@@ -215,10 +291,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     snapshot(args.work / "tree", files)
-    runs = []
-    for name in args.targets or list(TARGETS):
-        runs.append(run_target(name, args.work, args.out, args.jobs, files))
-        write_summary(args.out, runs)
+    runs = run_targets(args.targets or list(TARGETS), args.work, args.out, args.jobs, files, args.sample, args.seed)
+    write_summary(args.out, runs)
     print(f"summary: {args.out / 'summary.md'}")
     return 0
 

@@ -100,7 +100,9 @@ def test_uart_and_mavlink_drive_the_same_gimbal(sim_process):
 
     key = GainKey("VEL", "PITCH", "N")
     m = _client(port, component_id=195, take_control=False)
-    u = open_client(f"uart:{uart}", record=False)
+    # the gimbal runs in real time in another process: on a loaded machine it may not get the
+    # CPU within the protocol's 200 ms, so this test (about both links reaching one gimbal) waits 2 s
+    u = open_client(f"uart:{uart}", record=False, timeout_s=2.0)
     try:
         m.set_gain(key, Gain(0.0625, 0.02, 0.0))
         assert u.get_gain(key) == Gain(0.0625, 0.02, 0.0)    # set over MAVLink, read over UART
@@ -141,7 +143,7 @@ def test_sim_signing_key_and_link_signing_key(tmp_path, capsys):
             open_mavlink_client(f"udpout:127.0.0.1:{port}", discovery_timeout_s=1.5)
     finally:
         proc.terminate()
-        _, err = proc.communicate(timeout=10)
+        _, err = proc.communicate(timeout=60)  # a generous bound: a loaded machine is slow to shut down
     assert "warning" not in err  # loopback only: no network warning
 
 
