@@ -31,7 +31,8 @@ def register(sub) -> None:
     p.add_argument("--axis", action="append", type=str.lower, choices=AXES, default=None,
                    help="axis to analyse (repeatable; default all three)")
     p.add_argument("--loop", default="pos", type=str.lower, choices=("pos", "vel"),
-                   help="pos: theta_ref -> theta (default); vel: omega_ref -> omega")
+                   help="pos (default): theta_ref -> theta, on a MAVLink session the commanded -> "
+                        "estimated camera attitude; vel: omega_ref -> omega")
     p.add_argument("--from", dest="t_from", type=float, default=None, metavar="S",
                    help="start of the span, device seconds from the first sample")
     p.add_argument("--to", dest="t_to", type=float, default=None, metavar="S", help="end of the span, s")
