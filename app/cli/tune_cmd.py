@@ -1,0 +1,78 @@
+"""``kardan tune``: identify the velocity plant, design the cascade, verify it (issue 11 part 3).
+
+::
+
+    kardan tune [--axis yaw|roll|pitch ...] [--json] [--apply] [--save]
+                [--objective stabilise|track] [--link L] [--params FILE]
+
+Nothing is written to the device without ``--apply`` (RAM) or ``--save`` (RAM and flash),
+and then only when the verification passed.  Exit status: 0 verified, 1 the verification
+failed, 2 an error (including an aborted or cancelled experiment).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from app.cli import CliError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("tune", help="identify the gimbal, propose gains and verify them on the seed tests",
+                       description="Auto-tune: duty-step identification, loop-shaping design, A/B verification.")
+    p.add_argument("--axis", action="append", type=str.lower, choices=("yaw", "roll", "pitch"), default=None,
+                   help="axis to tune (repeatable; default all three)")
+    p.add_argument("--json", action="store_true", help="print the outcome as one JSON object on stdout")
+    p.add_argument("--apply", action="store_true", help="write the proposed set to RAM after it verified")
+    p.add_argument("--save", action="store_true", help="also store it in flash (implies --apply)")
+    p.add_argument("--objective", default="stabilise", choices=("stabilise", "track"),
+                   help="stabilise: most integral action; track: most velocity-loop gain")
+    p.add_argument("--link", default="sim", help="link string (default: sim)")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed (sim link only)")
+    p.add_argument("--params", default=None, help="params file with the motor and gear constants "
+                                                  "(default assets/gimbal.toml)")
+    p.add_argument("--log-dir", default=None, help="folder of the verification session files")
+    p.set_defaults(func=_cmd_tune)
+
+
+def _cmd_tune(args) -> int:
+    from app.core.links import open_client
+    from app.core.tuning.autotune import residual_summary, run_tune
+    from plant.params import load_params
+
+    axes = tuple(dict.fromkeys(args.axis or ("yaw", "roll", "pitch")))
+    try:
+        load_params(args.params)
+    except ValueError as exc:
+        raise CliError(f"--params: {exc}") from None
+    client = open_client(args.link, seed=args.seed, record=False)
+    try:
+        out = run_tune(client, axes=axes, objective=args.objective, params=args.params, apply=args.apply or args.save,
+                       save=args.save, link=args.link, log_dir=args.log_dir)
+    except (RuntimeError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        client.close()
+    if args.json:
+        print(json.dumps(out.as_json(), allow_nan=False))
+        return 0 if out.passed else 1
+    for name, m in out.models.items():
+        print(f"plant {name}: K={m['K_rad_s']:.3g} rad/s per duty, d0={m['d0']:.3g}, tau={m['tau_s'] * 1000:.1f} ms, "
+              f"delay={m['delay_ticks']}")
+    for key in sorted(out.proposed):
+        a, b = out.present.get(key), out.proposed[key]
+        mark = "" if a == b else "   *"
+        print(f"{key!s:<14} present K={a.K:<9.4g} Ti={a.Ti_s:<7.4g}  proposed K={b.K:<9.4g} Ti={b.Ti_s:<7.4g}{mark}")
+    for key, m in out.margins.items():
+        print(f"margins {key:<14} fc={m['crossover_hz']} Hz PM={m['pm_deg']} deg GM={m['gm_db']} dB Ms={m['ms']}")
+    for row in out.verify["tests"]:
+        if row["failures"]:
+            print(f"FAIL  {row['name']}: {'; '.join(row['failures'])}")
+    for line in residual_summary(out):
+        print(line)
+    print(f"{'VERIFIED' if out.passed else 'NOT VERIFIED'}: device time {out.device_s:.0f} s; "
+          f"{'applied to RAM' if out.applied else 'nothing written'}{', saved' if out.saved else ''}")
+    for s in out.sessions:
+        print(f"session: {s}", file=sys.stdout)
+    return 0 if out.passed else 1

@@ -1,0 +1,53 @@
+"""Auto-tune (issue 11 part 3): the duty-step identification on the simulator and the design rule."""
+
+from __future__ import annotations
+
+import pytest
+
+from app.core.experiments import TestEngine
+from app.core.testkinds import TestDefinitionError, TestSpec
+from app.core.tuning.design import design_position, design_velocity, margins, velocity_loop
+from app.core.tuning.plant_id import PlantModel, fit_plant
+from protocol.types import Gain
+
+YAW = PlantModel("yaw", "P", 1.64, 0.07, 0.026, 0, 0.0, ())
+PITCH = PlantModel("pitch", "P", 6.5, 0.02, 0.01, 0, 0.0, ())
+
+
+def test_designed_velocity_pi_meets_the_rule_and_the_position_step_has_margins():
+    for model in (YAW, PITCH):
+        gain, m = design_velocity(model)
+        assert m.pm_deg >= 50 and m.gm_db >= 8 and m.ms <= 1.5
+        assert gain.Ti_s > 0
+        k_pos, pos_m = design_position([model], [gain])
+        assert 4 <= k_pos < 80 and pos_m[0].pm_deg >= 60
+
+
+def test_margins_see_an_unstable_loop():
+    # ten times the designed gain leaves no phase margin: the rule must notice
+    gain, _ = design_velocity(PITCH)
+    m = margins(velocity_loop(PITCH, Gain(gain.K * 10, gain.Ti_s, 0.0)))
+    assert m.pm_deg < 0 or m.gm_db < 0
+
+
+def test_duty_step_rejects_unbounded_duties():
+    with pytest.raises(TestDefinitionError, match="permille"):
+        TestSpec("duty_step", axis="yaw", params={"duties": [900]})
+
+
+def test_duty_step_identifies_the_simulated_yaw_plant():
+    from app.core.links import open_client
+
+    client = open_client("sim", record=False)
+    try:
+        engine = TestEngine(client)
+        r = engine.run(TestSpec("duty_step", axis="yaw", pre_s=1.5,
+                                params={"duties": [340, 580, 800], "start_rad": -1.0}))
+        engine.close()
+    finally:
+        client.close()
+    model = fit_plant(r)
+    # motor model: no-load 17 V / (850 * 0.012) = 1.67 rad/s per unit duty; friction lowers it a little
+    assert 1.4 < model.K_rad_s < 1.75
+    assert 0.03 < model.d0 < 0.15  # Coulomb 0.45 N m over the 5.8 N m stall torque = 0.078
+    assert model.tau_s < 0.06
