@@ -69,22 +69,19 @@ def identify_specs(axes, *, gear_ratio, Ke: float, V_batt: float) -> list[TestSp
 
 def design_set(models: dict[str, Any], present: dict[GainKey, Gain], objective: str):
     """The proposed set (present values for axes not tuned) and the design margins."""
-    from app.core.tuning.design import design_position, design_velocity
+    from app.core.tuning.design import design_axis
 
     proposed = dict(present)
     report: dict[str, Any] = {}
     for axis, pair in models.items():
-        vel = {}
-        for model in pair:
-            gain, m = design_velocity(model, objective)
-            vel[model.direction] = gain
-            report[f"VEL.{axis.upper()}.{model.direction}"] = m.as_json()
-        k_pos, pos_m = design_position(pair, [vel[m.direction] for m in pair])
-        for model, m in zip(pair, pos_m, strict=True):
-            report[f"POS.{axis.upper()}.{model.direction}"] = m.as_json()
+        vel, k_pos, pos_m = design_axis(pair, objective)
+        for d, (gain, m) in vel.items():
+            proposed[GainKey("VEL", axis.upper(), d)] = gain
+            report[f"VEL.{axis.upper()}.{d}"] = m.as_json()
         for d in ("P", "N"):
-            proposed[GainKey("VEL", axis.upper(), d)] = vel[d]
             proposed[GainKey("POS", axis.upper(), d)] = Gain(k_pos, 0.0, 0.0)
+            if d in pos_m:
+                report[f"POS.{axis.upper()}.{d}"] = pos_m[d].as_json()
     return proposed, report
 
 
