@@ -151,6 +151,13 @@ class MainWindow(QMainWindow):
             self._add_dock("Runs", self.runs_panel, tab_with="Gains", scroll=True)
         except (ImportError, OSError) as exc:
             log.info("runs panel unavailable: %s", exc)
+        traits = traits_of(self.session.link)
+        self.tune_panel = None
+        if traits is None or not traits.replay:  # a recording cannot be tuned
+            from app.qt.tune_panel import TunePanel
+
+            self.tune_panel = TunePanel(self.session)
+            self._add_dock("Tune", self.tune_panel, tab_with="Gains", scroll=True)
         self.docks["Gains"].raise_()
         if self.replay_panel is not None:
             self.docks["Replay"].raise_()

@@ -58,3 +58,11 @@ def test_apply_writes_only_a_verified_set_and_only_what_changed(qtbot, fake_sess
     assert panel.apply_button.isEnabled()
     panel.save_button.click()
     assert sent == [(P, Gain(0.36, 0.386, 0.0))] and saved == [True]
+
+
+def test_main_window_has_the_tune_dock(qtbot, fake_session):
+    from app.qt.main_window import MainWindow
+
+    w = MainWindow(fake_session)
+    qtbot.addWidget(w)
+    assert "Tune" in w.docks and isinstance(w.tune_panel, TunePanel)
