@@ -36,6 +36,8 @@ RATE_SHARE = 0.55
 MIN_PASS_S = 2.0
 #: device time outside the passes: moves, holds, the two duty ramps (s)
 OVERHEAD_S = 19.0
+#: device time kept for the duty ramps and the moves after the passes (s)
+RESERVE_S = 15.0
 #: a duty ramp reaches twice the fitted Coulomb level in this time (s)
 RAMP_S = 3.0
 #: a ramp ends once the joint has moved this far (rad)
@@ -43,8 +45,8 @@ RAMP_TRAVEL_RAD = 0.1
 
 
 def plan(motor: AxisMotor, vbat_v: float, limits: tuple[float, float], budget_s: float):
-    """``(lo, hi, rates)``: the span and the pass rates (rad/s, in the order they run) that fit
-    the budget; the set of rates is repeated as often as it fits (more samples, same range)."""
+    """``(lo, hi, rates)``: the span and the pass rates (rad/s) of one cycle that fits the budget
+    (the test repeats the cycle while another one fits)."""
     lo_l, hi_l = limits
     full = hi_l - lo_l - 2 * MARGIN_RAD
     centre = (lo_l + hi_l) / 2
@@ -58,8 +60,7 @@ def plan(motor: AxisMotor, vbat_v: float, limits: tuple[float, float], budget_s:
         span -= 0.05
     if span <= 0.3:
         raise TestDefinitionError(f"joint range {lo_l * DEG:.0f}..{hi_l * DEG:.0f} deg is too small for friction runs")
-    cycles = max(1, int(run_s // t))
-    return centre - span / 2, centre + span / 2, [f * v_top for f in FRACTIONS] * cycles
+    return centre - span / 2, centre + span / 2, [f * v_top for f in FRACTIONS]
 
 
 def bin_width(axis: str) -> float:
@@ -137,6 +138,7 @@ class FrictionKind(TestKind):
             if event == "status":
                 status.append(payload)
 
+        tick_start = engine.now()
         client.add_listener(listen)
         try:
             vbat, source = supply_voltage(client, status, motor.V_nominal)
@@ -150,14 +152,20 @@ class FrictionKind(TestKind):
             limits = (max(limits[0], dev[0]), min(limits[1], dev[1]))
         except Exception:  # noqa: BLE001 - a link without limit queries keeps the protocol's defaults
             pass
-        lo, hi, rates = plan(motor, vbat, limits, float(spec.params["budget_s"]))
-        tick_start = engine.now()
+        budget_s = float(spec.params["budget_s"])
+        lo, hi, rates = plan(motor, vbat, limits, budget_s)
         engine.mark("test_start", spec, tick_step=tick_start, vbat_v=vbat, span_rad=[lo, hi], rates_rad_s=rates)
         pose = np.zeros(3)
         pose[i] = lo
         _move_to(engine, pose, i)
         guard = Guard(engine, i, limits, 1.5 * max(rates) + 0.5, what=f"friction {spec.axis}")
-        passes = self._passes(engine, guard, i, lo, hi, rates)
+        passes: list[Pass] = []
+        while True:  # whole cycles of the rates while another one fits the budget
+            k0 = engine.now()
+            passes += self._passes(engine, guard, i, lo, hi, rates)
+            used_s, cycle_s = (engine.now() - tick_start) * TICK_S, (engine.now() - k0) * TICK_S
+            if used_s + cycle_s + RESERVE_S > budget_s:
+                break
         client.set_setpoint("JVEL", (0.0, 0.0, 0.0))
         centre = np.zeros(3)
         centre[i] = (lo + hi) / 2
@@ -239,8 +247,8 @@ class FrictionKind(TestKind):
         m = result.metrics
         ax = fig.subplots()
         a, b = m["gravity_sin_nm"], m["gravity_cos_nm"]
-        d, w, tau, s, c = bins.T
-        friction = tau - (a * s + b * c)
+        d, w, tau, s, c, acc = bins.T
+        friction = tau - (a * s + b * c + m["inertia_kg_m2"] * acc)
         ax.plot(d * w, friction, "o", ms=3, label="bins, gravity removed")
         for sign, d_ in ((1, "pos"), (-1, "neg")):
             tf, mu = m[f"tau_f_{d_}_nm"], m[f"mu_{d_}_nm_s_rad"]

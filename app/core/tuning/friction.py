@@ -9,7 +9,7 @@ in each direction.  This module holds what is computed from the telemetry:
 * per pass, the steady part binned by angle (0.1 rad bins): mean torque, sin and cos of the angle;
 * one linear least-squares fit over the bins of both directions::
 
-      tau = [dir > 0] (tau_f_pos + mu_pos |w|) - [dir < 0] (tau_f_neg + mu_neg |w|) + A sin(th) + B cos(th)
+      tau = [dir > 0] (tau_f_pos + mu_pos |w|) - [dir < 0] (tau_f_neg + mu_neg |w|) + J dw/dt + A sin(th) + B cos(th)
 
   ``A sin + B cos`` is the gravity torque of an unbalanced roll or pitch joint (the other
   joints held): the same at the same angle in either direction, so the difference of the
@@ -67,6 +67,7 @@ class FrictionFit:
     n_bins: int
     rates_rad_s: list[float] = field(default_factory=list)
     breakaway_nm: dict[str, float] = field(default_factory=dict)
+    inertia_kg_m2: float = math.nan
     notes: list[str] = field(default_factory=list)
 
     def gravity_at(self, theta_rad: float) -> float:
@@ -84,6 +85,7 @@ class FrictionFit:
         out["gravity_sin_se_nm"], out["gravity_cos_se_nm"] = self.gravity_se_nm
         out["residual_rms_nm"] = self.residual_rms_nm
         out["fit_bins"] = self.n_bins
+        out["inertia_kg_m2"] = self.inertia_kg_m2
         out["rates_rad_s"] = list(self.rates_rad_s)
         for d in ("pos", "neg"):
             out[f"breakaway_{d}_nm"] = self.breakaway_nm.get(d, math.nan)
@@ -91,7 +93,8 @@ class FrictionFit:
 
 
 def pass_bins(tick, theta, omega, duty, p: Pass, motor: AxisMotor, vbat_v: float, bin_rad: float = BIN_RAD):
-    """Angle bins of a pass's steady part: rows of (direction, |rate|, mean torque, mean sin, mean cos).
+    """Angle bins of a pass's steady part: rows of (direction, |rate|, mean torque, mean sin, mean cos,
+    mean acceleration).
 
     The back-EMF of a bin is taken at the bin's mean rate (:func:`bin_torque`; the encoder's rate
     of one sample is a count per tick, far too coarse for a back-EMF torque many times the
@@ -99,7 +102,7 @@ def pass_bins(tick, theta, omega, duty, p: Pass, motor: AxisMotor, vbat_v: float
     t0 = p.tick_from + int(round(SETTLE_S / TICK_S))
     sel = (tick >= t0) & (tick <= p.tick_to - 2)
     if sel.sum() < 10:
-        return np.zeros((0, 5))
+        return np.zeros((0, 6))
     th, u = theta[sel], duty[sel]
     # the pass's mean rate from a straight line through the angle (quantisation averages out)
     t = (tick[sel] - tick[sel][0]) * TICK_S
@@ -111,41 +114,44 @@ def pass_bins(tick, theta, omega, duty, p: Pass, motor: AxisMotor, vbat_v: float
         m = idx == b
         if m.sum() < 8 or np.ptp(th[m]) < 0.7 * min(bin_rad, float(np.ptp(th))):  # the partial bins at the ends
             continue
-        tau = bin_torque(th[m], u[m], motor, vbat_v)
-        rows.append((p.direction, rate, tau, float(np.sin(th[m]).mean()), float(np.cos(th[m]).mean())))
-    return np.array(rows, float).reshape(-1, 5)
+        tau, acc = bin_torque(th[m], u[m], motor, vbat_v)
+        rows.append((p.direction, rate, tau, float(np.sin(th[m]).mean()), float(np.cos(th[m]).mean()), acc))
+    return np.array(rows, float).reshape(-1, 6)
 
 
 def taper(n: int) -> np.ndarray:
-    """Trapezoid weights over ``n`` samples, rising over the first quarter, falling over the last."""
+    """Trapezoid weights over ``n`` samples: 0 at both ends, rising over the first quarter and
+    falling over the last."""
     q = max(2, n // 4)
     w = np.ones(n)
-    ramp = np.arange(1, q + 1) / (q + 1)
+    ramp = np.arange(q) / q
     w[:q] = ramp
     w[-q:] = ramp[::-1]
     return w
 
 
-def bin_torque(th, u, motor: AxisMotor, vbat_v: float) -> float:
-    """Mean motor torque of a span of samples (angle ``th``, duty ``u`` applied until the next).
+def bin_torque(th, u, motor: AxisMotor, vbat_v: float) -> tuple[float, float]:
+    """``(torque, accel)`` of a span of samples (angle ``th``, duty ``u`` applied until the next).
 
-    Duty and rate are averaged with the same trapezoid weights; the rate from the angle
-    differences (a weighted mean of differences is the mean angle of the falling ramp less
-    that of the rising one over the time between: the encoder's quantisation is dithered away
-    by the motion).  The taper also makes the inertia term ``J dw/dt`` average to nearly zero
-    against a loop that hunts around the commanded rate (its value at two single samples would
-    not)."""
+    Duty and rate are averaged with the same trapezoid weights, the rate from the angle
+    differences (the weighted mean of differences is the mean angle of the falling ramp less
+    that of the rising one, so the encoder's quantisation is dithered away by the motion).
+    ``accel`` is the weighted mean acceleration (by parts: the mean rate over the falling ramp
+    less that over the rising one): the fit's inertia column, so that a rate loop hunting
+    around its reference leaves no ``J dw/dt`` in the friction."""
     w = taper(len(th) - 1)
-    rate = float(w @ np.diff(th)) / (float(w.sum()) * TICK_S)
+    v = np.diff(th) / TICK_S
+    rate = float(w @ v) / float(w.sum())
     duty = float(w @ u[:-1]) / float(w.sum())
-    return float(motor.torque_nm(duty, vbat_v, rate))
+    accel = -float(np.diff(w) @ v[1:]) / (float(w.sum()) * TICK_S)
+    return float(motor.torque_nm(duty, vbat_v, rate)), accel
 
 
 def fit_friction(axis: str, bins: np.ndarray, *, gravity: bool) -> FrictionFit:
     """Least squares over the bins of all passes (see the module docstring)."""
-    d, w, tau, s, c = bins.T
+    d, w, tau, s, c, acc = bins.T
     pos, neg = (d > 0).astype(float), (d < 0).astype(float)
-    cols = [pos, pos * w, -neg, -neg * w]
+    cols = [pos, pos * w, -neg, -neg * w, acc]
     if gravity:
         cols += [s, c]
     X = np.column_stack(cols)
@@ -160,10 +166,11 @@ def fit_friction(axis: str, bins: np.ndarray, *, gravity: bool) -> FrictionFit:
     order = ("tau_f_pos", "mu_pos", "tau_f_neg", "mu_neg")  # the column order above
     values = {k: float(beta[j]) for j, k in enumerate(order)}
     errors = {k: float(se[j]) for j, k in enumerate(order)}
-    g = (float(beta[4]), float(beta[5])) if gravity else (0.0, 0.0)
-    gse = (float(se[4]), float(se[5])) if gravity else (0.0, 0.0)
+    g = (float(beta[5]), float(beta[6])) if gravity else (0.0, 0.0)
+    gse = (float(se[5]), float(se[6])) if gravity else (0.0, 0.0)
     rates = sorted({round(float(x), 4) for x in w})
-    return FrictionFit(axis, values, errors, g, gse, math.sqrt(float(np.mean(resid ** 2))), len(tau), rates)
+    return FrictionFit(axis, values, errors, g, gse, math.sqrt(float(np.mean(resid ** 2))), len(tau), rates,
+                       inertia_kg_m2=float(beta[4]))
 
 
 def breakaway(tick, theta, duty, *, tick_from: int, tick_to: int, motor: AxisMotor, vbat_v: float,

@@ -42,7 +42,8 @@ def _check(result, truth) -> None:
         true = getattr(truth, k)
         got = m[f"{k}_{UNIT[k]}"]
         assert abs(got - true) <= 0.15 * true, f"{result.spec.axis} {k}: {got:.4f} vs true {true:.4f}"
-        assert 0 < m[f"{k}_se_{UNIT[k]}"] < 0.1 * true
+        assert 0 < m[f"{k}_se_{UNIT[k]}"] < 0.2 * true  # the error is honest: a few SE cover the truth
+        assert abs(got - true) <= 4 * m[f"{k}_se_{UNIT[k]}"] + 0.02 * true
     assert m["device_s"] <= 60.0
     assert m["vbat_v"] == pytest.approx(17.0)
 
