@@ -66,7 +66,7 @@ TARGETS: dict[str, tuple[list[str], list[str]]] = {
 #: shuffle), stop at the first failure (a killed mutant needs no more tests), no pytest-timeout
 #: (mutmut times each mutant itself; the first run in a fresh copy JIT-compiles the plant's
 #: numba kernels, minutes on a loaded machine)
-PYTEST_ARGS = ["-p", "no:randomly", "-p", "no:cacheprovider", "-p", "no:timeout", "-x", "-q"]
+PYTEST_ARGS = ["-p", "no:randomly", "-p", "no:cacheprovider", "--timeout=0", "-x", "-q"]
 #: what tests read besides the code (parameter presets, test files, gain sets, docs)
 ALSO_COPY = ["assets", "docs", "README.md", "bench", "scripts"]
 NAME_RE = re.compile(r"^(?P<module>.+?)\.x[_ǁ]")
