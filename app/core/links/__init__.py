@@ -98,6 +98,10 @@ SCHEMES: dict[str, LinkScheme] = {s.name: s for s in (
     LinkScheme("uart", "app.core.links.uart", LinkTraits(baud=True), "uart:<pyserial URL or device path>"),
     LinkScheme("mavlink", "app.core.links.mavlink", LinkTraits(uart_budget=False, mavlink_ids=True),
                "mavlink:<connection>"),
+    # the batch link of ``kardan robust``: lock-step, typed telemetry, no UART text (links/direct.py)
+    LinkScheme("direct", "app.core.links.direct",
+               LinkTraits(pacing=PACING_LOCKSTEP, uart_budget=False, recordable=False), "direct",
+               needs_target=False),
     LinkScheme("replay", "app.core.links.replay",
                LinkTraits(pacing=PACING_PLAYBACK, recordable=False, replay=True), "replay:<file>"),
 )}

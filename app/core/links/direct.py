@@ -1,0 +1,277 @@
+"""``direct``: the simulated gimbal in lock-step, in process, without UART text on the telemetry path.
+
+The batch link of ``kardan robust``: one :class:`DirectClient` owns one
+:class:`DirectGimbal` (a ``plant.device.SimulatedGimbal`` whose tick has no byte port).
+Per tick it does what ``SimulatedGimbal.advance_ticks`` does (physics, the command
+answered after the physics, the firmware's tick, telemetry by the ``$TRATE`` schedule,
+``$S`` once a second) but hands the telemetry over as typed samples.  The samples carry
+exactly the values the UART would: angles and rates are rounded to the wire's LSBs the
+way ``protocol.uart.telemetry`` encodes them and scaled back the way it decodes them, so
+a test gives the same metrics on ``direct`` as on ``sim`` (``tests/app/core/test_robust.py``
+checks this).
+
+Commands are rare (a few per test), so they keep the firmware's one command grammar: the
+typed command is encoded, framed and handed to the firmware's typed handlers
+(``plant.fw_uart.FirmwareUart.handle``) in the tick after it is sent, as on ``sim``; the
+reply is decoded with ``protocol.uart.messages.decode_reply``.  NAKs raise
+``CommandRejected`` as on every client.
+
+No thread, no wall clock: everything runs in the caller's thread.  Nothing is recorded
+(traits: not recordable, no UART budget).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from plant.device import SimulatedGimbal
+from protocol.client import GimbalClient
+from protocol.errors import CommandRejected, LinkLost, ReplyTimeout, Unsupported
+from protocol.types import (
+    MODES,
+    SETPOINT_MODES,
+    TICK_HZ,
+    DeviceInfo,
+    Gain,
+    GainKey,
+    ReferenceSample,
+    StatusSample,
+    TelemetrySample,
+    sim_base_in_range,
+)
+from protocol.uart import messages as msg
+from protocol.uart.codec import ANGLE_LSB_RAD, DUTY_SAT_PERMILLE, RATE_LSB_RAD_S, RATE_SAT_LSB, VOLTAGE_LSB_V
+from protocol.uart.framing import FrameDecoder
+
+#: most ticks a command may take to be answered ($CAL: about 100)
+MAX_REPLY_TICKS = 1000
+
+_PI = math.pi
+_TAU = 2.0 * math.pi
+_PER_ANGLE = 1.0 / ANGLE_LSB_RAD
+_PER_RATE = 1.0 / RATE_LSB_RAD_S
+
+
+def _duties(values) -> tuple[float, ...]:
+    s = DUTY_SAT_PERMILLE
+    return tuple([float(v if -s <= (v := round(x)) <= s else (s if v > 0 else -s)) for x in values])
+
+
+class DirectGimbal(SimulatedGimbal):
+    """A ``SimulatedGimbal`` whose tick hands typed telemetry to ``sink`` instead of UART bytes.
+
+    ``sink(event, sample)`` gets ``("telemetry", TelemetrySample)``, ``("reference",
+    ReferenceSample)`` and ``("status", StatusSample)``.  ``submit(frame)`` queues one
+    command frame for the next tick; its reply frames are collected in ``replies``.
+    """
+
+    def __init__(self, params=None, *, sink=None, **kw) -> None:
+        kw.setdefault("truth", False)
+        super().__init__(params, **kw)
+        self.sink = sink or (lambda event, sample: None)
+        self.replies: list[bytes] = []
+
+    def submit(self, frame) -> None:
+        (self._stops if frame.type == "STOP" else self._inbox).append(frame)
+
+    def _queue(self, frame: bytes) -> None:  # the replies of _answer_commands / _answer_stops
+        self.replies.append(frame)
+
+    def advance_ticks(self, n: int = 1) -> int:
+        fw, uart, sim, sink = self.firmware, self.uart, self.sim, self.sink
+        steps = self.steps_per_tick
+        for _ in range(n):
+            sim.step(steps)
+            if self._stops:
+                while self._stops:
+                    reply = uart.handle(self._stops.popleft())
+                    if reply is not None:
+                        self.replies.append(reply)
+            if self._inbox:
+                self._answer_commands()
+            duty = fw.tick(sim.read_sensors())
+            sim.set_duty_permille(duty)
+            self.ticks += 1
+            if uart.outbox:
+                self.replies.extend(uart.outbox)
+                uart.outbox.clear()
+            tick = fw.tick_count
+            hz = fw.trate_hz
+            if hz and not tick % (TICK_HZ // hz):
+                self._telemetry(tick)
+            if tick % TICK_HZ == 0:
+                sink("status", StatusSample(tick, fw.mode, fw.motors_on,
+                                            round(fw.vbat_mv / 1000.0 / VOLTAGE_LSB_V) * VOLTAGE_LSB_V,
+                                            fw.rx_bad & 0xFFFFFFFF, fw.tx_drop & 0xFFFFFFFF))
+        return fw.tick_count
+
+    def _telemetry(self, tick: int) -> None:
+        fw = self.firmware
+        e0, e1, e2 = fw.enc
+        if fw.fixed_point:
+            th = (e0.theta_rad, e1.theta_rad, e2.theta_rad)
+            om = (e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s)
+        else:
+            th = (e0.theta, e1.theta, e2.theta)
+            om = (e0.omega, e1.omega, e2.omega)
+        imu = fw.imu
+        # one pass over the 24 values, as protocol.uart.telemetry.encode_telemetry_pair does
+        pi, tau, k, lsb = _PI, _TAU, _PER_ANGLE, ANGLE_LSB_RAD
+        a = [round(((x + pi) % tau - pi) * k) * lsb for x in (*th, *imu.alpha_rad, *fw.theta_ref_rad)]
+        kr, sat, rl = _PER_RATE, RATE_SAT_LSB, RATE_LSB_RAD_S
+        r = [(v if -sat <= (v := round(x * kr)) <= sat else (sat if v > 0 else -sat)) * rl
+             for x in (*om, *imu.rate_rad_s, *fw.omega_ref_rad_s)]
+        sink = self.sink
+        sink("telemetry", TelemetrySample(tick, (a[0], a[1], a[2]), (r[0], r[1], r[2]), (r[3], r[4], r[5]),
+                                          (a[3], a[4], a[5]), _duties(fw.motor_permille)))
+        sink("reference", ReferenceSample(tick, (a[6], a[7], a[8]), (r[6], r[7], r[8])))
+
+
+class DirectClient(GimbalClient):
+    """A lock-step ``GimbalClient`` on a :class:`DirectGimbal` in the caller's thread."""
+
+    protocol_name = "direct"
+
+    def __init__(self, params=None, *, seed: int = 0, noise_scale: float = 1.0, fixed_point: bool = False) -> None:
+        super().__init__()
+        self.device = DirectGimbal(params, sink=self._emit_sample, seed=seed, noise_scale=noise_scale,
+                                   fixed_point=fixed_point)
+        self.name = "direct"
+        self._last_tick: int | None = None
+        self._open = True
+        self._decoder = FrameDecoder()
+        self.last_status: StatusSample | None = None
+
+    def _emit_sample(self, event: str, sample) -> None:
+        self._last_tick = sample.tick
+        if event == "status":
+            self.last_status = sample
+        for listener in self._listeners:  # listeners change only between waits (same thread)
+            listener(event, sample)
+
+    # -- lifecycle -------------------------------------------------------------------------
+    @property
+    def lockstep(self) -> bool:
+        return True
+
+    @property
+    def connected(self) -> bool:
+        return self._open
+
+    def close(self) -> None:
+        self._open = False
+
+    @property
+    def last_tick(self) -> int | None:
+        return self._last_tick
+
+    def wait_ticks(self, n: int, timeout_s: float = 10.0) -> int:
+        if n < 0:
+            raise ValueError("n must be >= 0")
+        self._check_open()
+        self._last_tick = self.device.advance_ticks(n)
+        return self._last_tick
+
+    def _check_open(self) -> None:
+        if not self._open:
+            raise LinkLost("direct link closed")
+
+    # -- commands: the firmware's one grammar, answered in the next tick ------------------------
+    def _request(self, command: msg.Command, want: type):
+        self._check_open()
+        device = self.device
+        (frame,) = self._decoder.feed(command.encode())
+        device.submit(frame)
+        for _ in range(MAX_REPLY_TICKS):
+            self._last_tick = device.advance_ticks(1)
+            if device.replies:
+                break
+        else:
+            raise ReplyTimeout(f"no reply to ${command.TYPE} within {MAX_REPLY_TICKS} ticks")
+        replies, device.replies = device.replies, []
+        reply = msg.decode_reply(self._decoder.feed(replies[0])[0])
+        if isinstance(reply, msg.Nak):
+            raise (Unsupported(reply.command) if reply.code == "UNSUPPORTED"
+                   else CommandRejected(reply.command, reply.code))
+        if not isinstance(reply, want):
+            raise ReplyTimeout(f"${command.TYPE}: unexpected reply {type(reply).__name__}")
+        return reply
+
+    def ping(self) -> DeviceInfo:
+        pong = self._request(msg.Ping(), msg.Pong)
+        return DeviceInfo(pong.protocol_version, pong.firmware_id)
+
+    def set_mode(self, mode: str) -> None:
+        mode = mode.upper()
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r}: one of {', '.join(MODES)}")
+        self._request(msg.Mode(mode), msg.Ack)
+
+    def set_setpoint(self, mode: str, values: Sequence[float]) -> None:
+        mode = mode.upper()
+        if mode not in SETPOINT_MODES:
+            raise ValueError(f"setpoint mode {mode!r}: one of {', '.join(SETPOINT_MODES)}")
+        vals = tuple(float(v) for v in values)
+        if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"a setpoint needs 3 finite values (yaw, roll, pitch), got {values!r}")
+        self._request(msg.Setpoint(mode, vals), msg.Ack)
+
+    def stop(self) -> None:
+        self._request(msg.Stop(), msg.Ack)
+
+    def get_gain(self, key: GainKey) -> Gain:
+        return self._request(msg.GainQuery(key), msg.GainReply).gain
+
+    def set_gain(self, key: GainKey, gain: Gain) -> None:
+        try:
+            gain.check()
+        except ValueError as exc:
+            raise ValueError(f"gain {key}: {exc}; not sent") from None
+        self._request(msg.GainSet(key, gain), msg.Ack)
+        self._emit("gain", (key, gain))
+
+    def save_gains(self) -> None:
+        self._request(msg.Save(), msg.Ack)
+
+    def load_gains(self) -> None:
+        self._request(msg.Load(), msg.Ack)
+
+    def default_gains(self) -> None:
+        self._request(msg.Defaults(), msg.Ack)
+
+    def set_telemetry_rate(self, hz: int) -> None:
+        if int(hz) != hz or not 0 <= hz <= 100:
+            raise ValueError(f"telemetry rate {hz!r}: an integer 0..100 Hz")
+        self._request(msg.TRate(int(hz)), msg.Ack)
+
+    def calibrate(self) -> None:
+        self._request(msg.Cal(), msg.Ack)
+
+    def get_limits(self, axis: str) -> tuple[float, float]:
+        reply = self._request(msg.LimQuery(axis.upper()), msg.LimReply)
+        return (reply.min_rad, reply.max_rad)
+
+    def sim_base(self, axis: str, amplitude_rad: float, freq_hz: float) -> None:
+        if not sim_base_in_range(amplitude_rad, freq_hz):
+            raise ValueError("base motion: amplitude 0..1 rad and frequency 0 < hz <= 10")
+        self._request(msg.SimBase(axis.upper(), float(amplitude_rad), float(freq_hz)), msg.Ack)
+
+
+def open_link(link, *, seed: int = 0, params_path=None, params=None, noise_scale: float = 1.0,
+              fixed_point: bool = False, **_ignored) -> DirectClient:
+    """A :class:`DirectClient` on a fresh simulated gimbal: ``params`` (a ``GimbalParams``) or
+    the parameter file ``params_path`` (the default preset if both are None)."""
+    if params is None:
+        from plant.params import load_params
+
+        params = load_params(params_path)
+    return DirectClient(params, seed=seed, noise_scale=noise_scale, fixed_point=fixed_point)
+
+
+def recording_meta(link, **_ignored) -> dict:
+    return {}
+
+
+def check_target(target: str) -> None:
+    """``direct`` takes no target."""
