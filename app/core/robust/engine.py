@@ -52,6 +52,11 @@ def run_case(specs: list[TestSpec], base_params, job: CaseJob, *, seed: int = 0)
     setup = build_case(base_params, specs, job.case)
     client = DirectClient(setup.params, seed=seed, noise_scale=setup.noise_scale)
     try:
+        # what `kardan test run` sends before its tests: the session recorder's PING and gain
+        # read-out (app.core.recording.start_recording), then --gains; the same device ticks
+        # pass, so the case's numbers equal that run's (tests/app/core/test_robust.py)
+        client.ping()
+        client.get_all_gains()
         if job.gains is not None:
             apply_and_confirm(client, job.gains)
         engine = TestEngine(client)

@@ -222,7 +222,7 @@ def build_case(base_params, specs: list[TestSpec], case: dict[str, float]) -> Ca
         setup.payload_inertia_kg_m2 = base_params.payload["inertia_kg_m2"]
     for name, value in case.items():
         VARIABLES[name].apply(setup, value)
-    if setup.payload_kg > 0.0:
+    if setup.payload_kg != 0.0:  # with_payload refuses a negative mass
         inertia = setup.payload_inertia_kg_m2
         if inertia is not None and base_params.payload is not None and base_params.payload["mass_kg"] > 0:
             inertia = [[x * setup.payload_kg / base_params.payload["mass_kg"] for x in row] for row in inertia]

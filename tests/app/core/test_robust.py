@@ -1,0 +1,170 @@
+"""kardan robust: the direct link, the cases, one code path with test run, Dask determinism."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from app.core.experiments import TestEngine, load_test_file
+from app.core.gains import apply_and_confirm, load_gain_set, save_gain_set
+from app.core.links import open_client
+from app.core.robust import SweepRunner, build_case, grid_cases, lhs_cases, parse_vary, run_case, sweep_jobs
+from app.core.robust.engine import CaseJob, run_batch
+from app.core.robust.report import read_sweep, write_all
+from app.core.testrun import run_tests
+from plant.params import load_params
+from protocol.types import Gain, GainKey
+
+REPO = Path(__file__).resolve().parents[3]
+
+SHORT = """
+[meta]
+name = "short"
+[[test]]
+name = "pos step roll"
+kind = "step"
+loop = "pos"
+axis = "roll"
+amplitude_deg = 20
+pre_s = 0.3
+duration_s = 0.8
+limits = { overshoot_pct = { max = 5 }, rise_time_s = { max = 0.5 } }
+[[test]]
+name = "stab pitch"
+kind = "stabilise"
+axis = "pitch"
+amplitude_deg = 5
+freq_hz = 2
+pre_s = 0.2
+settle_s = 0.8
+duration_s = 0.5
+limits = { residual_peak_deg = { max = 3.0 } }
+"""
+
+
+@pytest.fixture(scope="module")
+def short(tmp_path_factory):
+    p = tmp_path_factory.mktemp("robust") / "short.toml"
+    p.write_text(SHORT, encoding="utf-8")
+    return p
+
+
+def _metrics(results):
+    return [(r.spec.name, r.metrics, r.passed) for r in results]
+
+
+def test_direct_link_gives_the_metrics_of_the_sim_link(short):
+    _meta, specs = load_test_file(short)
+    got = []
+    for link in ("sim", "direct"):
+        client = open_client(link, record=False, seed=3)
+        try:
+            engine = TestEngine(client)
+            got.append(_metrics(engine.run_all(specs)))
+            engine.close()
+        finally:
+            client.close()
+    assert got[0] == got[1]
+    assert got[0][0][1]["rise_time_s"] > 0
+
+
+def test_a_robust_case_equals_the_same_case_by_test_run(short, tmp_path):
+    _meta, specs = load_test_file(short)
+    case = {"payload_kg": 0.4, "vbat_v": 14.0, "friction_coulomb_scale_pitch": 1.5}
+    gains = {GainKey.parse("POS.ROLL.P"): Gain(30.0, 0.0, 0.0), GainKey.parse("POS.ROLL.N"): Gain(30.0, 0.0, 0.0)}
+    row = run_case(specs, load_params(), CaseJob(0, "g", gains, case), seed=5)
+    # the same case through the recorded test run of `kardan test run` on a sim link
+    setup = build_case(load_params(), specs, case)
+    from app.core.links.sim import sim_transport
+    from app.core.links.uart import uart_client
+    from plant.device import SimulatedGimbal
+
+    client = uart_client(sim_transport(SimulatedGimbal(setup.params, seed=5)))
+    try:
+        apply_and_confirm(client, gains)
+        outcome = run_tests(client, setup.specs, link="sim", log_dir=tmp_path, plots=False)
+    finally:
+        client.close()
+    for r in outcome.results:
+        for key, value in r.metrics.items():
+            if isinstance(value, float):
+                assert math.isclose(row[f"{r.spec.name}.{key}"], value, rel_tol=0, abs_tol=0) or (
+                    math.isnan(value) and math.isnan(row[f"{r.spec.name}.{key}"])), key
+        assert row[f"{r.spec.name}.passed"] == r.passed
+    assert row["passed"] == outcome.passed
+
+
+def test_varied_quantities_change_the_plant():
+    base = load_params()
+    s = build_case(base, [], {"payload_kg": 0.5, "vbat_v": 14.5, "friction_viscous_scale_yaw": 2.0,
+                              "armature_scale": 0.5, "encoder_bits": 12, "noise_scale": 0.0,
+                              "gyro_bias_rad_s": 0.01})
+    p = s.params
+    assert p.payload["mass_kg"] == 0.5 and p.bodies[2].mass_kg == pytest.approx(base.bodies[2].mass_kg + 0.5)
+    assert p.bodies[2].inertia[0, 0] > base.bodies[2].inertia[0, 0]  # a box, not a point at the CoM
+    assert p.V_batt == 14.5 and p.sensors.encoder_bits == 12 and s.noise_scale == 0.0
+    assert p.friction[0].mu_pos == 2 * base.friction[0].mu_pos and p.friction[1] == base.friction[1]
+    assert p.armature_kg_m2[2] == pytest.approx(0.5 * base.armature_kg_m2[2])
+    assert p.sensors.gyro_pitch_bias == 0.01
+
+
+def test_grid_and_latin_hypercube():
+    vs = [parse_vary("payload_kg=0:0.5:6"), parse_vary("vbat_v=14:17:3")]
+    cases = grid_cases(vs)
+    assert len(cases) == 18 and cases[0] == {"payload_kg": 0.0, "vbat_v": 14.0} and cases[-1]["vbat_v"] == 17.0
+    a, b = lhs_cases(vs, 10, seed=4), lhs_cases(vs, 10, seed=4)
+    assert a == b and a != lhs_cases(vs, 10, seed=5)
+    strata = sorted(int(c["payload_kg"] / 0.05) for c in a)
+    assert strata == list(range(10))  # one point in each tenth of the range
+    for bad in ("payload_kg=1:0:3", "nope=0:1:2", "payload_kg=0:x:2", "payload_kg=-1:0:2"):
+        with pytest.raises(ValueError, match="--vary"):
+            parse_vary(bad)
+
+
+def test_a_raising_case_is_a_row_and_the_batch_goes_on(short):
+    _meta, specs = load_test_file(short)
+    jobs = [CaseJob(0, "g", None, {"payload_kg": -1.0}), CaseJob(1, "g", None, {"vbat_v": 16.0})]
+    rows = run_batch([s.as_dict() for s in specs], load_params(), jobs, 0)
+    assert "payload" in rows[0]["error"] and rows[0]["payload_kg"] == -1.0 and rows[0]["passed"] is False
+    assert rows[1]["error"] is None and "pos step roll.rise_time_s" in rows[1]
+
+
+def test_dask_one_and_two_workers_give_the_same_rows_and_the_outputs_are_written(short, tmp_path):
+    _meta, specs = load_test_file(short)
+    cases = lhs_cases([parse_vary("payload_kg=0:0.5"), parse_vary("vbat_v=14:17")], 4, seed=2)
+    jobs = sweep_jobs([("factory", None)], cases)
+    out = []
+    for w in (1, 2):
+        with SweepRunner(workers=w) as runner:
+            res = runner.run(specs, load_params(), jobs, 0)
+            assert runner.n_workers == w
+        out.append([{k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()
+                     if k != "wall_s"} for r in res.rows])
+    assert out[0] == out[1] and [r["case"] for r in out[0]] == [0, 1, 2, 3]
+    summary = write_all(res.rows, specs, ["payload_kg", "vbat_v"], tmp_path)
+    rows, doc = read_sweep(tmp_path)
+    assert len(rows) == 4 and doc["gain_sets"]["factory"]["cases"] == 4
+    assert summary["worst_metric"] in {f"{s.name}.{k}" for s in specs for k in s.limits}
+    for name in ("cases.csv", "passfail.png", "worst_heatmap.png", "distributions.png"):
+        assert (tmp_path / name).stat().st_size > 0
+
+
+def test_cli_robust_plain_loop(short, tmp_path):
+    gains = tmp_path / "soft.toml"
+    save_gain_set(gains, {GainKey.parse("POS.ROLL.P"): Gain(10.0, 0.0, 0.0)})
+    assert load_gain_set(gains)
+    proc = subprocess.run([sys.executable, "-m", "app", "robust", str(short), "--vary", "payload_kg=0:0.5:2",
+                           "--gains", str(gains), "--workers", "0", "--out", str(tmp_path / "o"), "--json"],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode in (0, 1), proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["cases"] == 2 and set(doc["gain_sets"]) == {"soft"}
+    assert (tmp_path / "o" / "cases.parquet").is_file()
+    bad = subprocess.run([sys.executable, "-m", "app", "robust", str(short), "--vary", "payload=0:1:2"],
+                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "unknown quantity" in bad.stderr
