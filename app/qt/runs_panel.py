@@ -99,7 +99,9 @@ class RunsPanel(QWidget):
         self.a_button.clicked.connect(lambda: self.set_ab("A", self.list.currentRow()))
         self.b_button.clicked.connect(lambda: self.set_ab("B", self.list.currentRow()))
         self.refresh_button.clicked.connect(self.refresh)
-        for b in (self.a_button, self.b_button, self.refresh_button):
+        self.sweep_button = QPushButton("Open sweep...")  # a `kardan robust --out` folder
+        self.sweep_button.clicked.connect(lambda: self.open_sweep())
+        for b in (self.a_button, self.b_button, self.refresh_button, self.sweep_button):
             buttons.addWidget(b)
         left.addLayout(buttons)
         tl.addLayout(left, 1)
@@ -131,6 +133,29 @@ class RunsPanel(QWidget):
         bl.addWidget(self.compare, 2)
         split.addWidget(bottom)
         self.refresh()
+
+    def open_sweep(self, folder: str | Path | None = None):
+        """Show a robustness sweep folder (asked for when None) in an :class:`app.qt.sweep_view.SweepView`
+        window; returns the view (None when cancelled or not a sweep, said in a message box)."""
+        from PySide6.QtWidgets import QFileDialog, QMessageBox
+
+        from app.qt.sweep_view import SweepView
+
+        if folder is None:
+            folder = QFileDialog.getExistingDirectory(self, "Open a robustness sweep folder")
+            if not folder:
+                return None
+        view = SweepView()
+        try:
+            view.load(folder)
+        except ValueError as exc:
+            QMessageBox.warning(self, "Open sweep", str(exc))
+            return None
+        view.setWindowTitle(f"Sweep {Path(folder).name}")
+        view.resize(1000, 700)
+        view.show()
+        self._sweep_views = [*getattr(self, "_sweep_views", []), view]
+        return view
 
     # -- runs ------------------------------------------------------------------------------
     def refresh(self) -> None:
