@@ -56,7 +56,7 @@ TARGETS: dict[str, tuple[list[str], list[str]]] = {
     "metrics": (["app/core/metrics.py"],
                 ["tests/app/core/test_metrics.py", "tests/app/core/test_experiments.py"]),
     "gains": (["app/core/gains.py"],
-              ["tests/app/core/test_gains_model.py", "tests/app/core/test_session.py",
+              ["tests/app/core/test_gains_*.py", "tests/app/core/test_session.py",
                "tests/app/qt/test_qt_gains.py"]),
     "recorder": (["app/core/recording.py", "app/core/kdlog.py"],
                  ["tests/app/core/test_recording.py", "tests/app/core/test_replay.py"]),
