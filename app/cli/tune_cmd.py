@@ -69,6 +69,8 @@ def _cmd_tune(args) -> int:
     for row in out.verify["tests"]:
         if row["failures"]:
             print(f"FAIL  {row['name']}: {'; '.join(row['failures'])}")
+    if out.kept_present:
+        print(f"kept the present gains of {', '.join(out.kept_present)} (their tuned gains lost the A/B)")
     for line in residual_summary(out):
         print(line)
     print(f"{'VERIFIED' if out.passed else 'NOT VERIFIED'}: device time {out.device_s:.0f} s; "

@@ -23,8 +23,9 @@ from typing import Any
 from app.core.testkinds import DEG, TestSpec
 from protocol.types import AXES, Gain, GainKey, all_gain_keys
 
-#: start angles (rad) of the positive and negative runs, inside the joint limits with room
-START_RAD = {"yaw": (-1.0, 1.0), "roll": (-0.6, 0.6), "pitch": (-0.9, 0.5)}
+#: start angles (rad) of the positive and negative runs, inside the joint limits with room;
+#: roll and pitch runs cross level so that an unbalanced joint's gravity torque averages out
+START_RAD = {"yaw": (-1.0, 1.0), "roll": (-0.35, 0.35), "pitch": (-0.35, 0.35)}
 #: target no-load rates of the three levels (rad/s): slow enough to stay linear and in range
 LEVEL_RATES_RAD_S = (0.5, 0.9, 1.3)
 SEED_TESTS = "assets/tests/seed.toml"
@@ -42,6 +43,8 @@ class TuneOutcome:
     saved: bool = False
     sessions: list[str] = field(default_factory=list)
     device_s: float = 0.0
+    #: axes whose tuned gains lost the A/B and that keep the present ones in the proposal
+    kept_present: list[str] = field(default_factory=list)
 
     def as_json(self) -> dict:
         def gains(s):
@@ -49,7 +52,8 @@ class TuneOutcome:
 
         return {"models": self.models, "present": gains(self.present), "proposed": gains(self.proposed),
                 "margins": self.margins, "verify": self.verify, "passed": self.passed, "applied": self.applied,
-                "saved": self.saved, "sessions": self.sessions, "device_s": round(self.device_s, 2),
+                "saved": self.saved, "kept_present": self.kept_present, "sessions": self.sessions,
+                "device_s": round(self.device_s, 2),
                 "margins_source": "computed from the identified model"}
 
 
@@ -89,7 +93,7 @@ def verdict(present_doc: dict, proposed_doc: dict) -> tuple[bool, list[dict]]:
     """Side-by-side rows of the two seed runs and whether the proposed set passes."""
     rows, ok = [], True
     for a, b in zip(present_doc.get("tests", []), proposed_doc.get("tests", []), strict=False):
-        row = {"name": b["name"], "kind": b["kind"]}
+        row = {"name": b["name"], "kind": b["kind"], "axis": b.get("axis")}
         for key in ("overshoot_pct", "settling_time_s", "limit_cycle", "residual_p2p_deg", "residual_peak_deg",
                     "attenuation_db"):
             if key in b:
@@ -155,20 +159,31 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
     out.proposed, out.margins = design_set(models, out.present, objective)
     meta, specs = load_test_file(tests_path)
     docs = {}
+
+    def verify(name, gains, lo, hi):
+        apply_and_confirm(client, gains)
+        run = run_tests(client, specs, link=link, log_dir=log_dir, title=f"tune verify: {name} set",
+                        file_meta=meta, progress=stage(lo, hi, f"verify {name}"), token=token, plots=False)
+        if run.cancelled:
+            raise RuntimeError(f"tune cancelled: {run.cancelled}")
+        docs[name] = run.doc
+        out.sessions.append(str(run.session))
+
     try:
-        for name, gains, lo in (("present", out.present, 0.3), ("proposed", out.proposed, 0.65)):
-            apply_and_confirm(client, gains)
-            run = run_tests(client, specs, link=link, log_dir=log_dir, title=f"tune verify: {name} set",
-                            file_meta=meta, progress=stage(lo, lo + 0.35, f"verify {name}"), token=token,
-                            plots=False)
-            if run.cancelled:
-                raise RuntimeError(f"tune cancelled: {run.cancelled}")
-            docs[name] = run.doc
-            out.sessions.append(str(run.session))
+        verify("present", out.present, 0.3, 0.55)
+        verify("proposed", out.proposed, 0.55, 0.8)
+        out.passed, rows = verdict(docs["present"], docs["proposed"])
+        failing = {row["axis"] for row in rows if row["failures"]}
+        kept = [a for a in axes if a in failing]
+        if kept and len(kept) < len(axes):
+            # axes whose tuned gains lose to the present ones keep theirs: verify the mix again
+            out.proposed = {k: (out.present[k] if k.axis.lower() in kept else g) for k, g in out.proposed.items()}
+            out.kept_present = kept
+            verify("proposed", out.proposed, 0.8, 1.0)
+            out.passed, rows = verdict(docs["present"], docs["proposed"])
     finally:
         apply_and_confirm(client, out.present)
-    out.passed, rows = verdict(docs["present"], docs["proposed"])
-    out.verify = {"tests": rows, "present_session": out.sessions[0], "proposed_session": out.sessions[1]}
+    out.verify = {"tests": rows, "present_session": out.sessions[0], "proposed_session": out.sessions[-1]}
     if out.passed and (apply or save):
         apply_and_confirm(client, out.proposed)
         out.applied = True
