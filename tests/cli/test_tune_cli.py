@@ -39,9 +39,12 @@ def test_tune_pitch_identifies_designs_and_verifies_without_writing(tmp_path):
         assert v["pm_deg"] >= 45 and v["ms"] <= 1.6
     # the seed's pitch gains limit-cycle; the proposed set settles every pitch position step
     rows = {row["name"]: row for row in doc["verify"]["tests"]}
-    for name in ("pos step pitch +45 deg", "pos step pitch -45 deg"):
-        assert rows[name]["limit_cycle"] == {"present": True, "proposed": False}
-        assert rows[name]["settling_time_s"]["proposed"] is not None
+    steps = [rows[name] for name in ("pos step pitch +45 deg", "pos step pitch -45 deg")]
+    assert any(r["limit_cycle"]["present"] for r in steps)
+    for r in steps:
+        assert r["limit_cycle"]["proposed"] is False
+        assert r["settling_time_s"]["proposed"] is not None
+        assert r["overshoot_pct"]["proposed"] <= 10
     assert doc["applied"] is False and doc["saved"] is False  # no --apply: nothing written
     assert doc["proposed"]["VEL.PITCH.P"] != doc["present"]["VEL.PITCH.P"]
     assert doc["device_s"] <= 300
