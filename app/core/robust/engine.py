@@ -158,9 +158,10 @@ class SweepRunner:
         else:
             import os
 
+            # dashboard on any free port: no clash with another cluster on this machine
             n = self.workers or os.cpu_count() or 1
             self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, silence_logs=logging.CRITICAL)
+                                        dashboard_address=":0", silence_logs=logging.CRITICAL)
             self.client = Client(self.cluster)
         return self
 
