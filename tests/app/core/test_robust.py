@@ -168,3 +168,19 @@ def test_cli_robust_plain_loop(short, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "app", "robust", str(short), "--vary", "payload=0:1:2"],
                          cwd=REPO, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "unknown quantity" in bad.stderr
+
+
+def test_ctrl_c_keeps_the_cases_that_finished(short):
+    _meta, specs = load_test_file(short)
+    jobs = sweep_jobs([("a", None)], grid_cases([parse_vary("vbat_v=14:17:3")]))
+    seen = []
+
+    def progress(done, total, failures):
+        seen.append((done, total, failures))
+        if done == 1:
+            raise KeyboardInterrupt
+
+    with SweepRunner(workers=0) as runner:
+        out = runner.run(specs, load_params(), jobs, 0, progress=progress)
+    assert out.cancelled == "interrupted (Ctrl-C)" and out.total == 3
+    assert [r["vbat_v"] for r in out.rows] == [14.0] and seen == [(1, 3, 0)]
