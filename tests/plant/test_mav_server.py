@@ -420,3 +420,19 @@ def test_manual_control_scales_to_the_joint_range_and_max_rate(lockstep):
     assert lockstep.device.firmware.attitude_rad[0] - yaw0 > 0.1
     msgs = lockstep.send(mav.gimbal_manager_set_manual_control_encode(1, 154, 0, 1, 3.0, NAN, NAN, NAN))
     assert any("manual outside -1..1" in str(m.text) for m in _of(msgs, "STATUSTEXT"))
+
+
+def test_param_set_of_a_tiny_gain_is_refused_and_the_device_keeps_running(lockstep):
+    # issue 13 item 1: VEL_PIT_P_TI = 1e-20 once stopped the device at the next read-back
+    mav = lockstep.peer()
+    fw = lockstep.device.firmware
+    key = GainKey("VEL", "PITCH", "P")
+    before = fw.get_gain(key)
+    tick0 = fw.tick_count
+    msgs = lockstep.send(mav.param_set_encode(1, 154, b"VEL_PIT_P_TI", 1e-20, 9), ticks=5)
+    assert [m.param_value for m in _of(msgs, "PARAM_VALUE")] == [pytest.approx(before.Ti_s)]
+    assert fw.get_gain(key) == before
+    # the control loop goes on and the value still reads back
+    msgs = lockstep.send(mav.param_request_read_encode(1, 154, b"VEL_PIT_P_TI", -1), ticks=5)
+    assert [m.param_value for m in _of(msgs, "PARAM_VALUE")] == [pytest.approx(before.Ti_s)]
+    assert fw.tick_count >= tick0 + 10
