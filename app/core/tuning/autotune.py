@@ -118,6 +118,30 @@ def verdict(present_doc: dict, proposed_doc: dict) -> tuple[bool, list[dict]]:
     return ok and bool(rows), rows
 
 
+def _checked(result):
+    if result.cancelled:
+        raise RuntimeError(f"tune cancelled: {result.cancelled}")
+    if result.metrics.get("aborted"):
+        raise RuntimeError(f"tune aborted in {result.spec.name}: {result.metrics['aborted']}")
+    return result
+
+
+def _identify(engine, spec):
+    """Run one ``duty_step`` and fit it; when friction or gravity held the joint at the low
+    levels (no fit), once more with the duties 1.8 times larger (capped at the kind's bound)."""
+    from app.core.tuning.plant_id import fit_plant
+
+    try:
+        return fit_plant(_checked(engine.run(spec)))
+    except ValueError as exc:
+        cap = float(spec.params["max_duty_permille"])
+        duties = [max(-cap, min(cap, round(d * 1.8))) for d in spec.params["duties"]]
+        engine.note(f"{spec.name}: {exc}; again with duties {duties} permille")
+        again = TestSpec("duty_step", axis=spec.axis, pre_s=spec.pre_s, name=f"{spec.name} (larger)",
+                         params={**spec.params, "duties": duties})
+        return fit_plant(_checked(engine.run(again)))
+
+
 def read_gains(client) -> dict[GainKey, Gain]:
     return {k: client.get_gain(k) for k in all_gain_keys()}
 
@@ -129,7 +153,6 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
     from app.core.experiments import TestEngine, load_test_file
     from app.core.gains import apply_and_confirm
     from app.core.testrun import run_tests
-    from app.core.tuning.plant_id import fit_plant
     from plant.params import load_params
 
     p = load_params(params)
@@ -143,18 +166,12 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
         return None if progress is None else (lambda f, text: progress(lo + (hi - lo) * f, f"{label}: {text}"))
 
     engine = TestEngine(client, progress=stage(0.0, 0.3, "identify"), token=token)
+    models: dict[str, list] = {}
     try:
-        results = engine.run_all(identify_specs(axes, gear_ratio=p.motor.gear_ratio, Ke=p.motor.Ke, V_batt=v_batt))
+        for spec in identify_specs(axes, gear_ratio=p.motor.gear_ratio, Ke=p.motor.Ke, V_batt=v_batt):
+            models.setdefault(spec.axis, []).append(_identify(engine, spec))
     finally:
         engine.close()
-    for r in results:
-        if r.cancelled:
-            raise RuntimeError(f"tune cancelled: {r.cancelled}")
-        if r.metrics.get("aborted"):
-            raise RuntimeError(f"tune aborted in {r.spec.name}: {r.metrics['aborted']}")
-    models: dict[str, list] = {}
-    for r in results:
-        models.setdefault(r.spec.axis, []).append(fit_plant(r))
     out.models = {f"{m.axis}.{m.direction}": m.as_json() for pair in models.values() for m in pair}
     out.proposed, out.margins = design_set(models, out.present, objective)
     meta, specs = load_test_file(tests_path)
