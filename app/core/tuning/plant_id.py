@@ -23,6 +23,8 @@ from protocol.types import TICK_S
 
 #: time constants tried by the fit (s): 1 ms .. 0.5 s, log spaced
 TAU_GRID_S = np.geomspace(1e-3, 0.5, 60)
+#: a fit whose angle error is larger than this (rad, about 3 deg) is refused
+MAX_FIT_RMS_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,8 @@ def fit_plant(result) -> PlantModel:
             err = float(np.sqrt(np.mean((simulate_angle(ud, K, d0, tau, delay) - meas) ** 2)))
             if err < best[0]:
                 best = (err, float(tau), delay)
+    if best[0] > MAX_FIT_RMS_RAD:
+        raise ValueError(f"{name}: the first-order model does not fit the run (rms {best[0]:.3g} rad)")
     axis = result.spec.axis
     return PlantModel(axis, "P" if sign > 0 else "N", float(K), float(d0), best[1], best[2], best[0],
                       tuple((float(d), float(r)) for d, r in levels))

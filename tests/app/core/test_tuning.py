@@ -51,3 +51,42 @@ def test_duty_step_identifies_the_simulated_yaw_plant():
     assert 1.4 < model.K_rad_s < 1.75
     assert 0.03 < model.d0 < 0.15  # Coulomb 0.45 N m over the 5.8 N m stall torque = 0.078
     assert model.tau_s < 0.06
+
+
+def _preset_client(params):
+    from app.core.links.sim import sim_transport
+    from app.core.links.uart import uart_client
+    from plant.device import SimulatedGimbal
+
+    return uart_client(sim_transport(SimulatedGimbal(params, seed=0), speed=None))
+
+
+def test_identification_on_unseen_presets_follows_the_supply_and_the_payload():
+    """4S 14.8 V: the identified rate per duty drops with the supply; a 200 g camera on the
+    cradle: gravity dominates the pitch run and the fit is refused with a clear message
+    (after one repeat with larger duties) instead of giving a wrong plant."""
+    import dataclasses
+
+    from app.core.tuning.autotune import _identify, identify_specs
+    from plant.params import load_params
+
+    base = load_params(None)
+    found = {}
+    for name, params in (("17V", base), ("4S", dataclasses.replace(base, V_batt=14.8)),
+                         ("payload", base.with_payload(0.2, com_m=(0.0, 0.0, 0.01), box_m=(0.06, 0.05, 0.04)))):
+        client = _preset_client(params)
+        try:
+            engine = TestEngine(client)
+            axis = "pitch" if name == "payload" else "yaw"
+            spec = identify_specs((axis,), gear_ratio=params.motor.gear_ratio, Ke=params.motor.Ke,
+                                  V_batt=17.0)[0]  # the same levels on every preset
+            if name == "payload":
+                with pytest.raises(ValueError, match="pitch \\+: the first-order model does not fit"):
+                    _identify(engine, spec)
+            else:
+                found[name] = _identify(engine, spec)
+            engine.close()
+        finally:
+            client.close()
+    ratio = found["4S"].K_rad_s / found["17V"].K_rad_s
+    assert abs(ratio - 14.8 / 17.0) < 0.08  # K = a Kt V / (R b): proportional to the supply
