@@ -13,7 +13,7 @@ import sys
 
 # Order is the order in ``kardan --help``.
 COMMAND_MODULES = ("gui_cmd", "sim_cmd", "link_cmd", "gains_cmd", "test_cmd", "export_cmd", "replay_cmd",
-                   "analyse_cmd", "robust_cmd", "plant_cmd", "tune_cmd", "identify_cmd")
+                   "analyse_cmd", "robust_cmd", "plant_cmd", "tune_cmd", "identify_cmd", "loop_cmd")
 
 
 class CliError(Exception):

@@ -52,6 +52,40 @@ def register(sub) -> None:
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
+def run_job(args, specs, *, title, before=None, plots=True, **open_kw):
+    """Open ``args.link``, run ``specs`` as a job on a lane (Ctrl-C cancels it) and return the
+    :class:`app.core.testrun.RunOutcome`; CliError with the job's message when it failed."""
+    from app.cli.mav_args import signing_kwargs
+    from app.cli.test_cmd import _Bar
+    from app.core.jobs import JobLane
+    from app.core.links import open_client, parse_link
+    from app.core.testrun import start_test_run
+
+    if parse_link(args.link).traits.replay:
+        raise CliError("a recording cannot run an experiment; replay it with `kardan replay FILE --headless`")
+    client = open_client(args.link, seed=args.seed, log_dir=args.log_dir, **signing_kwargs(args, link=args.link),
+                         **open_kw)
+    bar = _Bar()
+    try:
+        if before is not None:
+            before(client)
+        job = start_test_run(JobLane(client), specs, link=args.link, recorder=client.recorder, title=title,
+                             plots=plots, on_progress=lambda j: bar(j.fraction, j.label))
+        try:
+            while not job.wait(0.2):
+                pass
+        except KeyboardInterrupt:
+            job.cancel("interrupted (Ctrl-C)")
+            job.wait()
+        finally:
+            bar.done()
+    finally:
+        client.close()
+    if job.state == "failed":
+        raise CliError(job.error or f"{title or specs[0].name} failed")
+    return job.result
+
+
 def friction_specs(axes, params_path=None):
     """One ``friction`` TestSpec per axis, the motor model read from ``params_path``."""
     from app.core.testkinds import TestSpec
@@ -61,11 +95,7 @@ def friction_specs(axes, params_path=None):
 
 
 def _cmd_friction(args: argparse.Namespace) -> int:
-    from app.cli.mav_args import signing_kwargs
-    from app.cli.test_cmd import _Bar
-    from app.core.jobs import JobLane
-    from app.core.links import open_client, parse_link
-    from app.core.testrun import start_test_run
+    from app.core.links import parse_link
     from app.core.tuning.friction import FrictionFit, friction_toml
 
     link = parse_link(args.link)
@@ -78,28 +108,10 @@ def _cmd_friction(args: argparse.Namespace) -> int:
         specs = friction_specs(axes, args.params)
     except ValueError as exc:
         raise CliError(f"--params: {exc}") from None
-    kw = {"seed": args.seed, "log_dir": args.log_dir, **signing_kwargs(args, link=args.link)}
+    kw = {}
     if args.sim_params is not None:
         kw["params_path"] = args.sim_params
-    client = open_client(args.link, **kw)
-    bar = _Bar()
-    try:
-        job = start_test_run(JobLane(client), specs, link=args.link, recorder=client.recorder,
-                             title="identify friction", plots=not args.no_plot,
-                             on_progress=lambda j: bar(j.fraction, j.label))
-        try:
-            while not job.wait(0.2):
-                pass
-        except KeyboardInterrupt:
-            job.cancel("interrupted (Ctrl-C)")
-            job.wait()
-        finally:
-            bar.done()
-    finally:
-        client.close()
-    if job.state == "failed":
-        raise CliError(job.error or "the identification failed")
-    outcome = job.result
+    outcome = run_job(args, specs, title="identify friction", plots=not args.no_plot, **kw)
     done = [r for r in outcome.results if r.cancelled is None]
     fits = [FrictionFit(r.spec.axis, {k: r.metrics[f"{k}_{_unit(k)}"] for k in _KEYS},
                         {k: r.metrics[f"{k}_se_{_unit(k)}"] for k in _KEYS}, (0.0, 0.0), (0.0, 0.0),
