@@ -41,8 +41,9 @@ def test_edit_is_confirmed_by_read_back(qtbot, panel):
 def test_rejected_value_shows_reason_and_old_value_stays(qtbot, panel):
     session, p = panel
     type_into(p, KEY, "Ti", "500")  # outside 0..100 s: the fake device NAKs RANGE
-    qtbot.waitUntil(lambda: p.cell_state(KEY) is GainState.REJECTED, timeout=3000)
-    assert p.cell_text(KEY, "Ti") == "0"
+    # the model changes on the session's thread, the cell when the queued refresh has run: wait for both
+    qtbot.waitUntil(lambda: p.cell_state(KEY) is GainState.REJECTED and p.cell_text(KEY, "Ti") == "0",
+                    timeout=10_000)
     assert "rejected: NAK RANGE" in p.table.item(p._row[KEY], 3).text()
     assert "outside 0.0..100.0" in p.table.item(p._row[KEY], 3).toolTip()  # the whole reason
     assert "refused 500" in p.table.item(p._row[KEY], 1).toolTip()

@@ -122,8 +122,8 @@ def test_sim_end_to_end(qtbot, sim_window):
     assert session.client.get_gain(KEY).K == old_k + 5  # really on the device
     # a value out of range is rejected, the old value stays
     gp.table.item(gp._row[KEY], TERMS.index("K")).setText("5000")
-    qtbot.waitUntil(lambda: gp.cell_state(KEY) is GainState.REJECTED, timeout=10_000)
-    assert gp.cell_text(KEY, "K").startswith(f"{old_k + 5:g}")
+    qtbot.waitUntil(lambda: gp.cell_state(KEY) is GainState.REJECTED
+                    and gp.cell_text(KEY, "K").startswith(f"{old_k + 5:g}"), timeout=10_000)
     assert session.client.get_gain(KEY).K == old_k + 5
     # move the pitch joint, then STOP
     sp = w.setpoint_panel
