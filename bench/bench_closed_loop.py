@@ -70,12 +70,13 @@ def chatter(seconds: float = 3.0) -> None:
     import numpy as np
 
     from plant.device import SimulatedGimbal
-    from plant.firmware import GYRO_EMA, factory_gains, seed_simulation_gains
+    from plant.firmware import GYRO_EMA
+    from plant.fw_gains import seed_hardware_gains, seed_simulation_gains
     from plant.params import load_params
 
     presets = (("default (armature)", "assets/gimbal.toml"),
                ("seed-faithful (armature 0)", "assets/gimbal-seed-faithful.toml"))
-    columns = (("hardware", factory_gains()), ("simulation", seed_simulation_gains()))
+    columns = (("hardware", seed_hardware_gains()), ("simulation", seed_simulation_gains()))
     ticks = int(seconds * 100)
     print(f"{'preset':28s} {'gains':10s} {'gyro':8s} {'axis':6s} {'Hz':>6s} {'err deg':>8s} {'flip %':>7s}"
           f" {'sat %':>6s}")

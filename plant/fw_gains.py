@@ -1,4 +1,5 @@
-"""The firmware's gain sets: the factory set (seed Table 3.1) and the non-volatile gain memory.
+"""The firmware's gain sets: the factory set (seed Table 3.1, retuned for a stable simulated
+gimbal), the seed's two columns, and the non-volatile gain memory.
 
 ``factory_gains()`` is what a blank device runs and what ``$DEFAULTS`` restores;
 ``NvStore`` is the simulated flash behind ``$SAVE`` / ``$LOAD``, in memory or in a JSON file.
@@ -33,21 +34,35 @@ SEED_SIMULATION_VEL = {
     "yaw_pos": (1.5, 0.007), "yaw_neg": (1.8, 0.008), "roll_pos": (0.8, 0.02),
     "roll_neg": (0.5, 0.02), "pitch_pos": (0.08, 0.005), "pitch_neg": (0.07, 0.005),
 }
+#: The factory set's velocity PI: Table 3.1 hardware column except yaw Ti 0.05 -> 0.2 s (no
+#: hunting at rest) and pitch K 0.08/0.07 -> 0.2, Ti 0.01 -> 0.05 s (no limit cycle after a
+#: move), found by a grid search on the lock-step simulator (docs/test-metrics.md "Factory gains").
+FACTORY_VEL = {
+    **SEED_HARDWARE_VEL,
+    "yaw_pos": (1.5, 0.2), "yaw_neg": (1.5, 0.2), "pitch_pos": (0.2, 0.05), "pitch_neg": (0.2, 0.05),
+}
 POS_GAIN_FACTORY = 40.0
 
 
-def factory_gains() -> dict[GainKey, Gain]:
-    """The factory set: Table 3.1 hardware values for VEL, position K = 40 (Ti = Td = 0)."""
+def _with_pos(vel: dict[str, tuple[float, float]]) -> dict[GainKey, Gain]:
     gains = {GainKey("POS", a, d): Gain(POS_GAIN_FACTORY, 0.0, 0.0) for a in AXES for d in DIRECTIONS}
-    gains.update(_vel_gains(SEED_HARDWARE_VEL))
+    gains.update(_vel_gains(vel))
     return dict(sorted(gains.items()))
+
+
+def factory_gains() -> dict[GainKey, Gain]:
+    """The factory set: :data:`FACTORY_VEL` for VEL, position K = 40 (Ti = Td = 0)."""
+    return _with_pos(FACTORY_VEL)
+
+
+def seed_hardware_gains() -> dict[GainKey, Gain]:
+    """Table 3.1 hardware values for VEL with position K = 40 (``assets/gains/seed-hardware.toml``)."""
+    return _with_pos(SEED_HARDWARE_VEL)
 
 
 def seed_simulation_gains() -> dict[GainKey, Gain]:
     """Table 3.1 simulation values for VEL with position K = 40 (ERRATA section 4)."""
-    gains = factory_gains()
-    gains.update(_vel_gains(SEED_SIMULATION_VEL))
-    return gains
+    return _with_pos(SEED_SIMULATION_VEL)
 
 
 class NvStore:

@@ -42,6 +42,9 @@ def register(sub) -> None:
         q.add_argument("--no-plot", action="store_true", help="do not write PNG plots")
         q.add_argument("--trate", type=int, default=100, metavar="HZ",
                        help="telemetry rate during the tests (default 100; 50 fits 115200 baud)")
+        q.add_argument("--gains", default=None, metavar="SET.toml",
+                       help="apply this gain-set file (RAM, each key read back) before the tests, e.g. "
+                            "assets/gains/seed-hardware.toml")
 
     def limits(q: argparse.ArgumentParser) -> None:
         q.add_argument("--max", action="append", default=[], metavar="KEY=VALUE",
@@ -80,9 +83,6 @@ def register(sub) -> None:
 
     q = tsub.add_parser("run", help="run a TOML test file (e.g. assets/tests/seed.toml)")
     q.add_argument("file", help="test definition (.toml)")
-    q.add_argument("--gains", default=None, metavar="SET.toml",
-                   help="apply this gain-set file (RAM, read back) before the tests, e.g. "
-                        "assets/gains/seed-hardware.toml")
     common(q)
     q.set_defaults(func=_cmd_run)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

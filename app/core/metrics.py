@@ -14,7 +14,7 @@ for the same reason).  Definitions (see ``docs/test-metrics.md``):
   ``|target - y|`` after the step (trapezoid rule), both in the signal's unit;
 * the **residual oscillation** is what is left over the last second of a record: its
   peak-to-peak, its dominant frequency (zero-padded FFT of the mean-removed, Hann-windowed
-  signal) and ``limit_cycle``: the peak-to-peak is above ``1.5 x resolution`` and the signal
+  signal) and ``limit_cycle``: the peak-to-peak is above ``2 x resolution`` and the signal
   crosses its mean at least twice (it oscillates, it does not merely drift);
 * a **sine fit** is a linear least-squares fit of ``a sin + b cos + c + d t`` at the
   known frequency; attenuation is ``20 log10(A_base / A_camera)`` (positive = the
@@ -82,8 +82,8 @@ def residual_oscillation(t_s: np.ndarray, y: np.ndarray, *, window_s: float = 1.
                          resolution: float = 0.0, detrend: bool = False) -> ResidualOscillation:
     """Peak-to-peak, dominant frequency and limit-cycle verdict over the last ``window_s``.
 
-    ``resolution`` is the sensor's step (an encoder count): a signal that only toggles
-    between two adjacent counts is at rest, not limit-cycling.  ``detrend`` removes a
+    ``resolution`` is the sensor's step (an encoder count): a signal that toggles over up to
+    two counts (one count and the sensor's noise) is at rest, not limit-cycling.  ``detrend`` removes a
     straight line first (a joint turning at a constant rate).  ``freq_hz`` is 0 when the
     window holds no oscillation (fewer than two mean crossings).
     """
@@ -109,7 +109,7 @@ def residual_oscillation(t_s: np.ndarray, y: np.ndarray, *, window_s: float = 1.
         f = np.fft.rfftfreq(n, d=dt)
         spec[0] = 0.0
         freq = float(f[int(np.argmax(spec))])
-    limit_cycle = bool(crossings >= 2 and p2p > 1.5 * resolution)
+    limit_cycle = bool(crossings >= 2 and p2p > 2.0 * resolution)
     return ResidualOscillation(p2p, freq, limit_cycle, crossings)
 
 

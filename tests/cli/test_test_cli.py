@@ -173,3 +173,69 @@ def test_progress_bar_only_on_a_terminal():
         bar.done()
     assert "50%" in tty.getvalue() and "100%" in tty.getvalue() and "#" in tty.getvalue()
     assert pipe.getvalue() == ""
+
+
+# -- issue 10: pass/fail that sees oscillation, gain-set files ---------------------------------------
+SEED_FILE = str(REPO / "assets" / "tests" / "seed.toml")
+SEED_HARDWARE = str(REPO / "assets" / "gains" / "seed-hardware.toml")
+
+
+def test_seed_file_passes_with_factory_gains_and_fails_pitch_with_the_seed_hardware_set(capsys, tmp_path):
+    code, out, err = run(capsys, "test", "run", SEED_FILE, "--json", "--no-plot", "--log-dir", str(tmp_path))
+    assert code == 0, out
+    factory = {t["name"]: t for t in json.loads(out)["tests"]}
+    assert all(t["passed"] for t in factory.values())
+    assert not any(t.get("limit_cycle") for t in factory.values())
+    code, out, err = run(capsys, "test", "run", SEED_FILE, "--gains", SEED_HARDWARE, "--json", "--no-plot",
+                         "--log-dir", str(tmp_path))
+    assert code == 1
+    tests = {t["name"]: t for t in json.loads(out)["tests"]}
+    for name in ("pos step pitch +45 deg", "pos step pitch -45 deg"):
+        t = tests[name]
+        assert not t["passed"] and t["limit_cycle"] is True and t["residual_p2p_deg"] > 5.0
+        assert 5.0 < t["residual_freq_hz"] < 15.0  # the pitch limit cycle near 8-9 Hz
+        assert any(f.startswith("residual_p2p_deg") for f in t["failures"])
+        assert any(f.startswith("settling_time_s") for f in t["failures"])
+    assert all(tests[n]["passed"] for n in tests if "pitch" not in n and "yaw" not in n)
+
+
+def test_gains_apply_reads_back_and_get_toml_round_trips(capsys, tmp_path):
+    from app.core.gains import load_gain_set
+
+    code, out, err = run(capsys, "gains", "apply", SEED_HARDWARE)
+    assert code == 0 and "12 gain sets written and read back" in out, err
+    code, out, _ = run(capsys, "gains", "get", "--toml")
+    assert code == 0
+    path = tmp_path / "device.toml"
+    path.write_text(out)
+    from plant.fw_gains import factory_gains
+
+    assert load_gain_set(path) == factory_gains()  # each command opens a fresh sim: its factory set
+    assert load_gain_set(SEED_HARDWARE) != factory_gains()
+
+
+@pytest.mark.parametrize(("content", "match"), [
+    (b'[VEL.PITCH.P]\nK = true\nTi_s = 0.01\n', r"bad\.toml: VEL\.PITCH\.P\.K: expected a finite number, got True"),
+    (b'[VEL.PITCH.P]\nK = "0.1"\n', r"VEL\.PITCH\.P\.K: expected a finite number"),
+    (b'[VEL.PITCH.P]\nTi_s = 0.01\n', r"VEL\.PITCH\.P: K is missing"),
+    ('[VEL.PITCH.P]\nK = 0.1\n'.encode("utf-16"), r"bad\.toml: not UTF-8 text"),
+    (b'\x00\x01\x02\xff binary', r"bad\.toml: not UTF-8 text"),
+])
+def test_bad_gain_files_are_one_line_errors_naming_file_and_key(capsys, tmp_path, content, match):
+    import re
+
+    path = tmp_path / "bad.toml"
+    path.write_bytes(content)
+    for argv in (("gains", "apply", str(path)), ("test", "step", "--axis", "roll", "--gains", str(path))):
+        code, out, err = run(capsys, *argv)
+        assert code == 2 and re.search(match, err), err
+        assert err.count("\n") == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize("text", ["test = [1, 2]\n", '[[test]]\nkind = "step"\naxis = "pitch"\namplitude_deg = 1e9\n',
+                                  '[[test]]\nkind = "step"\naxis = "pitch"\n'])
+def test_bad_test_files_exit_2_with_one_line(capsys, tmp_path, text):
+    path = tmp_path / "t.toml"
+    path.write_text(text)
+    code, out, err = run(capsys, "test", "run", str(path))
+    assert code == 2 and "t.toml test 1" in err and err.count("\n") == 1

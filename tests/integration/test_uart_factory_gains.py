@@ -1,8 +1,8 @@
-"""The factory gains (Table 3.1 hardware column, position K = 40) on both presets.
+"""The factory gains (Table 3.1 hardware column retuned on yaw Ti and pitch, position K = 40).
 
 On the seed-faithful preset (no armature) every axis settles a pi/4 position step with the
-factory set untouched; on the physical preset yaw and roll do (test_uart_closed_loop.py),
-and pitch needs its documented retune (docs/firmware.md, README).
+factory set untouched, as on the physical preset (test_uart_closed_loop.py); the seed's own
+hardware column is ``assets/gains/seed-hardware.toml`` (docs/test-metrics.md, README).
 """
 
 import math
@@ -22,13 +22,14 @@ def faithful_client():
     c.close()
 
 
-def test_factory_gains_are_the_seed_hardware_column(faithful_client):
+def test_factory_gains_are_the_stable_set(faithful_client):
     gains = faithful_client.get_all_gains()
     assert gains == factory_gains()
     for key in all_gain_keys():
         if key.loop == "POS":
             assert (gains[key].K, gains[key].Ti_s, gains[key].Td_s) == (40.0, 0.0, 0.0)
-    assert (gains[next(k for k in gains if str(k) == "VEL.PITCH.P")].Ti_s) == 0.01
+    pitch = gains[next(k for k in gains if str(k) == "VEL.PITCH.P")]
+    assert (pitch.K, pitch.Ti_s) == (0.2, 0.05)
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2])

@@ -6,6 +6,7 @@ import pytest
 
 from plant.device import SimulatedGimbal
 from plant.firmware import Firmware, NvStore, factory_gains
+from plant.fw_gains import seed_hardware_gains
 from plant.fw_uart import FirmwareUart
 from plant.simulator import Simulator
 from protocol.errors import CommandRejected
@@ -254,14 +255,27 @@ TABLE_3_1_HARDWARE = {("YAW", "P"): (1.5, 0.05), ("YAW", "N"): (1.5, 0.05), ("RO
                       ("ROLL", "N"): (0.4, 0.05), ("PITCH", "P"): (0.08, 0.01), ("PITCH", "N"): (0.07, 0.01)}
 
 
-def test_factory_gains_are_table_3_1_hardware_with_pos_40():
-    g = factory_gains()
+#: the factory set: Table 3.1 hardware except yaw Ti 0.2 s and pitch K 0.2, Ti 0.05 s (docs/test-metrics.md)
+FACTORY_VEL = {**TABLE_3_1_HARDWARE, ("YAW", "P"): (1.5, 0.2), ("YAW", "N"): (1.5, 0.2),
+               ("PITCH", "P"): (0.2, 0.05), ("PITCH", "N"): (0.2, 0.05)}
+
+
+def test_seed_hardware_gains_are_table_3_1_hardware_with_pos_40():
+    g = seed_hardware_gains()
     assert len(g) == 12
     for (axis, d), (k, ti) in TABLE_3_1_HARDWARE.items():
         assert g[GainKey("VEL", axis, d)] == Gain(k, ti, 0.0), (axis, d)
         assert g[GainKey("POS", axis, d)] == Gain(40.0, 0.0, 0.0), (axis, d)
+
+
+def test_factory_gains_are_the_stable_set_with_pos_40():
+    g = factory_gains()
+    assert len(g) == 12
+    for (axis, d), (k, ti) in FACTORY_VEL.items():
+        assert g[GainKey("VEL", axis, d)] == Gain(k, ti, 0.0), (axis, d)
+        assert g[GainKey("POS", axis, d)] == Gain(40.0, 0.0, 0.0), (axis, d)
     dev = SimulatedGimbal(seed=0)  # and the device reads them back over the UART
-    for (axis, d), (k, ti) in TABLE_3_1_HARDWARE.items():
+    for (axis, d), (k, ti) in FACTORY_VEL.items():
         (reply,) = ask(dev, "GAIN?", "VEL", axis, d)
         assert [float(x) for x in reply[1][3:]] == [k, ti, 0.0]
 

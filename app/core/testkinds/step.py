@@ -33,7 +33,7 @@ LOOPS = {"pos": "JPOS", "vel": "JVEL", "att": "ATT"}
 KEEPALIVE_TICKS = 25
 #: fastest joint-rate step a test may ask for (rad/s; 360 deg/s)
 MAX_RATE_STEP_RAD_S = 2 * np.pi
-#: one count of the 10-bit joint encoder (rad): below 1.5 counts peak-to-peak a joint is at rest
+#: one count of the 10-bit joint encoder (rad): up to 2 counts peak-to-peak a joint is at rest
 ENCODER_COUNT_RAD = 2 * np.pi / 1024
 #: the camera attitude estimate's floor (telemetry resolution, rad)
 ATT_LSB_RAD = 1e-4

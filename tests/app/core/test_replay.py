@@ -67,7 +67,7 @@ def test_replay_client_delivers_what_the_live_client_saw(recorded):
             client.set_setpoint("JPOS", (0, 0, 0))
         # gains are answered from the recording (read at start), nothing is sent
         gain = client.get_gain(GainKey.parse("VEL.PITCH.P"))
-        assert (gain.K, gain.Ti_s) == (0.08, 0.01)  # factory = seed Table 3.1 hardware column
+        assert (gain.K, gain.Ti_s) == (0.2, 0.05)  # the factory set (plant/fw_gains.py FACTORY_VEL)
         assert client.ping().firmware_id.startswith("kardan-sim")
         assert all(v for v in client.capabilities().values())
         client.play()
