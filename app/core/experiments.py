@@ -381,7 +381,10 @@ class TestEngine:
                                           ticks=(tick or 0, tick or 0)))
                 break
         if self.progress:
-            self.progress(1.0, "done" if not results or results[-1].cancelled is None else "cancelled")
+            if results and results[-1].cancelled is not None:
+                self.progress(self._done_ticks / self._total_ticks, f"cancelled: {results[-1].cancelled}")
+            else:
+                self.progress(1.0, "done")
         return results
 
 

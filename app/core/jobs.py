@@ -124,13 +124,10 @@ class GuardedClient:
 
 def _lockstep_advance(client) -> Callable[[int], Any] | None:
     """The lock-step transport's ``advance_ticks`` (in-process simulator), else None."""
+    from protocol.links import LockstepTransport
+
     transport = getattr(client, "transport", None)
-    if transport is None or not getattr(transport, "lockstep", False):
-        return None
-    try:
-        return transport.advance_ticks
-    except AttributeError:
-        return None
+    return transport.advance_ticks if isinstance(transport, LockstepTransport) else None
 
 
 class Job:

@@ -158,6 +158,15 @@ class MainWindow(QMainWindow):
 
             self.tune_panel = TunePanel(self.session)
             self._add_dock("Tune", self.tune_panel, tab_with="Gains", scroll=True)
+        self.tests_panel = None
+        try:
+            from app.qt.tests_panel import TestsPanel
+
+            self.tests_panel = TestsPanel(self.session, self.bridge, runs_panel=self.runs_panel,
+                                          locked=[self.setpoint_panel, self.gains_panel])
+            self._add_dock("Tests", self.tests_panel, tab_with="Gains", scroll=True)
+        except (ImportError, OSError) as exc:
+            log.info("tests panel unavailable: %s", exc)
         self.docks["Gains"].raise_()
         if self.replay_panel is not None:
             self.docks["Replay"].raise_()

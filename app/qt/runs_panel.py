@@ -65,7 +65,8 @@ def read_run(metrics_path: Path) -> dict:
     doc = json.loads(Path(metrics_path).read_text(encoding="utf-8"))
     tests = doc.get("tests") or [doc]
     return {"session": doc.get("session"), "name": doc.get("name") or (tests[0].get("name") if tests else "?"),
-            "passed": doc.get("passed"), "tests": tests, "metrics_file": str(metrics_path)}
+            "passed": doc.get("passed"), "tests": tests, "metrics_file": str(metrics_path), "file": doc.get("file"),
+            "cancelled": doc.get("cancelled")}
 
 
 class RunsPanel(QWidget):
@@ -173,7 +174,8 @@ class RunsPanel(QWidget):
         self.list.blockSignals(True)
         self.list.clear()
         for r in self.runs:
-            verdict = "PASS" if r["passed"] else "FAIL" if r["passed"] is False else "?"
+            verdict = ("CANCELLED" if r.get("cancelled") else "PASS" if r["passed"] else
+                       "FAIL" if r["passed"] is False else "?")
             stem = Path(r["session"] or r["metrics_file"]).name
             item = QListWidgetItem(f"{verdict}  {r['name']}  ({len(r['tests'])} tests)  {stem}")
             self.list.addItem(item)
@@ -190,10 +192,22 @@ class RunsPanel(QWidget):
         run["added"] = True
         run["session"] = run["session"] or str(session_path)
         self.runs = [r for r in self.runs if r["metrics_file"] != run["metrics_file"]] + [run]
-        self.list.addItem(QListWidgetItem(f"{'PASS' if run['passed'] else 'FAIL'}  {run['name']}  "
+        verdict = "CANCELLED" if run.get("cancelled") else "PASS" if run["passed"] else "FAIL"
+        self.list.addItem(QListWidgetItem(f"{verdict}  {run['name']}  "
                                           f"({len(run['tests'])} tests)  {session_path.name}"))
         self.list.setCurrentRow(len(self.runs) - 1)
         return run
+
+    def previous_run_of(self, run: dict) -> int | None:
+        """Row of the newest other run of the same test file (by its metrics file's time), or None."""
+        def mtime(r):
+            try:
+                return Path(r["metrics_file"]).stat().st_mtime
+            except OSError:
+                return 0.0
+        rows = [i for i, r in enumerate(self.runs)
+                if r.get("file") and r.get("file") == run.get("file") and r["metrics_file"] != run["metrics_file"]]
+        return max(rows, key=lambda i: mtime(self.runs[i])) if rows else None
 
     def _show_run(self, row: int) -> None:
         if not 0 <= row < len(self.runs):
