@@ -163,16 +163,27 @@ class Series:
     """Telemetry of a span as arrays (ticks unwrapped, values quantised to 1e-4).
 
     Attributes ``tick`` (n,), ``theta``, ``omega``, ``gyro``, ``att`` (n, 3) SI,
-    ``theta_ref``, ``omega_ref`` (n, 3; NaN where no ``$R`` of that tick was seen) and
-    ``motor`` (n, 3 permille, or None when not given).
+    ``theta_ref``, ``omega_ref`` (n, 3; NaN where no ``$R`` of that tick was seen),
+    ``motor`` (n, 3 permille, or None when not given) and ``truth`` (n, 12: the simulator's
+    true joint angles, joint rates, camera and base attitude of each tick, in
+    :class:`protocol.types.TruthSample` order; NaN where none; None on hardware).
     """
 
-    def __init__(self, tick, theta, omega, gyro, att, theta_ref, omega_ref, motor=None):
+    def __init__(self, tick, theta, omega, gyro, att, theta_ref, omega_ref, motor=None, truth=None):
         q = _quantise
         self.tick = np.asarray(tick, np.int64)
         self.theta, self.omega, self.gyro, self.att = q(theta), q(omega), q(gyro), q(att)
         self.theta_ref, self.omega_ref = q(theta_ref), q(omega_ref)
         self.motor = None if motor is None else np.asarray(motor, float).reshape(-1, 3)
+        truth = None if truth is None else q(truth).reshape(-1, 12)
+        self.truth = truth if truth is not None and np.isfinite(truth).any() else None
+
+    def true(self, what: str) -> np.ndarray | None:
+        """True ``theta``, ``omega``, ``camera`` or ``base`` (n, 3), or None without truth."""
+        if self.truth is None:
+            return None
+        j = ("theta", "omega", "camera", "base").index(what) * 3
+        return self.truth[:, j:j + 3]
 
     def __len__(self) -> int:
         return int(self.tick.size)
@@ -180,11 +191,13 @@ class Series:
     def window(self, tick_from: int, tick_to: int) -> Series:
         sel = (self.tick >= tick_from) & (self.tick <= tick_to)
         return Series(self.tick[sel], self.theta[sel], self.omega[sel], self.gyro[sel], self.att[sel],
-                      self.theta_ref[sel], self.omega_ref[sel], None if self.motor is None else self.motor[sel])
+                      self.theta_ref[sel], self.omega_ref[sel], None if self.motor is None else self.motor[sel],
+                      None if self.truth is None else self.truth[sel])
 
     @classmethod
-    def from_samples(cls, telemetry: list, references: list) -> Series:
-        """From :class:`protocol.types.TelemetrySample` / ``ReferenceSample`` lists (same tick joins)."""
+    def from_samples(cls, telemetry: list, references: list, truth: list | None = None) -> Series:
+        """From :class:`protocol.types.TelemetrySample` / ``ReferenceSample`` / ``TruthSample``
+        lists (same tick joins)."""
         by_tick: dict[int, Any] = {}
         for t in telemetry:
             by_tick[t.tick] = t  # a repeated tick keeps the newest sample
@@ -198,19 +211,27 @@ class Series:
 
         tref = np.array([refs[k].theta_ref_rad if k in refs else nan3 for k in ticks], float).reshape(-1, 3)
         oref = np.array([refs[k].omega_ref_rad_s if k in refs else nan3 for k in ticks], float).reshape(-1, 3)
+        true = None
+        if truth:
+            by = {x.tick: x for x in truth}
+            nan12 = (math.nan,) * 12
+            true = np.array([(*by[k].theta_rad, *by[k].omega_rad_s, *by[k].camera_attitude_rad,
+                              *by[k].base_attitude_rad) if k in by else nan12 for k in ticks], float).reshape(-1, 12)
         return cls(ticks, arr("theta_rad"), arr("omega_rad_s"), arr("gyro_rad_s"), arr("attitude_rad"),
-                   tref, oref, arr("motor_permille"))
+                   tref, oref, arr("motor_permille"), true)
 
     @classmethod
-    def from_telemetry(cls, telem) -> Series:
-        """From :class:`app.core.recording.Telemetry` (vectorised session decode)."""
+    def from_telemetry(cls, telem, truth: np.ndarray | None = None) -> Series:
+        """From :class:`app.core.recording.Telemetry` (vectorised session decode); ``truth``
+        (n, 12) aligned to its rows (:func:`session_truth`), else the telemetry's own, if any."""
         c = telem.columns
 
         def trio(q, u):
             return np.column_stack([c[f"{q}_{a}_{u}"] for a in ("yaw", "roll", "pitch")])
 
         return cls(c["tick"], trio("theta", "rad"), trio("omega", "rad_s"), trio("gyro", "rad_s"),
-                   trio("att", "rad"), trio("theta_ref", "rad"), trio("omega_ref", "rad_s"), trio("motor", "permille"))
+                   trio("att", "rad"), trio("theta_ref", "rad"), trio("omega_ref", "rad_s"), trio("motor", "permille"),
+                   truth if truth is not None else getattr(telem, "truth", None))
 
 
 def _quantise(x) -> np.ndarray:
@@ -231,6 +252,7 @@ class _Collector:
     def __init__(self) -> None:
         self.telemetry: list = []
         self.references: list = []
+        self.truth: list = []  # the simulator's TruthSample of each tick, when it sends them
         self.lock = threading.Lock()
 
     def __call__(self, event: str, payload: Any) -> None:
@@ -238,15 +260,19 @@ class _Collector:
             self.telemetry.append(payload)
         elif event == "reference":
             self.references.append(payload)
+        elif event == "truth":
+            self.truth.append(payload)
 
     def series(self, tick_from: int | None = None) -> Series:
         tel = list(self.telemetry)
         ref = list(self.references)
+        tru = list(self.truth)
         if tick_from is not None:
             # ticks rise (a replay seek aside): walk back from the newest instead of scanning all
             tel = tel[_first_at_or_after(tel, tick_from):]
             ref = ref[_first_at_or_after(ref, tick_from):]
-        return Series.from_samples(tel, ref)
+            tru = tru[_first_at_or_after(tru, tick_from):]
+        return Series.from_samples(tel, ref, tru)
 
     def latest(self):
         return self.telemetry[-1] if self.telemetry else None
@@ -522,5 +548,30 @@ def load_run(session_path: str | Path) -> list[TestResult]:
     from app.core.recording import decode_telemetry, open_session
 
     session = open_session(session_path)
-    series = Series.from_telemetry(decode_telemetry(session))
+    telem = decode_telemetry(session)
+    series = Series.from_telemetry(telem, truth=session_truth(session, telem.columns["tick"]))
     return [r for _live, r in analyse_series_with_marks(series, session.events())]
+
+
+def session_truth(session, ticks: np.ndarray) -> np.ndarray | None:
+    """The simulator's ``$TRUTH`` of a UART session aligned to ``ticks`` ((n, 12), NaN where
+    none), or None when the session has none (hardware, MAVLink)."""
+    from app.core.kdlog import KIND_RX
+    from app.core.session_telemetry import session_protocol
+    from protocol.uart.decode import FrameIndex, decode_frames
+
+    if session_protocol(session, strict=False) != "uart":
+        return None
+    rx = np.nonzero(session.kind == KIND_RX)[0]
+    dec = decode_frames(FrameIndex(session.raw, session.offset[rx], session.length[rx], session.t_s[rx]))
+    truth = np.asarray(dec.truth, float)
+    if truth.size == 0 or not np.isfinite(truth).any():
+        return None
+    order = np.argsort(dec.tick, kind="stable")
+    known, rows = np.asarray(dec.tick)[order], truth[order]
+    ticks = np.asarray(ticks, np.int64)
+    at = np.clip(np.searchsorted(known, ticks), 0, known.size - 1)
+    out = np.full((ticks.size, rows.shape[1]), np.nan)
+    hit = known[at] == ticks
+    out[hit] = rows[at[hit]]
+    return out

@@ -16,6 +16,8 @@ for the same reason).  Definitions (see ``docs/test-metrics.md``):
   peak-to-peak, its dominant frequency (zero-padded FFT of the mean-removed, Hann-windowed
   signal) and ``limit_cycle``: the peak-to-peak is above ``2 x resolution`` and the signal
   crosses its mean at least twice (it oscillates, it does not merely drift);
+* the (3.7) encoder filter ``y[k] = (1 - w) y[k-1] + w x[k]`` is undone exactly by
+  ``x[k] = (y[k] - (1 - w) y[k-1]) / w`` (:func:`undo_ema`), which needs consecutive samples;
 * a **sine fit** is a linear least-squares fit of ``a sin + b cos + c + d t`` at the
   known frequency; attenuation is ``20 log10(A_base / A_camera)`` (positive = the
   camera moves less than the base).
@@ -45,6 +47,7 @@ __all__ = [
     "stabilise_metrics",
     "ResidualOscillation",
     "residual_oscillation",
+    "undo_ema",
     "step_metrics",
 ]
 
@@ -111,6 +114,15 @@ def residual_oscillation(t_s: np.ndarray, y: np.ndarray, *, window_s: float = 1.
         freq = float(f[int(np.argmax(spec))])
     limit_cycle = bool(crossings >= 2 and p2p > 2.0 * resolution)
     return ResidualOscillation(p2p, freq, limit_cycle, crossings)
+
+
+def undo_ema(y: np.ndarray, weight: float) -> np.ndarray:
+    """The input of an EMA ``y[k] = (1 - weight) y[k-1] + weight x[k]`` from its output, along
+    axis 0 (the first row is returned as it is: it has no predecessor)."""
+    y = np.asarray(y, float)
+    x = y.copy()
+    x[1:] = (y[1:] - (1.0 - weight) * y[:-1]) / weight
+    return x
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -186,6 +187,16 @@ def test_seed_file_passes_with_factory_gains_and_fails_pitch_with_the_seed_hardw
     factory = {t["name"]: t for t in json.loads(out)["tests"]}
     assert all(t["passed"] for t in factory.values())
     assert not any(t.get("limit_cycle") for t in factory.values())
+    # stabilisation: measured (IMU + encoders, the (3.7) filter undone) and true values side by side
+    for name in ("stabilise pitch 10 deg 5 Hz", "stabilise roll 10 deg 2 Hz", "stabilise yaw 10 deg 1.215 Hz"):
+        t = factory[name]
+        assert t["base_corrected"] is True
+        assert abs(t["base_amplitude_deg"] - 10.0) < 0.5, (name, t["base_amplitude_deg"])  # within 5 %
+        assert abs(t["true_base_amplitude_deg"] - 10.0) < 0.05
+        for key in ("residual_peak_deg", "attenuation_db"):
+            assert math.isfinite(t[key]) and math.isfinite(t["true_" + key])
+    pitch = factory["stabilise pitch 10 deg 5 Hz"]
+    assert pitch["base_amplitude_uncorrected_deg"] < 8.5  # what the uncorrected estimate saw
     code, out, err = run(capsys, "test", "run", SEED_FILE, "--gains", SEED_HARDWARE, "--json", "--no-plot",
                          "--log-dir", str(tmp_path))
     assert code == 1

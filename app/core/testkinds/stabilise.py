@@ -30,6 +30,10 @@ from protocol.errors import Unsupported
 from protocol.types import AXES
 
 MAX_FREQ_HZ = 10.0
+#: default weight of the new sample in the device's encoder-angle EMA (seed (3.7): a = 1/2;
+#: the telemetry's joint angle is that filter's output).  A test's ``theta_ema`` overrides it
+#: (1.0: the device sends the unfiltered angle, nothing to undo).
+THETA_EMA_WEIGHT = 0.5
 
 
 def settle_time_s(settle_s: float, freq_hz: float) -> float:
@@ -51,6 +55,9 @@ def sine_ticks(spec: TestSpec, freq_hz: float) -> int:
 def check_base_amplitude(spec: TestSpec) -> None:
     if not 0 < abs(spec.amplitude_rad) <= 1.0:
         raise TestDefinitionError("base amplitude must be within 0..1 rad (57 deg)")
+    ema = spec.params.get("theta_ema", THETA_EMA_WEIGHT)
+    if isinstance(ema, bool) or not isinstance(ema, (int, float)) or not 0 < ema <= 1:
+        raise TestDefinitionError(f"theta_ema must be a number within 0 < w <= 1, got {ema!r}")
 
 
 def at_frequency(spec: TestSpec, freq_hz: float) -> TestSpec:
@@ -60,23 +67,42 @@ def at_frequency(spec: TestSpec, freq_hz: float) -> TestSpec:
     return TestSpec(kind="stabilise", axis=spec.axis, amplitude_rad=spec.amplitude_rad, freq_hz=freq_hz,
                     duration_s=spec.duration_s, pre_s=spec.pre_s, settle_s=spec.settle_s,
                     name=spec.name if single else f"{spec.name} {freq_hz:g} Hz",
-                    limits=spec.limits if single else {})
+                    limits=spec.limits if single else {}, params=dict(spec.params))
+
+
+def measured_base(series, w, tick_from: int, i: int, ema: float = THETA_EMA_WEIGHT) -> tuple[np.ndarray, bool]:
+    """The base angle about axis ``i`` from IMU attitude and encoders over window ``w``,
+    with the (3.7) filter on the encoder angle undone (its gain and its delay of about one
+    sample), and whether that correction could be made (it needs every tick, one before
+    the window too; otherwise the uncorrected base is returned)."""
+    if ema >= 1.0:
+        return M.base_attitude_from_imu(w.att, w.theta)[:, i], True
+    ext = series.window(tick_from - 1, int(w.tick[-1]))
+    if len(ext) == len(w) + 1 and np.all(np.diff(ext.tick) == 1):
+        theta = M.undo_ema(ext.theta, ema)[1:]
+        return M.base_attitude_from_imu(w.att, theta)[:, i], True
+    return M.base_attitude_from_imu(w.att, w.theta)[:, i], False
 
 
 def analyse_stabilise(series, spec: TestSpec, tick_from: int, tick_to: int, freq_hz: float,
                       camera_ref_rad: float = 0.0) -> TestResult:
-    """Residual and attenuation of the camera against the base motion in ``[tick_from, tick_to]``."""
+    """Residual and attenuation of the camera against the base motion in ``[tick_from, tick_to]``:
+    measured (IMU + encoders, as on hardware; the base corrected for the (3.7) filter) and,
+    when the simulator's truth is in the series, true (``true_*`` keys)."""
     i = axis_index(spec.axis)
     w = series.window(tick_from, tick_to)
     if len(w) < 10:
         raise ValueError(f"{spec.name}: only {len(w)} telemetry samples in the measuring window")
     t = (w.tick - tick_from) * TICK_S
-    base = M.base_attitude_from_imu(w.att, w.theta)[:, i]
+    base, corrected = measured_base(series, w, tick_from, i, float(spec.params.get("theta_ema", THETA_EMA_WEIGHT)))
+    raw = M.base_attitude_from_imu(w.att, w.theta)[:, i]
     cam = w.att[:, i]
     sm = M.stabilise_metrics(t, base, cam, freq_hz, camera_ref=camera_ref_rad)
     metrics = {
         "freq_hz": freq_hz,
         "base_amplitude_deg": sm.base_amplitude * DEG,
+        "base_amplitude_uncorrected_deg": M.fit_sine(t, raw, freq_hz).amplitude * DEG,
+        "base_corrected": corrected,
         "camera_amplitude_deg": sm.camera_amplitude * DEG,
         "residual_peak_deg": sm.residual_peak * DEG,
         "residual_rms_deg": sm.residual_rms * DEG,
@@ -85,6 +111,19 @@ def analyse_stabilise(series, spec: TestSpec, tick_from: int, tick_to: int, freq
         "phase_deg": sm.phase_rad * DEG,
     }
     series_out = {"t_s": t, "y": cam * DEG, "ref": base * DEG}
+    true_base, true_cam = w.true("base"), w.true("camera")
+    if true_base is not None and np.isfinite(true_base[:, i]).all() and np.isfinite(true_cam[:, i]).all():
+        st = M.stabilise_metrics(t, true_base[:, i], true_cam[:, i], freq_hz, camera_ref=camera_ref_rad)
+        metrics.update({
+            "true_base_amplitude_deg": st.base_amplitude * DEG,
+            "true_camera_amplitude_deg": st.camera_amplitude * DEG,
+            "true_residual_peak_deg": st.residual_peak * DEG,
+            "true_residual_rms_deg": st.residual_rms * DEG,
+            "true_attenuation_db": st.attenuation_db,
+            "true_magnitude_db": st.magnitude_db,
+            "true_phase_deg": st.phase_rad * DEG,
+        })
+        series_out.update({"true_y": true_cam[:, i] * DEG, "true_ref": true_base[:, i] * DEG})
     return TestResult(spec, metrics, check_limits(metrics, spec.limits), series_out,
                       ticks=(int(tick_from), int(tick_to)))
 
@@ -128,9 +167,11 @@ class StabiliseKind(TestKind):
     name = "stabilise"
     summary = "camera held level against a base sine"
     required = (("amplitude_deg", "amplitude_rad"), ("freq_hz",))
-    summary_keys = ("residual_peak_deg", "residual_rms_deg", "attenuation_db", "phase_deg")
+    summary_keys = ("base_amplitude_deg", "residual_peak_deg", "attenuation_db", "phase_deg",
+                    "true_base_amplitude_deg", "true_residual_peak_deg", "true_attenuation_db")
     overlays = True
     span_modes = (("stabilise (base sine)", "pos"),)
+    param_keys = {"theta_ema": THETA_EMA_WEIGHT}
 
     def validate(self, spec: TestSpec) -> None:
         check_base_amplitude(spec)

@@ -8,6 +8,7 @@ from app.core.testkinds.base import TestDefinitionError, TestKind, TestResult, T
 from app.core.testkinds.stabilise import (
     DEG,
     MAX_FREQ_HZ,
+    THETA_EMA_WEIGHT,
     check_base_amplitude,
     sine_ticks,
     stabilise_once,
@@ -15,11 +16,15 @@ from app.core.testkinds.stabilise import (
 
 ROW_KEYS = ("freq_hz", "magnitude_db", "phase_deg", "attenuation_db", "residual_peak_deg", "residual_rms_deg",
             "base_amplitude_deg", "camera_amplitude_deg")
+#: the same measured from the simulator's truth, in rows where it was present
+TRUE_ROW_KEYS = ("true_magnitude_db", "true_phase_deg", "true_attenuation_db", "true_residual_peak_deg",
+                 "true_base_amplitude_deg", "true_camera_amplitude_deg")
 
 
 def combine_sweep(spec: TestSpec, parts: list[TestResult]) -> TestResult:
     """One sweep result from its per-frequency stabilise results (rows sorted by frequency)."""
-    rows = sorted(({k: p.metrics[k] for k in ROW_KEYS} for p in parts), key=lambda r: r["freq_hz"])
+    rows = sorted(({k: p.metrics[k] for k in (*ROW_KEYS, *TRUE_ROW_KEYS) if k in p.metrics} for p in parts),
+                  key=lambda r: r["freq_hz"])
     metrics = {
         "freqs_hz": [r["freq_hz"] for r in rows],
         "magnitude_db": [r["magnitude_db"] for r in rows],
@@ -27,6 +32,10 @@ def combine_sweep(spec: TestSpec, parts: list[TestResult]) -> TestResult:
         "min_attenuation_db": min(r["attenuation_db"] for r in rows),
         "max_residual_peak_deg": max(r["residual_peak_deg"] for r in rows),
     }
+    if all("true_attenuation_db" in r for r in rows):
+        metrics.update({"true_magnitude_db": [r["true_magnitude_db"] for r in rows],
+                        "true_min_attenuation_db": min(r["true_attenuation_db"] for r in rows),
+                        "true_max_residual_peak_deg": max(r["true_residual_peak_deg"] for r in rows)})
     failures = check_limits(metrics, spec.limits)
     return TestResult(spec, metrics, failures, {}, rows, ticks=(parts[0].ticks[0], parts[-1].ticks[1]))
 
@@ -35,7 +44,8 @@ class SweepKind(TestKind):
     name = "sweep"
     summary = "stabilise over a list of frequencies: table and Bode plot"
     required = (("amplitude_deg", "amplitude_rad"), ("freqs_hz",))
-    summary_keys = ("min_attenuation_db", "max_residual_peak_deg")
+    summary_keys = ("min_attenuation_db", "max_residual_peak_deg", "true_min_attenuation_db")
+    param_keys = {"theta_ema": THETA_EMA_WEIGHT}
 
     def validate(self, spec: TestSpec) -> None:
         check_base_amplitude(spec)

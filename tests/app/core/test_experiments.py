@@ -14,6 +14,8 @@ from protocol.types import DeviceInfo, Gain, ReferenceSample, TelemetrySample
 from tests.support.paths import REPO_ROOT
 
 DT = 0.01
+#: the fake gimbal sends its exact joint angle: no (3.7) encoder filter for the analysis to undo
+RAW_THETA = {"theta_ema": 1.0}
 
 
 class FakeGimbal(GimbalClient):
@@ -157,7 +159,7 @@ def _residual_gain(a, f):
 def test_stabilise_attenuation_matches_the_residual_transfer_function():
     tau = 0.05
     fake = FakeGimbal(tau)
-    r = ex.TestEngine(fake).run(ex.TestSpec("stabilise", axis="pitch", amplitude_rad=math.radians(10),
+    r = ex.TestEngine(fake).run(ex.TestSpec("stabilise", axis="pitch", params=RAW_THETA, amplitude_rad=math.radians(10),
                                             freq_hz=2.0, limits={"attenuation_db": {"min": 3}}))
     mag, phase = _residual_gain(fake.a, 2.0)
     assert r.metrics["attenuation_db"] == pytest.approx(-20 * math.log10(mag), abs=0.02)
@@ -170,7 +172,8 @@ def test_stabilise_attenuation_matches_the_residual_transfer_function():
 
 def test_sweep_rows_follow_the_analytic_bode_magnitude():
     fake = FakeGimbal(0.05)
-    r = ex.TestEngine(fake).run(ex.TestSpec("sweep", axis="yaw", amplitude_rad=0.1, freqs_hz=(3.0, 0.5, 1.0),
+    r = ex.TestEngine(fake).run(ex.TestSpec("sweep", axis="yaw", params=RAW_THETA, amplitude_rad=0.1,
+                                            freqs_hz=(3.0, 0.5, 1.0),
                                             duration_s=2.0))
     assert [row["freq_hz"] for row in r.rows] == [0.5, 1.0, 3.0]
     for row in r.rows:
@@ -184,7 +187,7 @@ def test_stabilise_on_hardware_measures_the_hand_moved_base(monkeypatch):
     # the "operator" shakes the base: emulate by setting the base directly when asked
     eng = ex.TestEngine(fake)
     fake.base = (1, 0.1, 1.5, 0)
-    r = eng.run(ex.TestSpec("stabilise", axis="roll", amplitude_rad=0.1, freq_hz=1.5))
+    r = eng.run(ex.TestSpec("stabilise", axis="roll", amplitude_rad=0.1, freq_hz=1.5, params=RAW_THETA))
     assert "by hand" in eng.notes[0]
     assert r.metrics["base_amplitude_deg"] == pytest.approx(math.degrees(0.1), rel=1e-3)
 

@@ -51,7 +51,8 @@ def test_replay_reproduces_live_metrics_exactly(recorded):
 def test_vectorised_decode_measures_the_same(recorded):
     path, results, _ = recorded
     session = rec.open_session(path)
-    series = ex.Series.from_telemetry(rec.decode_telemetry(session))
+    telem = rec.decode_telemetry(session)
+    series = ex.Series.from_telemetry(telem, truth=ex.session_truth(session, telem.columns["tick"]))  # + $TRUTH
     again = [r for _live, r in ex.analyse_series_with_marks(series, session.events())]
     for a, live in zip(again, results, strict=True):
         assert a.metrics == live.metrics
