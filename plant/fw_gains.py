@@ -34,12 +34,12 @@ SEED_SIMULATION_VEL = {
     "yaw_pos": (1.5, 0.007), "yaw_neg": (1.8, 0.008), "roll_pos": (0.8, 0.02),
     "roll_neg": (0.5, 0.02), "pitch_pos": (0.08, 0.005), "pitch_neg": (0.07, 0.005),
 }
-#: The factory set's velocity PI: Table 3.1 hardware column except yaw Ti 0.05 -> 0.2 s (no
+#: The factory set's velocity PI: Table 3.1 hardware column except yaw K 1.5 -> 1.0 (no
 #: hunting at rest) and pitch K 0.08/0.07 -> 0.2, Ti 0.01 -> 0.05 s (no limit cycle after a
 #: move), found by a grid search on the lock-step simulator (docs/test-metrics.md "Factory gains").
 FACTORY_VEL = {
     **SEED_HARDWARE_VEL,
-    "yaw_pos": (1.5, 0.2), "yaw_neg": (1.5, 0.2), "pitch_pos": (0.2, 0.05), "pitch_neg": (0.2, 0.05),
+    "yaw_pos": (1.0, 0.05), "yaw_neg": (1.0, 0.05), "pitch_pos": (0.2, 0.05), "pitch_neg": (0.2, 0.05),
 }
 POS_GAIN_FACTORY = 40.0
 

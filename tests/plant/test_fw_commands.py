@@ -255,8 +255,8 @@ TABLE_3_1_HARDWARE = {("YAW", "P"): (1.5, 0.05), ("YAW", "N"): (1.5, 0.05), ("RO
                       ("ROLL", "N"): (0.4, 0.05), ("PITCH", "P"): (0.08, 0.01), ("PITCH", "N"): (0.07, 0.01)}
 
 
-#: the factory set: Table 3.1 hardware except yaw Ti 0.2 s and pitch K 0.2, Ti 0.05 s (docs/test-metrics.md)
-FACTORY_VEL = {**TABLE_3_1_HARDWARE, ("YAW", "P"): (1.5, 0.2), ("YAW", "N"): (1.5, 0.2),
+#: the factory set: Table 3.1 hardware except yaw K 1.0 and pitch K 0.2, Ti 0.05 s (docs/test-metrics.md)
+FACTORY_VEL = {**TABLE_3_1_HARDWARE, ("YAW", "P"): (1.0, 0.05), ("YAW", "N"): (1.0, 0.05),
                ("PITCH", "P"): (0.2, 0.05), ("PITCH", "N"): (0.2, 0.05)}
 
 

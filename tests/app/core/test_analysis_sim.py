@@ -135,6 +135,7 @@ def test_vel_loop_from_jvel_use(tmp_path, capsys):
 
     client = open_client("sim", seed=1, log_dir=tmp_path)
     try:
+        apply_gains(client, seed_hardware_gains())  # the rate loops of Table 3.1 (not the factory retune)
         client.set_telemetry_rate(100)
         drive_random_jvel(client, 20.0, seed=1)
     finally:
@@ -143,6 +144,7 @@ def test_vel_loop_from_jvel_use(tmp_path, capsys):
     assert doc["reference"] == "omega_ref -> omega"
     client = open_client("sim", seed=1, record=False)
     try:
+        apply_gains(client, seed_hardware_gains())
         engine = TestEngine(client)
         for axis in AXES:
             m = [engine.run(TestSpec("step", axis=axis, loop="vel", amplitude_rad=math.radians(a),
