@@ -37,10 +37,10 @@ def test_tune_pitch_identifies_designs_and_verifies_without_writing(tmp_path):
         assert 4.0 < m["K_rad_s"] < 11.3
         v = doc["margins"][f"VEL.PITCH.{d}"]
         assert v["pm_deg"] >= 45 and v["ms"] <= 1.6
-    # the seed's pitch gains limit-cycle; the proposed set settles every pitch position step
+    # the proposed set settles every pitch position step (the present set is the simulated
+    # gimbal's factory set, which no longer limit-cycles: plant/fw_gains.py FACTORY_VEL)
     rows = {row["name"]: row for row in doc["verify"]["tests"]}
     steps = [rows[name] for name in ("pos step pitch +45 deg", "pos step pitch -45 deg")]
-    assert any(r["limit_cycle"]["present"] for r in steps)
     for r in steps:
         assert r["limit_cycle"]["proposed"] is False
         assert r["settling_time_s"]["proposed"] is not None
