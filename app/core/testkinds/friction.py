@@ -5,7 +5,8 @@ five rates, over the same angles both ways; then, held at the span's centre, the
 ramped slowly from the gravity-holding duty in each direction until the joint breaks away.
 The fit is :mod:`app.core.tuning.friction`; the torque comes from the duty, the supply voltage
 the device reports and the motor model of the params file (``params["motor"]``, an
-:class:`app.core.tuning.motor.AxisMotor` as a dict).
+:class:`app.core.tuning.motor.AxisMotor` as a dict; a test file may give ``params_file``
+instead, default ``assets/gimbal.toml``).
 
 Bounds: the span keeps :data:`MARGIN_RAD` from the joint limits; the fastest rate is
 :data:`RATE_SHARE` of the no-load rate (duty headroom for the loop) and at most a span per
@@ -108,19 +109,25 @@ def analyse_friction(series, spec: TestSpec, passes: list[Pass], ramps: list[dic
 class FrictionKind(TestKind):
     name = "friction"
     summary = "friction identification: constant-rate JVEL passes both ways and duty ramps"
-    param_keys = {"motor": {}, "budget_s": 60.0}
+    param_keys = {"motor": {}, "budget_s": 60.0, "params_file": ""}
     summary_keys = ("tau_f_pos_nm", "tau_f_neg_nm", "mu_pos_nm_s_rad", "mu_neg_nm_s_rad", "residual_rms_nm",
                     "breakaway_pos_nm", "breakaway_neg_nm")
 
     def validate(self, spec: TestSpec) -> None:
-        m = spec.params.get("motor")
+        if not spec.params.get("motor"):  # a test file may name a params file instead (default assets/gimbal.toml)
+            from app.core.tuning.motor import axis_motor
+
+            try:
+                spec.params["motor"] = axis_motor(spec.axis, spec.params.get("params_file") or None).as_dict()
+            except ValueError as exc:
+                raise TestDefinitionError(f"params_file: {exc}") from None
         try:
-            AxisMotor(**m)
+            AxisMotor(**spec.params["motor"])
         except TypeError:
-            raise TestDefinitionError("a friction test needs the motor model (params motor = Kt, Ke, R, "
-                                      "gear_efficiency, gear_ratio, V_nominal)") from None
-        if not 20.0 <= float(spec.params["budget_s"]) <= 600.0:
-            raise TestDefinitionError("budget_s must be within 20..600 s")
+            raise TestDefinitionError("motor must hold Kt, Ke, R, gear_efficiency, gear_ratio, V_nominal") from None
+        budget = spec.params["budget_s"]
+        if isinstance(budget, bool) or not isinstance(budget, (int, float)) or not 20.0 <= budget <= 600.0:
+            raise TestDefinitionError("budget_s must be a number within 20..600 s")
 
     def default_name(self, spec: TestSpec) -> str:
         return f"friction {spec.axis}"

@@ -107,3 +107,19 @@ def test_divergence_aborts_with_motors_off(tmp_path):
     finally:
         client.close()
     assert modes[-1] == "IDLE"
+
+
+def test_test_file_friction_kind_takes_the_motor_from_a_params_file(tmp_path):
+    from app.core.experiments import TestDefinitionError, load_test_file
+
+    f = tmp_path / "id.toml"
+    f.write_text('[[test]]\nkind = "friction"\naxis = "roll"\nbudget_s = 45\n', encoding="utf-8")
+    _meta, (spec,) = load_test_file(f)
+    assert spec.params["motor"] == axis_motor("roll").as_dict()
+    assert spec.device_ticks() == 4500
+    f.write_text('[[test]]\nkind = "friction"\naxis = "roll"\nparams_file = "nope.toml"\n', encoding="utf-8")
+    with pytest.raises(TestDefinitionError, match="params_file.*nope.toml"):
+        load_test_file(f)
+    f.write_text('[[test]]\nkind = "friction"\naxis = "roll"\nbudget_s = 5\n', encoding="utf-8")
+    with pytest.raises(TestDefinitionError, match="budget_s"):
+        load_test_file(f)
