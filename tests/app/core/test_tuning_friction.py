@@ -123,3 +123,30 @@ def test_test_file_friction_kind_takes_the_motor_from_a_params_file(tmp_path):
     f.write_text('[[test]]\nkind = "friction"\naxis = "roll"\nbudget_s = 5\n', encoding="utf-8")
     with pytest.raises(TestDefinitionError, match="budget_s"):
         load_test_file(f)
+
+
+def test_cancel_through_the_job_lane_ends_the_identification(tmp_path):
+    from app.core.jobs import JobLane
+    from app.core.testrun import start_test_run
+
+    client = open_client("sim", record=False)
+    try:
+        spec = TestSpec("friction", axis="pitch", params={"motor": axis_motor("pitch").as_dict()})
+        seen = []
+
+        def progress(job):
+            seen.append(job.fraction)
+            if job.fraction > 0.1:
+                job.cancel("user cancel")
+
+        job = start_test_run(JobLane(client), [spec], link="sim", log_dir=tmp_path, plots=False,
+                             on_progress=progress)
+        assert job.wait(120)
+        outcome = job.result
+        assert outcome.cancelled == "user cancel"
+        assert outcome.results[0].cancelled == "user cancel" and not outcome.results[0].metrics
+        # ended soon after the cancel (at 10 % of the 60 s budget), not at the end of the run
+        assert client.last_tick < 0.3 * 6000
+        assert max(seen[:-1]) < 0.3
+    finally:
+        client.close()
