@@ -1,6 +1,7 @@
 """The firmware's UART command layer and Python API on a real SimulatedGimbal (lock-step)."""
 
 import math
+import tomllib
 
 import pytest
 
@@ -14,6 +15,7 @@ from protocol.types import Gain, GainKey
 from protocol.uart.codec import encode_frame, encode_frame_unchecked, format_reply_number
 from protocol.uart.framing import FrameDecoder
 from protocol.uart.messages import round_trate_hz as nearest_trate
+from tests.support.paths import REPO_ROOT
 
 # Expected values from the spec, written here (not imported from the firmware), so a wrong
 # constant in the implementation fails: uart-v1.md, docs/firmware.md and seed Table 3.1.
@@ -266,6 +268,22 @@ def test_seed_hardware_gains_are_table_3_1_hardware_with_pos_40():
     for (axis, d), (k, ti) in TABLE_3_1_HARDWARE.items():
         assert g[GainKey("VEL", axis, d)] == Gain(k, ti, 0.0), (axis, d)
         assert g[GainKey("POS", axis, d)] == Gain(40.0, 0.0, 0.0), (axis, d)
+
+
+#: seed Table 3.1, the simulation column (in parentheses in the thesis)
+TABLE_3_1_SIMULATION = {("YAW", "P"): (1.5, 0.007), ("YAW", "N"): (1.8, 0.008), ("ROLL", "P"): (0.8, 0.02),
+                        ("ROLL", "N"): (0.5, 0.02), ("PITCH", "P"): (0.08, 0.005), ("PITCH", "N"): (0.07, 0.005)}
+
+
+@pytest.mark.parametrize("name,table", [("seed-hardware", TABLE_3_1_HARDWARE),
+                                        ("seed-simulation", TABLE_3_1_SIMULATION)])
+def test_seed_gain_files_hold_the_table_3_1_columns(name, table):
+    # read as plain TOML (not through the app's loader): the file itself must say Table 3.1
+    doc = tomllib.loads((REPO_ROOT / "assets" / "gains" / f"{name}.toml").read_text())
+    assert sorted(k for k in doc if k != "meta") == ["POS", "VEL"]
+    for (axis, d), (k, ti) in table.items():
+        assert doc["VEL"][axis][d] == {"K": k, "Ti_s": ti, "Td_s": 0.0}, (name, axis, d)
+        assert doc["POS"][axis][d] == {"K": 40.0, "Ti_s": 0.0, "Td_s": 0.0}, (name, axis, d)
 
 
 def test_factory_gains_are_the_stable_set_with_pos_40():
