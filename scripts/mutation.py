@@ -213,20 +213,41 @@ def run_targets(names: list[str], work_root: Path, out: Path, jobs: int, files: 
             mutmut(work, "run", "--max-children", str(jobs), "kardan-generate-only", log=out / "generate.log")
         except RuntimeError:
             pass  # mutmut stops at "nothing matches" once the mutants and stats are stored
-        every = sorted(statuses(mutmut(work, "results", "--all", "true")))
-        rng = random.Random(seed)
-        for n in names:
-            mine = [m for m in every if target_of(m) == n]
-            population[n] = len(mine)
-            chosen[n] = sorted(rng.sample(mine, min(sample, len(mine))))
+        chosen, population = pick(names, work, target_of, sample, seed)
         picked = [m for n in names for m in chosen[n]]
         if not picked:
             raise RuntimeError(f"mutmut generated no mutants; see {out / 'generate.log'}")
+        (out / "sample.json").write_text(json.dumps({"chosen": chosen, "population": population}))
         mutmut(work, "run", "--max-children", str(jobs), *picked, log=run_log)
     else:
         mutmut(work, "run", "--max-children", str(jobs), log=run_log)
+    runs = collect(names, work, out, files, chosen, population)
+    print(f"   {time.monotonic() - t0:.0f} s", flush=True)
+    return runs
+
+
+def pick(names: list[str], work: Path, target_of, sample: int, seed: int) -> tuple[dict, dict]:
+    """The seeded sample of ``sample`` mutants per target, and each target's mutant count."""
+    every = sorted(statuses(mutmut(work, "results", "--all", "true")))
+    rng = random.Random(seed)
+    chosen, population = {}, {}
+    for n in names:
+        mine = [m for m in every if target_of(m) == n]
+        population[n] = len(mine)
+        chosen[n] = sorted(rng.sample(mine, min(sample, len(mine))))
+    return chosen, population
+
+
+def collect(names: list[str], work: Path, out: Path, files: list[str], chosen: dict, population: dict) -> list[dict]:
+    """Kill rates and survivors' diffs per target from the mutmut state in ``work`` (mutants
+    not run yet, e.g. of a run stopped early, are left out of the counts)."""
+    owner = {m: n for n in names for m in modules_of(TARGETS[n][0], files)}
+
+    def target_of(mutant: str) -> str | None:
+        m = NAME_RE.match(mutant)
+        return owner.get(module_file(m.group("module"), files)) if m else None
+
     final = statuses(mutmut(work, "results", "--all", "true"))
-    elapsed = time.monotonic() - t0
     runs = []
     for n in names:
         mine = {m: st for m, st in final.items() if target_of(m) == n}
@@ -241,7 +262,6 @@ def run_targets(names: list[str], work_root: Path, out: Path, jobs: int, files: 
         print(f"   {n}: {len(survivors)} not killed; diffs in {out / (n + '-survivors.txt')}", flush=True)
         runs.append({"target": n, "modules": per, "tests": tests_of(TARGETS[n][1], files),
                      "sampled": len(chosen.get(n, [])), "population": population.get(n, 0)})
-    print(f"   {elapsed:.0f} s", flush=True)
     return runs
 
 
@@ -271,6 +291,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sample", type=int, default=0, metavar="N",
                     help="run a seeded random sample of N mutants per target (default: all)")
     ap.add_argument("--seed", type=int, default=0, help="seed of --sample (default 0)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="summarise the mutants already run in --work (a run stopped early) and exit")
     ap.add_argument("--out", type=Path, default=ROOT / "build" / "mutation", help="result folder")
     ap.add_argument("--work", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "kardan-mutation",
                     help="scratch folder for the mutated copies")
@@ -290,6 +312,23 @@ def main(argv: list[str] | None = None) -> int:
         print("mutation: mutmut is not installed: pip install -e '.[mutation]'", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.report_only:
+        names = args.targets or list(TARGETS)
+        chosen, population = {}, {}
+        if (args.out / "sample.json").exists():
+            saved = json.loads((args.out / "sample.json").read_text())
+            chosen, population = saved["chosen"], saved["population"]
+        elif args.sample > 0:  # the same seeded pick as the run made
+            owner = {m: n for n in names for m in modules_of(TARGETS[n][0], files)}
+
+            def target_of(mutant: str) -> str | None:
+                m = NAME_RE.match(mutant)
+                return owner.get(module_file(m.group("module"), files)) if m else None
+            chosen, population = pick(names, args.work / "run", target_of, args.sample, args.seed)
+        runs = collect(names, args.work / "run", args.out, files, chosen, population)
+        write_summary(args.out, runs)
+        print(f"summary: {args.out / 'summary.md'}")
+        return 0
     snapshot(args.work / "tree", files)
     runs = run_targets(args.targets or list(TARGETS), args.work, args.out, args.jobs, files, args.sample, args.seed)
     write_summary(args.out, runs)
