@@ -152,12 +152,16 @@ class MainWindow(QMainWindow):
         except (ImportError, OSError) as exc:
             log.info("runs panel unavailable: %s", exc)
         traits = traits_of(self.session.link)
-        self.tune_panel = None
+        self.tune_panel = self.loop_panel = None
         if traits is None or not traits.replay:  # a recording cannot be tuned
             from app.qt.tune_panel import TunePanel
 
             self.tune_panel = TunePanel(self.session)
             self._add_dock("Tune", self.tune_panel, tab_with="Gains", scroll=True)
+            from app.qt.loop_panel import LoopPanel
+
+            self.loop_panel = LoopPanel(self.session)
+            self._add_dock("Loop", self.loop_panel, tab_with="Gains")
         self.tests_panel = None
         try:
             from app.qt.tests_panel import TestsPanel
