@@ -23,8 +23,8 @@ from protocol.types import TICK_S
 
 #: time constants tried by the fit (s): 1 ms .. 0.5 s, log spaced
 TAU_GRID_S = np.geomspace(1e-3, 0.5, 60)
-#: a fit whose angle error is larger than this (rad, about 3 deg) is refused
-MAX_FIT_RMS_RAD = 0.05
+#: a fit whose angle error is larger than this (rad, about 9 deg) is refused
+MAX_FIT_RMS_RAD = 0.15
 
 
 @dataclass(frozen=True)
