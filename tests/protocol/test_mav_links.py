@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import select
+import threading
 import time
 
 import pytest
@@ -133,13 +134,16 @@ def test_unread_pty_never_blocks_the_gimbal():
     device = SimulatedGimbal(seed=4)
     srv = MavlinkGimbalServer(device, os.ttyname(slave)).start()
     try:
-        t0 = time.monotonic()
-        device.advance_ticks(1500)  # ~100 kB of streams: far more than a pty buffers
-        assert time.monotonic() - t0 < 10
+        # ~100 kB of streams: far more than a pty buffers.  A blocking write would hang for good;
+        # the bound only has to be far above the time the ticks take on a loaded machine
+        runner = threading.Thread(target=device.advance_ticks, args=(1500,), daemon=True)
+        runner.start()
+        runner.join(120)
+        assert not runner.is_alive(), "the control loop blocked on the unread line"
         assert srv.link.transport.dropped_bytes > 0
         parser = codec.MavParser()
         got = []
-        deadline = time.monotonic() + 3
+        deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not any(m.get_type() == "HEARTBEAT" for m in got):
             device.advance_ticks(20)
             r, _, _ = select.select([master], [], [], 0.05)
