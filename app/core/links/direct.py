@@ -4,7 +4,8 @@ The batch link of ``kardan robust``: one :class:`DirectClient` owns one
 :class:`DirectGimbal` (a ``plant.device.SimulatedGimbal`` whose tick has no byte port).
 Per tick it does what ``SimulatedGimbal.advance_ticks`` does (physics, the command
 answered after the physics, the firmware's tick, telemetry by the ``$TRATE`` schedule,
-``$S`` once a second) but hands the telemetry over as typed samples.  The samples carry
+``$S`` once a second, ``$TRUTH`` while ``truth_enabled``) but hands the telemetry over as
+typed samples.  The samples carry
 exactly the values the UART would: angles and rates are rounded to the wire's LSBs the
 way ``protocol.uart.telemetry`` encodes them and scaled back the way it decodes them, so
 a test gives the same metrics on ``direct`` as on ``sim`` (``tests/app/core/test_robust.py``
@@ -38,6 +39,7 @@ from protocol.types import (
     ReferenceSample,
     StatusSample,
     TelemetrySample,
+    TruthSample,
     sim_base_in_range,
 )
 from protocol.uart import messages as msg
@@ -62,12 +64,12 @@ class DirectGimbal(SimulatedGimbal):
     """A ``SimulatedGimbal`` whose tick hands typed telemetry to ``sink`` instead of UART bytes.
 
     ``sink(event, sample)`` gets ``("telemetry", TelemetrySample)``, ``("reference",
-    ReferenceSample)`` and ``("status", StatusSample)``.  ``submit(frame)`` queues one
+    ReferenceSample)``, ``("truth", TruthSample)`` (while ``truth_enabled``, as on ``sim``) and
+    ``("status", StatusSample)``.  ``submit(frame)`` queues one
     command frame for the next tick; its reply frames are collected in ``replies``.
     """
 
     def __init__(self, params=None, *, sink=None, **kw) -> None:
-        kw.setdefault("truth", False)
         super().__init__(params, **kw)
         self.sink = sink or (lambda event, sample: None)
         self.replies: list[bytes] = []
@@ -126,6 +128,14 @@ class DirectGimbal(SimulatedGimbal):
         sink("telemetry", TelemetrySample(tick, (a[0], a[1], a[2]), (r[0], r[1], r[2]), (r[3], r[4], r[5]),
                                           (a[3], a[4], a[5]), _duties(fw.motor_permille)))
         sink("reference", ReferenceSample(tick, (a[6], a[7], a[8]), (r[6], r[7], r[8])))
+        if self.truth_enabled:  # the simulator's $TRUTH of the same tick, as the sim link sends it
+            sim = self.sim
+            camera, base = sim.true_attitudes_rad()
+            t = [round(((x + pi) % tau - pi) * k) * lsb for x in (*sim.theta_rad.tolist(), *camera, *base)]
+            w = [(v if -sat <= (v := round(x * kr)) <= sat else (sat if v > 0 else -sat)) * rl
+                 for x in sim.omega_rad_s.tolist()]
+            sink("truth", TruthSample(tick, (t[0], t[1], t[2]), (w[0], w[1], w[2]), (t[3], t[4], t[5]),
+                                      (t[6], t[7], t[8])))
 
 
 class DirectClient(GimbalClient):
