@@ -15,6 +15,8 @@ from pathlib import Path
 from PySide6.QtCore import QObject, Qt, Signal
 from PySide6.QtWidgets import QFileDialog, QMenu, QToolButton, QWidget
 
+from app.qt.status import show_in_window
+
 
 class _Relay(QObject):
     done = Signal(str, bool)  # message, ok
@@ -91,6 +93,4 @@ class ExportButton(QToolButton):
     def _on_done(self, message: str, ok: bool) -> None:
         self.status = message
         self.finished.emit(message, ok)
-        window = self.window()
-        if hasattr(window, "show_message"):
-            window.show_message(message, error=not ok)
+        show_in_window(self, message, error=not ok)

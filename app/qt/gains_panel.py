@@ -33,6 +33,7 @@ from app.core.gains import (
     save_gain_set,
     with_term,
 )
+from app.qt.status import show_in_window
 from protocol.types import TERMS, Gain, GainKey, all_gain_keys
 
 TERM_HEADERS = {"K": "K", "Ti": "Ti [s]", "Td": "Td [s]"}
@@ -288,8 +289,6 @@ class GainsPanel(QWidget):
         return dialog
 
     def _message(self, text: str) -> None:
-        window = self.window()
-        if hasattr(window, "show_message"):
-            window.show_message(text, error=True)
+        show_in_window(self, text, error=True)
         self.last_message = text
 

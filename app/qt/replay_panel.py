@@ -1,6 +1,6 @@
 """Replay controls: play / pause, seek, speed 0.1x-10x, and "measure this span".
 
-For the GUI engineer - compose it into the main window when the link is ``replay:``::
+Used as the replay dock of the main window when the link is ``replay:``::
 
     panel = ReplayPanel(session)          # app.core.session.Session (its .client is the ReplayClient)
     panel.seeked.connect(store_clear)     # optional: clear the live plots after a seek
@@ -142,8 +142,10 @@ class ReplayPanel(QWidget):
     # -- the client ----------------------------------------------------------------------
     def client(self):
         """The ReplayClient, or None while not connected (or not a replay link)."""
-        c = getattr(self.source, "client", self.source)
-        return c if hasattr(c, "seek") and hasattr(c, "transport") else None
+        from app.core.replay import ReplayClient
+
+        c = self.source if isinstance(self.source, ReplayClient) else getattr(self.source, "client", None)
+        return c if isinstance(c, ReplayClient) else None
 
     def refresh(self) -> None:
         """Update the slider and time from the playback position (timer)."""
