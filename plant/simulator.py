@@ -35,6 +35,7 @@ import numpy as np
 from numba import njit
 
 from plant import fastmodel as fm
+from plant import fastsense as fs
 from plant.kinematics import GRAVITY_M_S2
 from plant.params import GimbalParams, load_params
 
@@ -88,7 +89,7 @@ def _pack_sensors(params: GimbalParams, noise_scale: float) -> np.ndarray:
 def _read(P, S, SP, dt, z):
     """Sample the sensors (z: 10 standard normals) -> (3 encoder counts, 3 gyro LSB, 3 accel, mag yaw)."""
     true = np.empty(12)
-    fm.sense(P, S, dt, z, true)
+    fs.sense(P, S, dt, z, true)
     ns = SP[16]
     n_counts = SP[0]
     two_pi = 2.0 * math.pi
@@ -277,7 +278,7 @@ class Simulator:
     # -- outputs ----------------------------------------------------------------------
     def _true(self) -> np.ndarray:
         out = np.empty(12)
-        fm.sense(self._P, self._S, self.dt_s, self._z[0], out)
+        fs.sense(self._P, self._S, self.dt_s, self._z[0], out)
         return out
 
     def camera_rate_rad_s(self) -> np.ndarray:
