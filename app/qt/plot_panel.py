@@ -23,8 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import QRectF, Qt, QTimer, Signal
-from PySide6.QtGui import QPainter
+from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtWidgets import (
     QCheckBox,
     QFileDialog,
@@ -47,6 +46,7 @@ from app.core.telemetry_store import (
     minmax_decimate,
     write_csv,
 )
+from app.qt.plot_items import Axis, Curve
 from protocol.types import AXES
 
 DEG = 180.0 / math.pi
@@ -79,101 +79,6 @@ SIGNALS: tuple[PlotSignal, ...] = (
 
 MIN_SPAN = {"angle": 1.0, "rate": 5.0, "motor": 50.0}  # display units: flat signals stay readable
 N_BINS = 900  # upper bound on the min/max pairs per curve (bins follow the plot's pixel width)
-
-
-class _Curve(pg.PlotCurveItem):
-    """A bare curve given its data with their bounds and its pixel size (the panel has all
-    three from the decimation and the view), so neither setting data nor the scene's
-    bounding-rect queries make a pass over the arrays or map pixels through the view."""
-
-    def __init__(self, **kwargs) -> None:
-        super().__init__(**kwargs)
-        self._bounds: tuple[tuple[float, float], tuple[float, float]] | None = None
-        self._pad = (0.0, 0.0)
-        self._rect: QRectF | None = None
-        self._poly = None
-        self._poly_buf = None
-
-    def set_curve(self, x: np.ndarray, y: np.ndarray, y_lo: float, y_hi: float, pad: tuple[float, float]) -> None:
-        """New data (float arrays of one length; ``y_lo``/``y_hi`` their finite min and max, or
-        NaN) and the size of 2 px in data units, for the bounding rect."""
-        ok = x.size and math.isfinite(y_lo) and math.isfinite(y_hi)
-        self._bounds = ((float(x[0]), float(x[-1])), (y_lo, y_hi)) if ok else None
-        self._pad = pad
-        # what PlotCurveItem.updateData does for plain 1-D float data, without its option parsing
-        # and without telling the view box (its auto-range is off: the panel scales Y itself)
-        self.xData, self.yData = x, y
-        self.invalidateBounds()
-        self.prepareGeometryChange()
-        self.path = self.fillPath = self._fillPathList = self._mouseShape = None
-        self._lineSegmentsRendered = False
-        self._poly = None
-        self.update()
-
-    def paint(self, p, opt, widget) -> None:
-        """One polyline, 1 px, not antialiased (PlotCurveItem's own paint for data with gaps)."""
-        x = self.xData
-        if self._bounds is None or x is None or len(x) == 0:
-            super().paint(p, opt, widget)
-            return
-        if self._poly is None:
-            n = len(x)
-            if self._poly_buf is None or len(self._poly_buf[0]) != n:  # reused while the length holds
-                poly = pg.functions.create_qpolygonf(n)
-                self._poly_buf = (poly, pg.functions.ndarray_from_qpolygonf(poly))
-            poly, xy = self._poly_buf
-            xy[:, 0] = x
-            xy[:, 1] = self.yData
-            self._poly = poly
-        p.setRenderHint(QPainter.RenderHint.Antialiasing, False)
-        p.setPen(self.opts["pen"])
-        p.drawPolyline(self._poly)
-
-    @property
-    def pad(self) -> tuple[float, float]:
-        return self._pad
-
-    def set_pad(self, pad: tuple[float, float]) -> None:
-        if pad != self._pad:
-            self.prepareGeometryChange()
-            self._pad = pad
-            self._rect = None
-
-    def invalidateBounds(self) -> None:  # noqa: N802 (pyqtgraph's name)
-        super().invalidateBounds()
-        self._rect = None
-
-    def dataBounds(self, ax, frac=1.0, orthoRange=None):  # noqa: N802, N803 (pyqtgraph's names)
-        if self._bounds is not None and frac >= 1.0 and orthoRange is None:
-            return self._bounds[ax]
-        return super().dataBounds(ax, frac, orthoRange)
-
-    def boundingRect(self) -> QRectF:  # noqa: N802 (Qt's name)
-        if self._bounds is None:
-            return super().boundingRect()
-        if self._rect is None:
-            (x0, x1), (y0, y1) = self._bounds
-            px, py = self._pad
-            self._rect = QRectF(x0 - px, y0 - py, x1 - x0 + 2 * px, y1 - y0 + 2 * py)
-        return self._rect
-
-
-class _Axis(pg.AxisItem):
-    """An axis whose bounding rect (its own area, and the view under it for the grid lines) is
-    kept while neither geometry changes: the scene asks for it several times per paint."""
-
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self._br_key: tuple | None = None
-        self._br = QRectF()
-
-    def boundingRect(self) -> QRectF:  # noqa: N802 (Qt's name)
-        view = self.linkedView()
-        key = (self.geometry(), None if view is None else view.geometry(), self.grid)
-        if key != self._br_key:
-            self._br = super().boundingRect()
-            self._br_key = key
-        return self._br
 
 
 def _row_min_max(data: np.ndarray) -> tuple[list[float], list[float]]:
@@ -284,7 +189,7 @@ class PlotPanel(QWidget):
         for row, axis in enumerate(AXES):
             for col, (column, title, unit) in enumerate(COLUMNS):
                 plot = self.graphics.addPlot(row=row, col=col,
-                                             axisItems={"left": _Axis("left"), "bottom": _Axis("bottom")})
+                                             axisItems={"left": Axis("left"), "bottom": Axis("bottom")})
                 # x grid lines would make every axis re-tick on each scrolled frame
                 plot.showGrid(x=row == len(AXES) - 1, y=True, alpha=0.25)
                 plot.getAxis("left").setLabel(f"{axis.lower()} {title} [{unit}]")
@@ -319,7 +224,7 @@ class PlotPanel(QWidget):
                     # solid 1 px pens, no antialiasing: a dashed or smoothed pen on dense
                     # min/max data costs 40 % of a frame
                     pen = pg.mkPen(sig.color, width=1)
-                    curve = _Curve(pen=pen, name=sig.label if legend is not None else None,
+                    curve = Curve(pen=pen, name=sig.label if legend is not None else None,
                                    skipFiniteCheck=True, antialias=False)
                     plot.addItem(curve)
                     self.curves[(sig.name, axis)] = curve
