@@ -7,6 +7,7 @@ import pytest
 from app.cli import link_cmd
 from protocol.types import DeviceInfo, TelemetrySample
 from tests.support.cli import run
+from tests.support.wait import wait_until
 
 
 class ScriptedClient:
@@ -147,7 +148,9 @@ def test_cli_over_mavlink_ids_control_and_pose(capsys, mavlink_gimbal):
     assert server.primary == (0, 0)  # ping only looked
     code, out, err = run(capsys, "setpoint", "att", "10", "0", "-20", "--wait", "1.5", "--link", link)
     assert code == 0, err
-    assert server.primary == (0, 0)  # it took control and gave it back when it exited
+    # it took control and gave it back when it exited (the release is a datagram the real-time
+    # gimbal handles on its next tick: wait for it rather than race it)
+    assert wait_until(lambda: server.primary == (0, 0), timeout_s=3.0), server.primary
     pose = out.splitlines()[1]
     attitude = [float(v) for v in pose.split("camera attitude ")[1].split(" deg")[0].split()]
     assert pose.endswith("(after 1.5 s)")

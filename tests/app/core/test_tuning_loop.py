@@ -1,5 +1,5 @@
-"""Loop frequency response on the lock-step simulated gimbal: the limit-cycling factory pitch
-position loop shows a negative gain margin, the stable set (POS pitch K 20) a positive one; the
+"""Loop frequency response on the lock-step simulated gimbal: the seed hardware set's limit-cycling
+pitch position loop shows a negative gain margin, the stable set (POS pitch K 20) a positive one; the
 estimator on a known discrete loop; the CLI's JSON and Bode PNG."""
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from app.core.experiments import TestEngine
 from app.core.links import open_client
 from app.core.testkinds import TestSpec
 from app.core.tuning.frf import estimate_loop, line_indices, multisine
+from plant.fw_gains import seed_hardware_gains
 from protocol.types import Gain, GainKey
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -44,6 +45,8 @@ def test_estimator_recovers_a_known_loop():
 def _pitch_pos_loop(k_pos=None):
     client = open_client("sim", record=False)
     try:
+        for key, gain in seed_hardware_gains().items():  # Table 3.1 hardware column, POS K 40
+            client.set_gain(key, gain)
         if k_pos is not None:
             for d in ("P", "N"):
                 client.set_gain(GainKey("POS", "PITCH", d), Gain(k_pos, 0.0, 0.0))
@@ -56,7 +59,7 @@ def _pitch_pos_loop(k_pos=None):
 def test_limit_cycling_pitch_position_loop_has_no_margin_the_stable_set_has():
     seed = _pitch_pos_loop().metrics
     stable = _pitch_pos_loop(20.0).metrics
-    assert seed["gain_margin_db"] < 1.0       # the factory set limit-cycles: no gain margin
+    assert seed["gain_margin_db"] < 1.0       # the seed hardware set limit-cycles: no gain margin
     assert stable["gain_margin_db"] > 4.0
     assert stable["phase_margin_deg"] > 10.0
     assert stable["crossover_hz"] == pytest.approx(5.5, abs=2.0)

@@ -124,9 +124,11 @@ def test_cancel_ends_the_run_holding_the_joints(qtbot, sim_window, tmp_path):
     job = panel.run()
     qtbot.waitUntil(lambda: job.fraction > 0.2, timeout=60_000)
     assert "long pitch step" in panel.progress.format() and "left" in panel.progress.format()
+    at_cancel = job.fraction
     panel.cancel_button.click()
     qtbot.waitUntil(lambda: panel.outcome is not None, timeout=30_000)
-    assert job.state == "cancelled" and job.fraction < 0.5
+    # it ended where it was cancelled (a loaded machine may reach any point before the click)
+    assert job.state == "cancelled" and job.fraction < 1.0 and job.fraction - at_cancel < 0.1
     assert _device(session).firmware.mode == "JPOS"  # held where it was, motors on
     assert panel.results.item(0, 1).text() == "CANCELLED" and panel.progress.format() == "CANCELLED"
     assert json.loads(panel.outcome.metrics_file.read_text())["cancelled"] == "cancelled"
