@@ -184,9 +184,9 @@ class ConnectionBar(QWidget):
             self.control_label.setText("")
         self.control_label.setVisible(shown)
         self._control_sep.setVisible(shown)
-        # offered while someone else (or nobody) has it and the client knows how to take it
-        can_take = callable(getattr(self.session.client, "take_control", None))
-        self.take_control_button.setVisible(shown and can_take and self.session.in_control is not True)
+        # offered while someone else (or nobody) has it; in_control is None on links without
+        # gimbal-manager control (GimbalClient.in_control), so the button never shows there
+        self.take_control_button.setVisible(shown and self.session.in_control is False)
 
     def take_control(self) -> None:
         self.session.call("take control", lambda client: client.take_control())

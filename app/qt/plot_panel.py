@@ -47,6 +47,7 @@ from app.core.telemetry_store import (
     write_csv,
 )
 from app.qt.plot_items import Axis, Curve
+from app.qt.status import show_in_window
 from protocol.types import AXES
 
 DEG = 180.0 / math.pi
@@ -507,9 +508,7 @@ class PlotPanel(QWidget):
         try:
             fn()
         except OSError as exc:
-            window = self.window()
-            if hasattr(window, "show_message"):
-                window.show_message(f"export failed: {exc}", error=True)
+            show_in_window(self, f"export failed: {exc}", error=True)
 
     # -- settings ------------------------------------------------------------------------------
     def save_state(self) -> dict:
