@@ -186,6 +186,11 @@ class PipeTransport:
         self._closed = False
         self.bytes_written = 0
 
+    @property
+    def closed(self) -> bool:
+        """This end was closed (its reads then return b"" at once)."""
+        return self._closed
+
     def _deliver(self, data: bytes) -> None:
         with self._cond:
             self._buf.append(data)

@@ -45,6 +45,8 @@ class FakeDevice:
                 data = self.port.read(4096, 0.02)
             except LinkLost:
                 return
+            if not data and self.port.closed:
+                return  # its own end was closed (link-loss tests): a closed end reads b"" at once
             for frame in dec.feed(data):
                 self.received.append(frame.type)
                 try:
