@@ -56,7 +56,7 @@ def run_job(args, specs, *, title, before=None, plots=True, **open_kw):
     """Open ``args.link``, run ``specs`` as a job on a lane (Ctrl-C cancels it) and return the
     :class:`app.core.testrun.RunOutcome`; CliError with the job's message when it failed."""
     from app.cli.mav_args import signing_kwargs
-    from app.cli.test_cmd import _Bar
+    from app.cli.test_cmd import _Bar, wait_job
     from app.core.jobs import JobLane
     from app.core.links import open_client, parse_link
     from app.core.testrun import start_test_run
@@ -71,14 +71,7 @@ def run_job(args, specs, *, title, before=None, plots=True, **open_kw):
             before(client)
         job = start_test_run(JobLane(client), specs, link=args.link, recorder=client.recorder, title=title,
                              plots=plots, on_progress=lambda j: bar(j.fraction, j.label))
-        try:
-            while not job.wait(0.2):
-                pass
-        except KeyboardInterrupt:
-            job.cancel("interrupted (Ctrl-C)")
-            job.wait()
-        finally:
-            bar.done()
+        wait_job(job, bar)
     finally:
         client.close()
     if job.state == "failed":

@@ -212,6 +212,19 @@ def _open(args):
     return client, recorder, own
 
 
+def wait_job(job, bar) -> None:
+    """Wait for a job on its lane, as the CLI does: Ctrl-C cancels it (and waits for the cancel);
+    the progress bar is closed whatever happens."""
+    try:
+        while not job.wait(0.2):
+            pass
+    except KeyboardInterrupt:
+        job.cancel("interrupted (Ctrl-C)")
+        job.wait()
+    finally:
+        bar.done()
+
+
 def _execute(args, specs, *, title: str | None, file_meta: dict | None = None) -> int:
     from app.core.jobs import JobLane
     from app.core.testrun import start_test_run
@@ -232,14 +245,7 @@ def _execute(args, specs, *, title: str | None, file_meta: dict | None = None) -
         job = start_test_run(JobLane(client), specs, link=link, recorder=recorder, title=title, file_meta=file_meta,
                              telemetry_rate_hz=args.trate, plots=not args.no_plot,
                              on_progress=lambda j: bar(j.fraction, j.label))
-        try:
-            while not job.wait(0.2):
-                pass
-        except KeyboardInterrupt:
-            job.cancel("interrupted (Ctrl-C)")
-            job.wait()
-        finally:
-            bar.done()
+        wait_job(job, bar)
     finally:
         if own:
             recorder.close()
