@@ -184,3 +184,14 @@ def test_ctrl_c_keeps_the_cases_that_finished(short):
         out = runner.run(specs, load_params(), jobs, 0, progress=progress)
     assert out.cancelled == "interrupted (Ctrl-C)" and out.total == 3
     assert [r["vbat_v"] for r in out.rows] == [14.0] and seen == [(1, 3, 0)]
+
+
+def test_the_factory_gain_file_holds_the_firmwares_factory_set():
+    # docs/robustness.md's measured table compares assets/gains/factory.toml with Table 3.1's set
+    from plant.fw_gains import FACTORY_VEL, factory_gains, seed_hardware_gains
+
+    root = Path(__file__).resolve().parents[3]
+    factory = load_gain_set(root / "assets/gains/factory.toml")
+    assert factory == factory_gains()
+    assert factory[GainKey("VEL", "PITCH", "P")] == Gain(*FACTORY_VEL["pitch_pos"], 0.0)
+    assert factory != seed_hardware_gains()
