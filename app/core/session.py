@@ -390,7 +390,7 @@ class Session:
     def _on_client_event(self, event: str, payload) -> None:
         self._last_rx_s = time.monotonic()
         stats = self.stats
-        if event == "telemetry" or event == "reference":
+        if event == "telemetry" or event == "reference" or event == "truth":  # truth: simulator only
             stats.rx_frames += 1
             self.store.on_client_event(event, payload)
         elif event == "raw":

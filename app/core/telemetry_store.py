@@ -10,11 +10,11 @@ of a replay or a sped-up simulation is on the gimbal's clock, not the wall clock
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.types import AXES, TICK_S, ReferenceSample, TelemetrySample
+from protocol.types import AXES, TICK_S, ReferenceSample, TelemetrySample, TruthSample
 
 # Column names carry their SI unit; order is the order of the fields in $T / $R.
 TELEMETRY_CHANNELS: tuple[str, ...] = tuple(
@@ -25,6 +25,15 @@ TELEMETRY_CHANNELS: tuple[str, ...] = tuple(
 REFERENCE_CHANNELS: tuple[str, ...] = tuple(
     f"{quantity}.{axis}" for quantity in ("theta_ref_rad", "omega_ref_rad_s") for axis in AXES
 )
+# the simulator's truth (UART $TRUTH, MAVLink KDN_TRU), in protocol.types.TruthSample order;
+# "true_attitude" is the camera's, the twin of the estimate "attitude_rad"
+TRUTH_CHANNELS: tuple[str, ...] = tuple(
+    f"{quantity}.{axis}"
+    for quantity in ("true_theta_rad", "true_omega_rad_s", "true_attitude_rad", "true_base_attitude_rad")
+    for axis in AXES
+)
+#: a truth sample at most this far (s of device time) from the newest telemetry: the link delivers truth
+TRUTH_FRESH_S = 1.0
 
 
 BLOCK = 16          # rows per block of the min/max summary
@@ -214,24 +223,45 @@ class RingBuffer:
         return np.concatenate(pieces_t), np.concatenate(pieces_v, axis=1)
 
 
+def _no_truth() -> np.ndarray:
+    return np.zeros((len(TRUTH_CHANNELS), 0))
+
+
 @dataclass
 class Snapshot:
-    """Copies of one time window of both streams (SI units, columns as named)."""
+    """Copies of one time window of the streams (SI units, columns as named); the truth
+    stream is empty unless the link is the simulator sending it."""
 
     t_s: np.ndarray
     telemetry: np.ndarray          # (len(TELEMETRY_CHANNELS), n)
     t_ref_s: np.ndarray
     reference: np.ndarray          # (len(REFERENCE_CHANNELS), m)
+    t_truth_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    truth: np.ndarray = field(default_factory=_no_truth)   # (len(TRUTH_CHANNELS), k)
 
     def channel(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """``(t_s, values)`` of one channel by name."""
         if name in TELEMETRY_CHANNELS:
             return self.t_s, self.telemetry[TELEMETRY_CHANNELS.index(name)]
+        if name in TRUTH_CHANNELS:
+            return self.t_truth_s, self.truth[TRUTH_CHANNELS.index(name)]
         return self.t_ref_s, self.reference[REFERENCE_CHANNELS.index(name)]
+
+    def between(self, t_start_s: float, t_end_s: float) -> Snapshot:
+        """The part of this snapshot with ``t_start_s <= t < t_end_s`` (views, not copies)."""
+        parts = []
+        for t, v in ((self.t_s, self.telemetry), (self.t_ref_s, self.reference), (self.t_truth_s, self.truth)):
+            a, b = np.searchsorted(t, [t_start_s, t_end_s])
+            parts += [t[a:b], v[:, a:b]]
+        return Snapshot(*parts)
 
 
 class TelemetryStore:
-    """Telemetry (``$T``) and reference (``$R``) history, bounded, thread-safe.
+    """Telemetry (``$T``), reference (``$R``) and simulator truth (``$TRUTH``) history,
+    bounded, thread-safe.
+
+    The truth stream stays empty on a real device (it never sends truth); nothing reads it
+    unless a truth trace is shown.
 
     Use :meth:`on_client_event` as a :class:`protocol.client.GimbalClient` listener.
 
@@ -244,10 +274,12 @@ class TelemetryStore:
     def __init__(self, capacity: int = 60_000) -> None:
         self.telemetry = RingBuffer(len(TELEMETRY_CHANNELS), capacity)
         self.reference = RingBuffer(len(REFERENCE_CHANNELS), capacity)
+        self.truth = RingBuffer(len(TRUTH_CHANNELS), capacity)
 
     def clear(self) -> None:
         self.telemetry.clear()
         self.reference.clear()
+        self.truth.clear()
 
     def append_telemetry(self, sample: TelemetrySample) -> None:
         row = (*sample.theta_rad, *sample.omega_rad_s, *sample.gyro_rad_s,
@@ -257,12 +289,25 @@ class TelemetryStore:
     def append_reference(self, sample: ReferenceSample) -> None:
         self.reference.append(sample.tick * TICK_S, (*sample.theta_ref_rad, *sample.omega_ref_rad_s))
 
+    def append_truth(self, sample: TruthSample) -> None:
+        self.truth.append(sample.tick * TICK_S, (*sample.theta_rad, *sample.omega_rad_s,
+                                                 *sample.camera_attitude_rad, *sample.base_attitude_rad))
+
     def on_client_event(self, event: str, payload) -> None:
-        """Client listener: keeps ``telemetry`` and ``reference``, ignores the rest."""
+        """Client listener: keeps ``telemetry``, ``reference`` and ``truth``, ignores the rest."""
         if event == "telemetry":
             self.append_telemetry(payload)
         elif event == "reference":
             self.append_reference(payload)
+        elif event == "truth":
+            self.append_truth(payload)
+
+    def has_truth(self) -> bool:
+        """Whether the link delivers truth: the newest truth sample is within
+        :data:`TRUTH_FRESH_S` of the newest telemetry (so stale truth of an earlier ``sim``
+        connection does not count on the hardware link that followed)."""
+        t_tel, t_truth = self.telemetry.last_t(), self.truth.last_t()
+        return t_tel is not None and t_truth is not None and abs(t_tel - t_truth) <= TRUTH_FRESH_S
 
     def last_t(self) -> float | None:
         """Newest telemetry time (s of device time), or None when empty."""
@@ -274,10 +319,16 @@ class TelemetryStore:
         tr, vr = self.reference.decimated(t_start_s, t_end_s, n_bins)
         return t, v, tr, vr
 
+    def decimated_truth(self, t_start_s: float, t_end_s: float, n_bins: int):
+        """Min/max-decimated window of the truth stream: ``(t, truth)``; read only for shown
+        truth traces, so a hidden one costs nothing."""
+        return self.truth.decimated(t_start_s, t_end_s, n_bins)
+
     def snapshot(self, t_start_s: float | None = None, t_end_s: float | None = None) -> Snapshot:
         t, v = self.telemetry.window(t_start_s, t_end_s)
         tr, vr = self.reference.window(t_start_s, t_end_s)
-        return Snapshot(t, v, tr, vr)
+        tt, vt = self.truth.window(t_start_s, t_end_s)
+        return Snapshot(t, v, tr, vr, tt, vt)
 
 
 def _interleave(out: np.ndarray, v_min: np.ndarray, v_max: np.ndarray) -> None:
@@ -333,22 +384,36 @@ def minmax_decimate(t_s: np.ndarray, values: np.ndarray, n_bins: int):
 def write_csv(path, snap: Snapshot) -> int:
     """Write a snapshot as CSV, one row per telemetry sample, SI units in the header.
 
-    Reference columns are matched by tick and left empty where no ``$R`` had that tick.
+    Reference columns are matched by tick and left empty where no ``$R`` had that tick;
+    the simulator's truth columns (``true_theta_yaw_rad`` ...) follow the same way when the
+    snapshot holds any truth, and are left out otherwise.
     Returns the number of rows written.
     """
     n = snap.t_s.size
-    ref = np.full((len(REFERENCE_CHANNELS), n), np.nan)
-    if snap.t_ref_s.size and n:
-        idx = np.clip(np.searchsorted(snap.t_ref_s, snap.t_s), 0, snap.t_ref_s.size - 1)
-        hit = np.isclose(snap.t_ref_s[idx], snap.t_s, rtol=0.0, atol=TICK_S / 4)
-        ref[:, hit] = snap.reference[:, idx[hit]]
-    header = ["t_s", *(_csv_name(c) for c in TELEMETRY_CHANNELS), *(_csv_name(c) for c in REFERENCE_CHANNELS)]
-    table = np.vstack((snap.t_s[None, :], snap.telemetry, ref)).T
+    streams = [(REFERENCE_CHANNELS, snap.t_ref_s, snap.reference)]
+    if snap.t_truth_s.size:
+        streams.append((TRUTH_CHANNELS, snap.t_truth_s, snap.truth))
+    header = ["t_s", *(_csv_name(c) for c in TELEMETRY_CHANNELS)]
+    columns = [snap.t_s[None, :], snap.telemetry]
+    for channels, t_other, other in streams:
+        header += [_csv_name(c) for c in channels]
+        columns.append(_by_tick(snap.t_s, t_other, other))
+    table = np.vstack(columns).T
     with open(path, "w", encoding="ascii", newline="") as fh:
         fh.write(",".join(header) + "\n")
         for row in table:
             fh.write(",".join("" if np.isnan(v) else f"{v:.6g}" for v in row) + "\n")
     return n
+
+
+def _by_tick(t_s: np.ndarray, t_other_s: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """The rows of ``other`` at the times ``t_s`` (same tick), NaN where it has none."""
+    out = np.full((other.shape[0], t_s.size), np.nan)
+    if t_other_s.size and t_s.size:
+        idx = np.clip(np.searchsorted(t_other_s, t_s), 0, t_other_s.size - 1)
+        hit = np.isclose(t_other_s[idx], t_s, rtol=0.0, atol=TICK_S / 4)
+        out[:, hit] = other[:, idx[hit]]
+    return out
 
 
 def _csv_name(channel: str) -> str:

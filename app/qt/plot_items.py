@@ -1,5 +1,6 @@
 """The plot panel's graphics items: a lean curve that paints one cached polyline with the
-bounds it was told, and an axis that keeps its bounding rect while its geometry holds."""
+bounds it was told, an axis that keeps its bounding rect while its geometry holds, and
+legend entries that come and go with their curve."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import QRectF
 from PySide6.QtGui import QPainter
+from PySide6.QtWidgets import QGraphicsItem
 
 
 class Curve(pg.PlotCurveItem):
@@ -104,3 +106,15 @@ class Axis(pg.AxisItem):
             self._br = super().boundingRect()
             self._br_key = key
         return self._br
+
+
+def list_in_legend(legend: pg.LegendItem, curve, label: str, listed: bool) -> None:
+    """Add ``curve`` to ``legend`` (its entry blitted from a cache, as the panel's other
+    entries) or remove it; nothing when it is already so."""
+    present = any(sample.item is curve for sample, _ in legend.items)
+    if listed and not present:
+        legend.addItem(curve, label)
+        for item in legend.items[-1]:
+            item.setCacheMode(QGraphicsItem.CacheMode.DeviceCoordinateCache)
+    elif present and not listed:
+        legend.removeItem(curve)

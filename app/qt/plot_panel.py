@@ -14,6 +14,12 @@ data, so its plot is not repainted; curves are bare ``PlotCurveItem``s told thei
 (no pass over the data for the scene's bounding rects), solid, 1 px, no antialiasing; the
 axes (and their grid lines) paint from a pixmap cache until their ticks change; nothing is
 drawn while the window is minimised.
+
+Truth traces (the simulated gimbal's true joint angles and rates, true camera attitude and
+true base attitude: ``$TRUTH`` on UART, ``KDN_TRU`` on MAVLink, also when a recording of the
+simulator is replayed) are hidden by default; their *Signals* entries are enabled only while
+the link delivers truth (:meth:`TelemetryStore.has_truth`).  A hidden truth trace is never
+read from the store, so it costs a frame nothing.
 """
 
 from __future__ import annotations
@@ -41,12 +47,13 @@ from PySide6.QtWidgets import (
 from app.core.telemetry_store import (
     REFERENCE_CHANNELS,
     TELEMETRY_CHANNELS,
+    TRUTH_CHANNELS,
     Snapshot,
     TelemetryStore,
     minmax_decimate,
     write_csv,
 )
-from app.qt.plot_items import Axis, Curve
+from app.qt.plot_items import Axis, Curve, list_in_legend
 from app.qt.status import show_in_window
 from protocol.types import AXES
 
@@ -61,13 +68,14 @@ class PlotSignal:
     name: str          # key for show/hide and settings
     label: str
     column: str        # "angle", "rate" or "motor"
-    stream: str        # "telemetry" or "reference"
+    stream: str        # "telemetry", "reference" or "truth" (simulator only, hidden by default)
     quantity: str      # channel prefix in the store
     scale: float       # SI -> display units
     color: str
 
 
-# references first, so the measured curves are drawn on top of them
+# references first, so the measured curves are drawn on top of them; truth last, on top of
+# the measurement it judges
 SIGNALS: tuple[PlotSignal, ...] = (
     PlotSignal("theta_ref", "θ ref", "angle", "reference", "theta_ref_rad", DEG, "#c8c8c8"),
     PlotSignal("theta", "θ joint", "angle", "telemetry", "theta_rad", DEG, "#4da6ff"),
@@ -76,9 +84,18 @@ SIGNALS: tuple[PlotSignal, ...] = (
     PlotSignal("omega", "ω joint", "rate", "telemetry", "omega_rad_s", DEG, "#33cc66"),
     PlotSignal("gyro", "gyro", "rate", "telemetry", "gyro_rad_s", DEG, "#dd55dd"),
     PlotSignal("motor", "motor", "motor", "telemetry", "motor_permille", 1.0, "#f0d040"),
+    PlotSignal("true_theta", "θ true", "angle", "truth", "true_theta_rad", DEG, "#a8e0ff"),
+    PlotSignal("true_attitude", "α true", "angle", "truth", "true_attitude_rad", DEG, "#ff3355"),
+    PlotSignal("true_base", "base true", "angle", "truth", "true_base_attitude_rad", DEG, "#b48cff"),
+    PlotSignal("true_omega", "ω true", "rate", "truth", "true_omega_rad_s", DEG, "#b8ff70"),
 )
+#: the simulator's truth traces: hidden until the user shows them, offered only while truth arrives
+TRUTH_SIGNALS: tuple[str, ...] = tuple(sig.name for sig in SIGNALS if sig.stream == "truth")
+_CHANNELS = {"telemetry": TELEMETRY_CHANNELS, "reference": REFERENCE_CHANNELS, "truth": TRUTH_CHANNELS}
 
 MIN_SPAN = {"angle": 1.0, "rate": 5.0, "motor": 50.0}  # display units: flat signals stay readable
+NO_TRUTH_TIP = "no truth on this link: only the simulated gimbal sends it (sim, kardan sim, their recordings)"
+TRUTH_TIP = "the simulator's true value, to judge the measurement and the attitude estimator"
 N_BINS = 900  # upper bound on the min/max pairs per curve (bins follow the plot's pixel width)
 
 
@@ -91,13 +108,13 @@ def _row_min_max(data: np.ndarray) -> tuple[list[float], list[float]]:
 
 def _scales(stream: str) -> np.ndarray:
     """SI -> display factor of each row of a stream, as a column for broadcasting."""
-    channels = TELEMETRY_CHANNELS if stream == "telemetry" else REFERENCE_CHANNELS
+    channels = _CHANNELS[stream]
     by_quantity = {sig.quantity: sig.scale for sig in SIGNALS if sig.stream == stream}
     return np.array([by_quantity.get(c.split(".")[0], 1.0) for c in channels])[:, None]
 
 
 def _rows(stream: str) -> dict[str, int]:
-    channels = TELEMETRY_CHANNELS if stream == "telemetry" else REFERENCE_CHANNELS
+    channels = _CHANNELS[stream]
     return {name: i for i, name in enumerate(channels)}
 
 
@@ -119,7 +136,9 @@ class PlotPanel(QWidget):
         self.window_s = 10.0
         self.paused = False
         self.autoscale = True
-        self.hidden: set[str] = set()
+        self.hidden: set[str] = set(TRUTH_SIGNALS)  # truth is off by default
+        #: the link delivers truth (or the frozen copy holds some): truth traces can be shown
+        self.truth_available = False
         self.frames = 0
         self.curve_updates = 0  # setData calls made (the rest were skipped as unchanged)
         self._frozen: Snapshot | None = None
@@ -130,6 +149,9 @@ class PlotPanel(QWidget):
         self._ref_rows = _rows("reference")
         self._tel_scale = _scales("telemetry")
         self._ref_scale = _scales("reference")
+        self._truth_rows = _rows("truth")
+        self._truth_scale = _scales("truth")
+        self._legends: dict[str, pg.LegendItem] = {}  # column -> the legend of its top plot
         self._pad_cache: tuple | None = None
         self._build()
         self._timer = QTimer(self)
@@ -162,11 +184,17 @@ class PlotPanel(QWidget):
         self.signals_button.setText("Signals")
         self.signals_button.setPopupMode(QToolButton.ToolButtonPopupMode.InstantPopup)
         menu = QMenu(self.signals_button)
+        menu.setToolTipsVisible(True)
         self.signal_actions = {}
         for sig in SIGNALS:
+            if sig.name == TRUTH_SIGNALS[0]:
+                menu.addSection("Simulator truth")
             action = menu.addAction(sig.label)
             action.setCheckable(True)
-            action.setChecked(True)
+            action.setChecked(sig.name not in self.hidden)
+            if sig.stream == "truth":
+                action.setEnabled(False)
+                action.setToolTip(NO_TRUTH_TIP)
             action.toggled.connect(lambda on, name=sig.name: self.set_signal_visible(name, on))
             self.signal_actions[sig.name] = action
         self.signals_button.setMenu(menu)
@@ -219,14 +247,18 @@ class PlotPanel(QWidget):
                           if row == 0 else None)
                 if legend is not None:  # it lies over the curves: blit it when they repaint
                     legend.setCacheMode(QGraphicsItem.CacheMode.DeviceCoordinateCache)
+                    self._legends[column] = legend
                 for sig in SIGNALS:
                     if sig.column != column:
                         continue
                     # solid 1 px pens, no antialiasing: a dashed or smoothed pen on dense
                     # min/max data costs 40 % of a frame
                     pen = pg.mkPen(sig.color, width=1)
-                    curve = Curve(pen=pen, name=sig.label if legend is not None else None,
+                    # a truth trace joins the legend only while it is shown (_show_curves)
+                    named = legend is not None and sig.stream != "truth"
+                    curve = Curve(pen=pen, name=sig.label if named else None,
                                    skipFiniteCheck=True, antialias=False)
+                    curve.setVisible(sig.name not in self.hidden)
                     plot.addItem(curve)
                     self.curves[(sig.name, axis)] = curve
                 if legend is not None:
@@ -265,19 +297,51 @@ class PlotPanel(QWidget):
         self._y_ranges.clear()
 
     def set_signal_visible(self, name: str, visible: bool) -> None:
+        """Show or hide a signal in every row (a truth trace is drawn only while
+        :attr:`truth_available`; until then it is remembered as wanted)."""
         if visible:
             self.hidden.discard(name)
         else:
             self.hidden.add(name)
         if self.signal_actions[name].isChecked() != visible:
             self.signal_actions[name].setChecked(visible)
-        for (sig_name, axis), curve in self.curves.items():
-            if sig_name == name:
-                curve.setVisible(visible)
-                self._flat.pop((sig_name, axis), None)  # its data are stale: set them again
+        self._show_curves(name)
         self._last_frame = None
         if self.paused:
             self._draw(self._frozen_range())
+
+    def is_drawn(self, name: str) -> bool:
+        """Whether the signal's curves are drawn: not hidden, and (truth) truth is available."""
+        return name not in self.hidden and (self.truth_available or name not in TRUTH_SIGNALS)
+
+    def _show_curves(self, name: str) -> None:
+        """The curves (and legend entry, for truth) of one signal follow :meth:`is_drawn`."""
+        drawn = self.is_drawn(name)
+        sig = next(s for s in SIGNALS if s.name == name)
+        for axis in AXES:
+            curve = self.curves[(name, axis)]
+            if curve.isVisible() != drawn:
+                curve.setVisible(drawn)
+            self._flat.pop((name, axis), None)  # its data are stale: set them again
+        if sig.stream == "truth" and sig.column in self._legends:
+            list_in_legend(self._legends[sig.column], self.curves[(name, AXES[0])], sig.label, drawn)
+
+    def _update_truth_available(self) -> None:
+        """Offer the truth traces while truth arrives (or the frozen copy holds some), and
+        stop drawing them when it no longer does (a hardware link after ``sim``)."""
+        if self._frozen is not None:
+            available = self._frozen.t_truth_s.size > 0
+        else:
+            available = self.store.has_truth()
+        if available == self.truth_available:
+            return
+        self.truth_available = available
+        for name in TRUTH_SIGNALS:
+            action = self.signal_actions[name]
+            action.setEnabled(available)
+            action.setToolTip(TRUTH_TIP if available else NO_TRUTH_TIP)
+            self._show_curves(name)
+        self._last_frame = None
 
     def set_paused(self, paused: bool) -> None:
         """Freeze on the present window (a copy of it), or go back to live scrolling."""
@@ -291,6 +355,7 @@ class PlotPanel(QWidget):
             t_end = self.store.last_t() or 0.0
             # keep 60 s so the window can still be widened or panned while frozen
             self._frozen = self.store.snapshot(t_end - 60.0, t_end)
+            self._update_truth_available()
             lo, hi = self._frozen_range()
             self._t0 = hi
             for cursor in self.cursors:
@@ -323,6 +388,7 @@ class PlotPanel(QWidget):
         t_end = self.store.last_t()
         if t_end is None:
             return
+        self._update_truth_available()
         key = (t_end, self.window_s, self.autoscale, self._master.getViewBox().width(),
                self._master.getViewBox().height())
         if key == self._last_frame:
@@ -337,10 +403,7 @@ class PlotPanel(QWidget):
 
     def _snapshot(self, lo: float, hi: float) -> Snapshot:
         if self._frozen is not None:
-            f = self._frozen
-            a, b = np.searchsorted(f.t_s, [lo, hi])
-            c, d = np.searchsorted(f.t_ref_s, [lo, hi])
-            return Snapshot(f.t_s[a:b], f.telemetry[:, a:b], f.t_ref_s[c:d], f.reference[:, c:d])
+            return self._frozen.between(lo, hi)
         return self.store.snapshot(lo, hi)
 
     def _x_range_changed(self, _vb, x_range) -> None:
@@ -358,25 +421,31 @@ class PlotPanel(QWidget):
             self._t0 = hi
         # one min/max pair per pixel column: more cannot be seen and costs drawing time
         n_bins = int(min(N_BINS, max(100, self._master.getViewBox().width())))
-        if self._frozen is None:
+        # the truth stream is read only when a truth trace is drawn
+        with_truth = any(self.is_drawn(name) for name in TRUTH_SIGNALS)
+        snap = self._snapshot(lo, hi) if self._frozen is not None else None
+        if snap is None:
             t, tel, tr, ref = self.store.decimated(lo, hi, n_bins)
         else:
-            snap = self._snapshot(lo, hi)
             t, tel = minmax_decimate(snap.t_s, snap.telemetry, n_bins)
             tr, ref = minmax_decimate(snap.t_ref_s, snap.reference, n_bins)
-        t, tr = t - self._t0, tr - self._t0
         # display units for all rows at once, and every row's min and max in one pass each
         tel, ref = tel * self._tel_scale, ref * self._ref_scale
-        tel_lo, tel_hi, ref_lo, ref_hi = (*_row_min_max(tel), *_row_min_max(ref))
+        streams = {"telemetry": (self._tel_rows, t - self._t0, tel, *_row_min_max(tel)),
+                   "reference": (self._ref_rows, tr - self._t0, ref, *_row_min_max(ref))}
+        if with_truth:
+            tt, tru = (self.store.decimated_truth(lo, hi, n_bins) if snap is None
+                       else minmax_decimate(snap.t_truth_s, snap.truth, n_bins))
+            tru = tru * self._truth_scale
+            streams["truth"] = (self._truth_rows, tt - self._t0, tru, *_row_min_max(tru))
         # a flat curve redrawn over the same span to within a pixel would paint the same pixels
         px_s = (hi - lo) / max(1.0, float(self._master.getViewBox().width()))
         pads = self._pads(px_s)
         bounds: dict[tuple[str, str], list[float]] = {}
         for sig in SIGNALS:
-            if sig.name in self.hidden:
+            if not self.is_drawn(sig.name):
                 continue
-            rows, tt, data, d_lo, d_hi = ((self._tel_rows, t, tel, tel_lo, tel_hi) if sig.stream == "telemetry"
-                                          else (self._ref_rows, tr, ref, ref_lo, ref_hi))
+            rows, tt, data, d_lo, d_hi = streams[sig.stream]
             for axis in AXES:
                 row = rows[f"{sig.quantity}.{axis}"]
                 y, y_lo, y_hi = data[row], d_lo[row], d_hi[row]
@@ -470,13 +539,14 @@ class PlotPanel(QWidget):
         for axis in AXES:
             vals = []
             for sig in SIGNALS:
-                if sig.name in self.hidden:
+                if not self.is_drawn(sig.name):
                     continue
                 ts, v = snap.channel(f"{sig.quantity}.{axis}")
                 if ts.size == 0:
                     continue
                 i = int(np.clip(np.searchsorted(ts, t_s), 0, ts.size - 1))
-                vals.append(f"{sig.label.split()[0]} {v[i] * sig.scale:.1f}")
+                name = sig.label if sig.stream == "truth" else sig.label.split()[0]
+                vals.append(f"{name} {v[i] * sig.scale:.1f}")
             parts.append(f"{axis.lower()}: " + " ".join(vals))
         return " | ".join(parts)
 
@@ -512,7 +582,9 @@ class PlotPanel(QWidget):
 
     # -- settings ------------------------------------------------------------------------------
     def save_state(self) -> dict:
-        return {"window_s": self.window_s, "autoscale": self.autoscale, "hidden": sorted(self.hidden)}
+        """Window, autoscale and the hidden signals; truth traces are not kept (they start hidden)."""
+        hidden = sorted(name for name in self.hidden if name not in TRUTH_SIGNALS)
+        return {"window_s": self.window_s, "autoscale": self.autoscale, "hidden": hidden}
 
     def restore_state(self, state: dict) -> None:
         if "window_s" in state:
@@ -520,5 +592,5 @@ class PlotPanel(QWidget):
         if "autoscale" in state:
             self.set_autoscale(bool(state["autoscale"]))
         for name in state.get("hidden", []):
-            if name in self.signal_actions:
+            if name in self.signal_actions and name not in TRUTH_SIGNALS:
                 self.set_signal_visible(name, False)

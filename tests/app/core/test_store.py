@@ -8,12 +8,14 @@ import pytest
 from app.core.telemetry_store import (
     REFERENCE_CHANNELS,
     TELEMETRY_CHANNELS,
+    TRUTH_CHANNELS,
+    TRUTH_FRESH_S,
     RingBuffer,
     TelemetryStore,
     minmax_decimate,
     write_csv,
 )
-from protocol.types import ReferenceSample, TelemetrySample
+from protocol.types import ReferenceSample, TelemetrySample, TruthSample
 
 
 def test_ring_keeps_the_newest_rows_in_order_after_wrapping():
@@ -156,3 +158,164 @@ def test_no_output_segment_spans_more_than_a_few_bins(n):
     ring.extend(t, np.sin(t)[None, :])
     td, _ = ring.decimated(None, None, 400)
     assert np.diff(td).max() <= 2.5 * (t[-1] - t[0]) / 400
+
+
+# -- the simulator's truth stream ---------------------------------------------------------------
+
+def _telemetry(tick, theta=(0.0, 0.0, 0.0)):
+    return TelemetrySample(tick, theta, (0, 0, 0), (0, 0, 0), theta, (0, 0, 0))
+
+
+def _truth(tick, k=1.0):
+    return TruthSample(tick, (0.1 * k, 0.2 * k, 0.3 * k), (1.0 * k, 2.0 * k, 3.0 * k),
+                       (0.4 * k, 0.5 * k, 0.6 * k), (0.01 * k, 0.02 * k, 0.03 * k))
+
+
+def test_truth_samples_are_kept_by_name_beside_the_telemetry():
+    store = TelemetryStore(capacity=100)
+    assert len(TRUTH_CHANNELS) == 12
+    for tick in (7, 8):
+        store.on_client_event("telemetry", _telemetry(tick))
+        store.on_client_event("truth", _truth(tick, k=tick))
+    snap = store.snapshot()
+    assert snap.t_truth_s.tolist() == pytest.approx([0.07, 0.08])
+    assert snap.channel("true_theta_rad.ROLL")[1].tolist() == pytest.approx([1.4, 1.6])
+    assert snap.channel("true_omega_rad_s.PITCH")[1].tolist() == pytest.approx([21.0, 24.0])
+    assert snap.channel("true_attitude_rad.YAW")[1].tolist() == pytest.approx([2.8, 3.2])   # the camera's
+    assert snap.channel("true_base_attitude_rad.PITCH")[1].tolist() == pytest.approx([0.21, 0.24])
+    assert snap.channel("attitude_rad.YAW")[1].tolist() == [0.0, 0.0]  # the estimate stays the estimate
+    assert store.has_truth()
+    t, v = store.decimated_truth(0.0, 1.0, 100)
+    assert t.tolist() == pytest.approx([0.07, 0.08])
+    assert v[TRUTH_CHANNELS.index("true_omega_rad_s.YAW")].tolist() == [7, 8]
+    store.clear()
+    assert len(store.truth) == 0 and not store.has_truth()
+
+
+def test_no_truth_without_truth_samples_and_stale_truth_does_not_count():
+    store = TelemetryStore(capacity=1000)
+    for tick in range(1, 50):  # a real device: telemetry only
+        store.on_client_event("telemetry", _telemetry(tick))
+    snap = store.snapshot()
+    assert snap.truth.shape == (12, 0) and snap.t_truth_s.size == 0 and not store.has_truth()
+    store.on_client_event("truth", _truth(49))
+    assert store.has_truth()
+    # the link stops sending truth ($SIM,TRUTH,0, or a hardware link after sim): it goes stale
+    stale_tick = 49 + round(TRUTH_FRESH_S * 100) + 1
+    for tick in range(50, stale_tick + 1):
+        store.on_client_event("telemetry", _telemetry(tick))
+    assert not store.has_truth()
+
+
+def test_snapshot_between_cuts_every_stream():
+    store = TelemetryStore(capacity=100)
+    for tick in range(1, 11):
+        store.append_telemetry(_telemetry(tick))
+        store.append_reference(ReferenceSample(tick, (0, 0, 0), (0, 0, 0)))
+        store.append_truth(_truth(tick))
+    part = store.snapshot().between(0.03, 0.06)
+    assert part.t_s.tolist() == part.t_ref_s.tolist() == part.t_truth_s.tolist() == pytest.approx([0.03, 0.04, 0.05])
+    assert part.truth.shape == (12, 3)
+
+
+def test_csv_gets_truth_columns_only_when_there_is_truth(tmp_path):
+    store = TelemetryStore(capacity=100)
+    for tick in range(1, 4):
+        store.append_telemetry(_telemetry(tick))
+    store.append_truth(_truth(3))
+    write_csv(tmp_path / "t.csv", store.snapshot())
+    rows = list(csv.reader((tmp_path / "t.csv").open()))
+    col = rows[0].index("true_attitude_pitch_rad")
+    assert "true_base_attitude_yaw_rad" in rows[0] and "true_omega_roll_rad_s" in rows[0]
+    assert [r[col] for r in rows[1:]] == ["", "", "0.6"]
+    store.truth.clear()
+    write_csv(tmp_path / "n.csv", store.snapshot())
+    header = next(csv.reader((tmp_path / "n.csv").open()))
+    assert not [h for h in header if h.startswith("true_")]
+
+
+def _sim_session(truth: bool):
+    """A Session on the lock-step simulator and the truth samples its client delivered."""
+    from app.core.links import open_client
+    from app.core.session import Session
+
+    received = []
+
+    def opener():
+        client = open_client("sim", seed=4, record=False)
+        if not truth:
+            client.sim_truth(False)  # what `kardan sim --no-truth` and a real device do
+        client.add_listener(lambda event, payload: received.append(payload) if event == "truth" else None)
+        return client
+
+    session = Session("sim", opener=opener, telemetry_hz=100)
+    session.connect()
+    assert session.wait_idle(30.0)
+    session.set_mode("JPOS")
+    session.set_setpoint("JPOS", (0.0, 0.0, 0.4))  # a pitch step: the true attitude moves
+    session.call("run", lambda c: c.wait_ticks(150))
+    assert session.wait_idle(30.0)
+    return session, received
+
+
+def test_session_on_sim_stores_exactly_the_truth_it_received():
+    session, received = _sim_session(truth=True)
+    try:
+        snap = session.store.snapshot()
+        assert len(received) > 100 and session.store.has_truth()
+        assert snap.t_truth_s.tolist() == pytest.approx([s.tick * 0.01 for s in received])
+        want = np.array([[*s.theta_rad, *s.omega_rad_s, *s.camera_attitude_rad, *s.base_attitude_rad]
+                         for s in received]).T
+        assert np.array_equal(snap.truth, want)
+        pitch = snap.channel("true_attitude_rad.PITCH")[1]
+        assert pitch.max() - pitch.min() > 0.3  # it followed the step
+        # the truth is the plant's, not a copy of the estimate
+        t_est, est = snap.channel("attitude_rad.PITCH")
+        common = np.isin(t_est, snap.t_truth_s)
+        assert common.sum() > 100 and not np.array_equal(est[common], pitch[np.isin(snap.t_truth_s, t_est)])
+    finally:
+        session.close()
+
+
+def test_session_on_a_link_without_truth_has_none():
+    session, received = _sim_session(truth=False)
+    try:
+        assert received == [] and len(session.store.telemetry) > 100
+        assert len(session.store.truth) == 0 and not session.store.has_truth()
+    finally:
+        session.close()
+
+
+def test_replay_of_a_sim_recording_brings_its_truth_back(tmp_path):
+    from app.core import recording as rec
+    from app.core import replay as rp
+    from app.core.links import open_client
+
+    client = open_client("sim", seed=5, record=False)
+    recorder = rec.start_recording(client, link="sim", log_dir=tmp_path)
+    try:
+        client.set_telemetry_rate(100)
+        client.set_mode("JPOS")
+        client.set_setpoint("JPOS", (0.0, 0.0, 0.3))
+        client.wait_ticks(150)
+    finally:
+        recorder.close()
+        client.close()
+    recorded = rec.decode_telemetry(rec.open_session(recorder.path)).columns
+    store = TelemetryStore(capacity=1000)
+    replay = rp.open_replay_client(recorder.path, speed=None, paused=True)
+    replay.add_listener(store.on_client_event)
+    try:
+        replay.play()
+        assert replay.transport.wait_drained(30)
+    finally:
+        replay.close()
+    snap = store.snapshot()
+    assert store.has_truth() and snap.t_truth_s.size == recorded["tick"].size > 100
+    assert snap.t_truth_s * 100 == pytest.approx(recorded["tick"])  # recorded from tick 0
+    # the live decoder multiplies by the LSB, the batch one divides: the same values to 1 ulp
+    for channel, column in (("true_attitude_rad.PITCH", "true_att_pitch_rad"),
+                            ("true_omega_rad_s.YAW", "true_omega_yaw_rad_s"),
+                            ("true_base_attitude_rad.ROLL", "true_base_att_roll_rad")):
+        assert snap.channel(channel)[1] == pytest.approx(recorded[column], rel=1e-12, abs=1e-15)
+    assert np.ptp(snap.channel("true_attitude_rad.PITCH")[1]) > 0.2

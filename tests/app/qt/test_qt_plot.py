@@ -8,8 +8,8 @@ import pytest
 from PySide6.QtCore import Qt
 
 from app.core.telemetry_store import TelemetryStore
-from app.qt.plot_panel import N_BINS, PlotPanel
-from protocol.types import ReferenceSample, TelemetrySample
+from app.qt.plot_panel import N_BINS, SIGNALS, TRUTH_SIGNALS, PlotPanel
+from protocol.types import ReferenceSample, TelemetrySample, TruthSample
 
 pytestmark = pytest.mark.gui
 
@@ -257,3 +257,181 @@ def test_pose_view_skips_a_still_pose_and_slows_down_until_it_moves(qtbot):
     sample(14, (0.6, 0.0, 0.0))
     view.refresh()
     assert view.draws == draws + 1  # minimised: not drawn
+
+
+# -- the simulator's truth traces ---------------------------------------------------------------
+
+def true_pitch_rad(tick):
+    return 0.3 + 0.05 * np.sin(0.02 * tick)
+
+
+def fill_truth(store, n, start=1):
+    """Telemetry as ``fill`` plus a truth sample per tick whose camera pitch differs from the estimate."""
+    fill(store, n, start)
+    for tick in range(start, start + n):
+        store.append_truth(TruthSample(tick, (0.01, 0.02, 0.03), (0.1, 0.2, 0.3),
+                                       (-0.4, 0.25, true_pitch_rad(tick)), (0.0, 0.0, 0.05)))
+
+
+def truth_curves(p):
+    return [curve for (name, _axis), curve in p.curves.items() if name in TRUTH_SIGNALS]
+
+
+def legend_texts(p, column="angle"):
+    return [label.text for _, label in p._legends[column].items]
+
+
+def test_truth_traces_exist_but_are_hidden_by_default(panel):
+    store, p = panel
+    assert set(TRUTH_SIGNALS) == {"true_theta", "true_attitude", "true_base", "true_omega"}
+    assert {s.column for s in SIGNALS if s.stream == "truth"} == {"angle", "rate"}
+    fill_truth(store, 500)
+    p.redraw()
+    assert p.truth_available  # offered: the link sends truth ...
+    for name in TRUTH_SIGNALS:  # ... but off until the user turns it on
+        assert p.signal_actions[name].isEnabled() and not p.signal_actions[name].isChecked()
+    assert not any(c.isVisible() for c in truth_curves(p))
+    assert all(c.getData()[0] is None or len(c.getData()[0]) == 0 for c in truth_curves(p))
+    assert "α true" not in legend_texts(p) and "α estimate" in legend_texts(p)
+    assert p.curves[("theta", "YAW")].isVisible()
+
+
+def test_truth_trace_toggled_on_draws_the_truth_samples(panel):
+    store, p = panel
+    fill_truth(store, 200)  # 2 s: few enough samples to be drawn undecimated
+    p.set_window_s(5)
+    p.redraw()
+    p.signal_actions["true_attitude"].trigger()  # the user ticks "α true" in Signals
+    assert "true_attitude" not in p.hidden
+    p.redraw()
+    curve = p.curves[("true_attitude", "PITCH")]
+    assert curve.isVisible() and "α true" in legend_texts(p)
+    x, y = curve.getData()
+    assert x[-1] == pytest.approx(0.0) and x[0] == pytest.approx(-1.99)  # every sample of the window
+    ticks = np.arange(1, 201)
+    assert y == pytest.approx(np.degrees(true_pitch_rad(ticks)))
+    _, est = p.curves[("attitude", "PITCH")].getData()
+    assert np.abs(est - y).min() > 10.0  # the truth, not the estimate (-0.2 rad)
+    _, yaw = p.curves[("true_attitude", "YAW")].getData()
+    assert np.allclose(yaw, math.degrees(-0.4))
+    assert not p.curves[("true_theta", "YAW")].isVisible()  # the others stay off
+    # Y autoscale takes the truth in: 0.25..0.35 rad lies far above the estimate's -0.2 rad
+    lo, hi = p.plots[("PITCH", "angle")].getViewBox().viewRange()[1]
+    assert lo < math.degrees(-0.2) and hi > math.degrees(0.35)
+    p.set_paused(True)
+    p.cursors[0].setValue(-1.0)
+    assert f"α true {math.degrees(true_pitch_rad(100)):.1f}" in p.readout.text()
+    p.set_paused(False)
+    p.signal_actions["true_attitude"].trigger()
+    assert not curve.isVisible() and "α true" not in legend_texts(p)
+
+
+def test_truth_rate_trace_in_the_rate_column(panel):
+    store, p = panel
+    fill_truth(store, 300)
+    p.set_signal_visible("true_omega", True)
+    p.redraw()
+    _, y = p.curves[("true_omega", "ROLL")].getData()
+    assert np.allclose(y, math.degrees(0.2)) and "ω true" in legend_texts(p, "rate")
+
+
+def test_no_truth_no_truth_traces(panel):
+    store, p = panel
+    fill(store, 500)  # a real device: no truth
+    p.redraw()
+    assert not p.truth_available
+    for name in TRUTH_SIGNALS:
+        action = p.signal_actions[name]
+        assert not action.isEnabled() and "only the simulated gimbal" in action.toolTip()
+    p.signal_actions["true_attitude"].trigger()  # disabled: nothing happens
+    assert "true_attitude" in p.hidden
+    p.set_signal_visible("true_attitude", True)  # asked for by code: wanted, but nothing to draw
+    p.redraw()
+    assert not any(c.isVisible() for c in truth_curves(p)) and "α true" not in legend_texts(p)
+
+
+def test_truth_traces_go_when_the_truth_stops(panel):
+    store, p = panel
+    fill_truth(store, 300)
+    p.set_signal_visible("true_attitude", True)
+    p.redraw()
+    assert p.curves[("true_attitude", "ROLL")].isVisible()
+    fill(store, 300, start=301)  # e.g. a hardware link after sim: telemetry goes on, truth does not
+    p.redraw()
+    assert not p.truth_available and not p.signal_actions["true_attitude"].isEnabled()
+    assert not p.curves[("true_attitude", "ROLL")].isVisible() and "α true" not in legend_texts(p)
+    fill_truth(store, 100, start=601)  # back on sim: the wanted trace comes back
+    p.redraw()
+    assert p.curves[("true_attitude", "ROLL")].isVisible()
+    _, y = p.curves[("true_attitude", "ROLL")].getData()
+    assert np.allclose(y, math.degrees(0.25))
+
+
+def test_hidden_truth_is_never_read(panel, monkeypatch):
+    store, p = panel
+    fill_truth(store, 500)
+    reads = []
+    real = store.decimated_truth
+    monkeypatch.setattr(store, "decimated_truth", lambda *a: reads.append(a) or real(*a))
+    p.redraw()
+    fill_truth(store, 2, start=501)
+    p.redraw()
+    assert p.frames == 2 and reads == []  # hidden: it costs a frame nothing
+    p.set_signal_visible("true_theta", True)
+    p.redraw()
+    assert len(reads) == 1
+
+
+def test_truth_is_not_kept_in_the_settings(panel):
+    store, p = panel
+    fill_truth(store, 100)
+    p.redraw()
+    p.set_signal_visible("true_attitude", True)
+    p.set_signal_visible("gyro", False)
+    state = p.save_state()
+    assert state["hidden"] == ["gyro"]
+    other = PlotPanel(TelemetryStore(100), redraw_ms=0)
+    other.restore_state({"hidden": ["gyro", "true_attitude"]})
+    assert "true_attitude" in other.hidden and not other.signal_actions["true_attitude"].isChecked()
+    other.restore_state(state)
+    assert set(TRUTH_SIGNALS) <= other.hidden  # a new window starts with truth off
+    other.deleteLater()
+
+
+def test_truth_of_the_sim_link_in_the_window_plots(qtbot):
+    """End to end: the lock-step simulator behind a Session, its truth events drawn when asked."""
+    from app.core.links import open_client
+    from app.core.session import Session
+
+    received = []
+
+    def opener():
+        client = open_client("sim", seed=6, record=False)
+        client.add_listener(lambda event, payload: received.append(payload) if event == "truth" else None)
+        return client
+
+    session = Session("sim", opener=opener, telemetry_hz=100)
+    try:
+        session.connect()
+        assert session.wait_idle(30.0)
+        session.set_mode("JPOS")
+        session.set_setpoint("JPOS", (0.0, 0.0, 0.5))  # a pitch step
+        session.call("run", lambda c: c.wait_ticks(200))
+        assert session.wait_idle(30.0)
+        p = PlotPanel(session.store, redraw_ms=0)
+        qtbot.addWidget(p)
+        p.resize(1200, 700)
+        p.set_window_s(5)
+        p.redraw()
+        assert p.truth_available and not p.curves[("true_attitude", "PITCH")].isVisible()
+        p.signal_actions["true_attitude"].trigger()
+        p.redraw()
+        x, y = p.curves[("true_attitude", "PITCH")].getData()
+        newest = received[-1].tick
+        want = [s for s in received if s.tick > newest - 500]  # the 5 s window, every sample (not decimated)
+        assert len(y) == len(want) > 150
+        assert y == pytest.approx([math.degrees(s.camera_attitude_rad[2]) for s in want])
+        assert x == pytest.approx([(s.tick - newest) * 0.01 for s in want])
+        assert y.max() - y.min() > 20.0  # the camera really pitched
+    finally:
+        session.close()
