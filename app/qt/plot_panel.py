@@ -84,10 +84,10 @@ SIGNALS: tuple[PlotSignal, ...] = (
     PlotSignal("omega", "ω joint", "rate", "telemetry", "omega_rad_s", DEG, "#33cc66"),
     PlotSignal("gyro", "gyro", "rate", "telemetry", "gyro_rad_s", DEG, "#dd55dd"),
     PlotSignal("motor", "motor", "motor", "telemetry", "motor_permille", 1.0, "#f0d040"),
-    PlotSignal("true_theta", "θ true", "angle", "truth", "true_theta_rad", DEG, "#a8e0ff"),
+    PlotSignal("true_theta", "θ true", "angle", "truth", "true_theta_rad", DEG, "#7fffd4"),
     PlotSignal("true_attitude", "α true", "angle", "truth", "true_attitude_rad", DEG, "#ff3355"),
     PlotSignal("true_base", "base true", "angle", "truth", "true_base_attitude_rad", DEG, "#b48cff"),
-    PlotSignal("true_omega", "ω true", "rate", "truth", "true_omega_rad_s", DEG, "#b8ff70"),
+    PlotSignal("true_omega", "ω true", "rate", "truth", "true_omega_rad_s", DEG, "#00e5ff"),
 )
 #: the simulator's truth traces: hidden until the user shows them, offered only while truth arrives
 TRUTH_SIGNALS: tuple[str, ...] = tuple(sig.name for sig in SIGNALS if sig.stream == "truth")
