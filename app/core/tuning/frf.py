@@ -78,7 +78,8 @@ class LoopResponse:
 def estimate_loop(r, y, *, fs_hz: float, n_period: int, lines: np.ndarray,
                   min_coherence: float = MIN_COHERENCE) -> LoopResponse:
     """``L = S_ry / S_re`` at the excited ``lines`` from whole periods of ``r`` and ``y`` (periodic
-    apart from a constant: remove a known ramp from both first)."""
+    apart from a constant: remove a known ramp from both first; or periods of separate legs
+    put end to end, each a segment of the average)."""
     from scipy.signal import coherence, csd
 
     r = np.asarray(r, float)
