@@ -312,7 +312,9 @@ class TestEngine:
         self.progress = progress
         self.telemetry_rate_hz = telemetry_rate_hz
         self.token = token if token is not None else getattr(client, "token", None)
-        self.collector = _Collector()
+        # a link may bring its own collector (the direct link: no sample objects per tick)
+        make_collector = getattr(client, "series_collector", None)
+        self.collector = make_collector() if make_collector is not None else _Collector()
         self._prepared = False
         self._done_ticks = 0
         self._total_ticks = 1

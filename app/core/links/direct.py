@@ -17,6 +17,15 @@ typed command is encoded, framed and handed to the firmware's typed handlers
 reply is decoded with ``protocol.uart.messages.decode_reply``.  NAKs raise
 ``CommandRejected`` as on every client.
 
+The batch path (``kardan robust``, ``TestEngine`` on this link) does not build a sample
+object per tick either: ``DirectClient.series_collector()`` gives a
+:class:`DirectCollector`, which ``TestEngine`` attaches instead of its listener; while one
+is attached the device appends each telemetry tick's raw values to a list of tuples, and
+the collector rounds a span of them to the wire's LSBs in one vectorised pass when a test
+asks for its :class:`~app.core.experiments.Series` (the same floats as the per-sample path,
+checked by ``tests/app/core/test_robust.py``).  Typed samples are still built and handed to
+listeners while any other listener is attached.
+
 No thread, no wall clock: everything runs in the caller's thread.  Nothing is recorded
 (traits: not recordable, no UART budget).
 """
@@ -24,7 +33,10 @@ No thread, no wall clock: everything runs in the caller's thread.  Nothing is re
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from collections.abc import Sequence
+
+import numpy as np
 
 from plant.device import SimulatedGimbal
 from protocol.client import GimbalClient
@@ -60,19 +72,126 @@ def _duties(values) -> tuple[float, ...]:
     return tuple([float(v if -s <= (v := round(x)) <= s else (s if v > 0 else -s)) for x in values])
 
 
+# -- the raw log of the batch path: one tuple per telemetry tick --------------------------------
+#: columns of a telemetry row: tick, then the angles (joint, attitude, joint reference), the
+#: rates (joint, gyro, joint rate reference), the three motor duties
+_ROW_ANGLES = slice(1, 10)
+_ROW_RATES = slice(10, 19)
+_ROW_DUTIES = slice(19, 22)
+#: a truth row: tick, angles (joint, camera, base), joint rates
+_TRUTH_ANGLES = slice(1, 10)
+_TRUTH_RATES = slice(10, 13)
+
+
+def _wire_angles(x: np.ndarray) -> np.ndarray:
+    """Angles as the wire carries them: wrapped to [-pi, pi), rounded to the LSB (vectorised
+    form of the per-sample rounding below: the same IEEE operations, +0.0 for a zero count)."""
+    return (np.rint((np.remainder(x + _PI, _TAU) - _PI) * _PER_ANGLE) + 0.0) * ANGLE_LSB_RAD
+
+
+def _wire_rates(x: np.ndarray) -> np.ndarray:
+    """Rates as the wire carries them: rounded to the LSB, saturated."""
+    return (np.clip(np.rint(x * _PER_RATE), -RATE_SAT_LSB, RATE_SAT_LSB) + 0.0) * RATE_LSB_RAD_S
+
+
+def _wire_duties(x: np.ndarray) -> np.ndarray:
+    """Motor duties as the wire carries them: whole permille, saturated."""
+    return np.clip(np.rint(x), -DUTY_SAT_PERMILLE, DUTY_SAT_PERMILLE) + 0.0
+
+
+class DirectCollector:
+    """The ``TestEngine`` collector of the direct link (``DirectClient.series_collector()``).
+
+    Attached with ``client.add_listener(collector)`` (as ``TestEngine`` does with its own
+    collector): from then on the device logs every telemetry tick's raw values, and
+    :meth:`series` turns the logged span into a ``Series`` equal to the one the per-sample
+    collector builds from the typed samples of the same ticks.
+    """
+
+    def __init__(self, device: DirectGimbal) -> None:
+        self.device = device
+        self._start = 0
+        self._truth_start = 0
+        self.attached = False
+
+    def __call__(self, event: str, payload) -> None:  # a listener by shape; fed through the device's log
+        return None
+
+    def _attach(self) -> None:
+        if not self.attached:
+            d = self.device
+            self._start, self._truth_start = len(d.telemetry_log), len(d.truth_log)
+            self.attached = True
+            d.collectors += 1
+
+    def _detach(self) -> None:
+        if self.attached:
+            self.attached = False
+            self.device.collectors -= 1
+
+    def series(self, tick_from: int | None = None):
+        """Telemetry logged since attaching, from ``tick_from`` on (see ``_Collector.series``)."""
+        from app.core.experiments import Series
+
+        d = self.device
+        rows, truth_rows = d.telemetry_log, d.truth_log
+        lo, tlo = self._start, self._truth_start
+        if tick_from is not None:
+            lo = bisect_left(rows, tick_from, lo=lo, key=_tick)
+            tlo = bisect_left(truth_rows, tick_from, lo=tlo, key=_tick)
+        raw = np.array(rows[lo:], float).reshape(-1, 22)
+        ticks = raw[:, 0].astype(np.int64)
+        a = _wire_angles(raw[:, _ROW_ANGLES])
+        r = _wire_rates(raw[:, _ROW_RATES])
+        duty = _wire_duties(raw[:, _ROW_DUTIES])
+        truth = None
+        if tlo < len(truth_rows):
+            traw = np.array(truth_rows[tlo:], float).reshape(-1, 13)
+            tt = np.column_stack([_wire_angles(traw[:, _TRUTH_ANGLES]), _wire_rates(traw[:, _TRUTH_RATES])])
+            # the sample order: joint angles, joint rates, camera, base; NaN on ticks without truth
+            tt = tt[:, [0, 1, 2, 9, 10, 11, 3, 4, 5, 6, 7, 8]]
+            truth = np.full((ticks.size, 12), math.nan)
+            pos = np.searchsorted(ticks, traw[:, 0].astype(np.int64))
+            ok = (pos < ticks.size) & (ticks[np.minimum(pos, ticks.size - 1)] == traw[:, 0])
+            truth[pos[ok]] = tt[ok]
+        return Series(ticks, a[:, 0:3], r[:, 0:3], r[:, 3:6], a[:, 3:6], a[:, 6:9], r[:, 6:9], duty, truth)
+
+    def latest(self) -> TelemetrySample | None:
+        """The newest telemetry sample logged since attaching."""
+        rows = self.device.telemetry_log
+        if len(rows) <= self._start:
+            return None
+        raw = np.array(rows[-1], float)
+        a = _wire_angles(raw[_ROW_ANGLES]).tolist()
+        r = _wire_rates(raw[_ROW_RATES]).tolist()
+        duty = _wire_duties(raw[_ROW_DUTIES]).tolist()
+        return TelemetrySample(rows[-1][0], tuple(a[0:3]), tuple(r[0:3]), tuple(r[3:6]), tuple(a[3:6]), tuple(duty))
+
+
+def _tick(row) -> int:
+    return row[0]
+
+
 class DirectGimbal(SimulatedGimbal):
     """A ``SimulatedGimbal`` whose tick hands typed telemetry to ``sink`` instead of UART bytes.
 
     ``sink(event, sample)`` gets ``("telemetry", TelemetrySample)``, ``("reference",
     ReferenceSample)``, ``("truth", TruthSample)`` (while ``truth_enabled``, as on ``sim``) and
-    ``("status", StatusSample)``.  ``submit(frame)`` queues one
-    command frame for the next tick; its reply frames are collected in ``replies``.
+    ``("status", StatusSample)``; the first three only while ``emit_samples`` is set (some
+    listener wants them).  While ``collectors`` > 0 each telemetry tick is also appended raw
+    to ``telemetry_log`` (and ``truth_log``) for :class:`DirectCollector`.
+    ``submit(frame)`` queues one command frame for the next tick; its reply frames are
+    collected in ``replies``.
     """
 
     def __init__(self, params=None, *, sink=None, **kw) -> None:
         super().__init__(params, **kw)
         self.sink = sink or (lambda event, sample: None)
         self.replies: list[bytes] = []
+        self.emit_samples = True
+        self.collectors = 0
+        self.telemetry_log: list[tuple] = []
+        self.truth_log: list[tuple] = []
 
     def submit(self, frame) -> None:
         (self._stops if frame.type == "STOP" else self._inbox).append(frame)
@@ -83,16 +202,21 @@ class DirectGimbal(SimulatedGimbal):
     def advance_ticks(self, n: int = 1) -> int:
         fw, uart, sim, sink = self.firmware, self.uart, self.sim, self.sink
         steps = self.steps_per_tick
+        emit, log = self.emit_samples, self.collectors > 0
+        enc, imu = fw.enc, fw.imu
         for _ in range(n):
-            sim.step(steps)
-            if self._stops:
+            if self._stops or self._inbox:
+                sim.step(steps)
                 while self._stops:
                     reply = uart.handle(self._stops.popleft())
                     if reply is not None:
                         self.replies.append(reply)
-            if self._inbox:
-                self._answer_commands()
-            duty = fw.tick(sim.read_sensors())
+                if self._inbox:
+                    self._answer_commands()
+                reading = sim.read_sensors()
+            else:  # no command this tick: physics and the sensor read in one call
+                reading = sim.step_and_read(steps)
+            duty = fw.tick(reading)
             sim.set_duty_permille(duty)
             self.ticks += 1
             if uart.outbox:
@@ -101,7 +225,23 @@ class DirectGimbal(SimulatedGimbal):
             tick = fw.tick_count
             hz = fw.trate_hz
             if hz and not tick % (TICK_HZ // hz):
-                self._telemetry(tick)
+                if log:
+                    e0, e1, e2 = enc
+                    if fw.fixed_point:
+                        self.telemetry_log.append((
+                            tick, e0.theta_rad, e1.theta_rad, e2.theta_rad, *imu.alpha_rad, *fw.theta_ref_rad,
+                            e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s, *imu.rate_rad_s, *fw.omega_ref_rad_s,
+                            *fw.motor_permille))
+                    else:
+                        self.telemetry_log.append((
+                            tick, e0.theta, e1.theta, e2.theta, *imu.alpha_rad, *fw.theta_ref_rad,
+                            e0.omega, e1.omega, e2.omega, *imu.rate_rad_s, *fw.omega_ref_rad_s, *fw.motor_permille))
+                    if self.truth_enabled:
+                        camera, base = sim.true_attitudes_rad()
+                        self.truth_log.append((tick, *sim.theta_rad.tolist(), *camera, *base,
+                                               *sim.omega_rad_s.tolist()))
+                if emit:
+                    self._telemetry(tick)
             if tick % TICK_HZ == 0:
                 sink("status", StatusSample(tick, fw.mode, fw.motors_on,
                                             round(fw.vbat_mv / 1000.0 / VOLTAGE_LSB_V) * VOLTAGE_LSB_V,
@@ -152,6 +292,25 @@ class DirectClient(GimbalClient):
         self._open = True
         self._decoder = FrameDecoder()
         self.last_status: StatusSample | None = None
+        self.device.emit_samples = False  # no listener yet
+
+    def series_collector(self) -> DirectCollector:
+        """A collector for ``TestEngine`` that reads the device's raw log (no sample objects)."""
+        return DirectCollector(self.device)
+
+    def add_listener(self, listener) -> None:
+        if isinstance(listener, DirectCollector) and listener.device is self.device:
+            listener._attach()
+            return
+        super().add_listener(listener)
+        self.device.emit_samples = True
+
+    def remove_listener(self, listener) -> None:
+        if isinstance(listener, DirectCollector) and listener.device is self.device:
+            listener._detach()
+            return
+        super().remove_listener(listener)
+        self.device.emit_samples = bool(self._listeners)
 
     def _emit_sample(self, event: str, sample) -> None:
         self._last_tick = sample.tick

@@ -26,6 +26,9 @@ from app.core.testkinds import TestSpec
 
 #: each Dask task should hold about this much compute
 TASK_TARGET_S = 0.2
+#: Dask settings of the LocalCluster's workers (also what to give hand-started workers, as
+#: ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``)
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 #: device seconds per wall second assumed before anything is measured (one worker, direct link)
 ASSUMED_RATE = 100.0
 
@@ -60,8 +63,13 @@ def run_case(specs: list[TestSpec], base_params, job: CaseJob, *, seed: int = 0)
         if job.gains is not None:
             apply_and_confirm(client, job.gains)
         engine = TestEngine(client)
+        results = []
         try:
-            results = engine.run_all(setup.specs)
+            for spec in setup.specs:
+                # $TRUTH only for the kinds whose analysis reads it (the others' metrics do not
+                # depend on it, and it is a fifth of a tick's cost)
+                client.device.truth_enabled = spec.test_kind.uses_truth
+                results.extend(engine.run_all([spec]))
         finally:
             engine.close()
         sim_s = client.device.t_s
@@ -159,9 +167,14 @@ class SweepRunner:
             import os
 
             # dashboard on any free port: no clash with another cluster on this machine
+            import dask
+
             n = self.workers or os.cpu_count() or 1
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                        dashboard_address=":0", silence_logs=logging.CRITICAL)
+            # no statistical profiler in the workers: it samples the case's deep Python stack
+            # every 10 ms for a dashboard nobody looks at here
+            with dask.config.set(WORKER_CONFIG):
+                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                            dashboard_address=":0", silence_logs=logging.CRITICAL)
             self.client = Client(self.cluster)
         return self
 
@@ -170,6 +183,14 @@ class SweepRunner:
             self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+    def warm_up(self) -> None:
+        """Load the simulator's compiled kernels and the test kinds on every worker at once
+        (a worker's first case otherwise pays it: about a second)."""
+        if self.client is None:
+            warm_worker()
+        else:
+            self.client.run(warm_worker)
 
     @property
     def n_workers(self) -> int:
@@ -219,6 +240,17 @@ class SweepRunner:
         rows.sort(key=lambda r: (order.get(r["gain_set"], 0), r["case"]))
         return SweepOutcome(rows, len(jobs), cancelled, time.perf_counter() - t0, self.n_workers, size,
                             [r for r in rows if r.get("error")])
+
+
+def warm_worker() -> None:
+    """A few ticks of a direct-link gimbal and the test kinds imported (see ``SweepRunner.warm_up``)."""
+    import app.core.experiments  # noqa: F401  (the test kinds, numpy analysis)
+    from app.core.links.direct import DirectClient
+
+    client = DirectClient()
+    client.ping()
+    client.wait_ticks(2)
+    client.close()
 
 
 def sweep_jobs(gain_sets: list[tuple[str, dict | None]], cases: list[dict[str, float]]) -> list[CaseJob]:

@@ -217,6 +217,9 @@ class TestKind:
     overlays: bool = False
     #: the replay window's "measure a span" choices: ``(label, loop)``
     span_modes: tuple[tuple[str, str], ...] = ()
+    #: whether the analysis reads the simulator's truth (``Series.truth``); a batch run
+    #: (``kardan robust``) sends ``$TRUTH`` only during the tests of such kinds
+    uses_truth: bool = False
 
     def validate(self, spec: TestSpec) -> None:
         """Raise :class:`TestDefinitionError` (one line, the key named) for a spec this kind cannot run."""

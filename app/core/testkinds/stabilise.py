@@ -170,6 +170,7 @@ class StabiliseKind(TestKind):
     summary_keys = ("base_amplitude_deg", "residual_peak_deg", "attenuation_db", "phase_deg",
                     "true_base_amplitude_deg", "true_residual_peak_deg", "true_attenuation_db")
     overlays = True
+    uses_truth = True  # true_* metrics (analyse_stabilise)
     span_modes = (("stabilise (base sine)", "pos"),)
     param_keys = {"theta_ema": THETA_EMA_WEIGHT}
 

@@ -42,6 +42,7 @@ def combine_sweep(spec: TestSpec, parts: list[TestResult]) -> TestResult:
 
 class SweepKind(TestKind):
     name = "sweep"
+    uses_truth = True  # true_* metrics (analyse_stabilise)
     summary = "stabilise over a list of frequencies: table and Bode plot"
     required = (("amplitude_deg", "amplitude_rad"), ("freqs_hz",))
     summary_keys = ("min_attenuation_db", "max_residual_peak_deg", "true_min_attenuation_db")

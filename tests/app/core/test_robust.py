@@ -195,3 +195,67 @@ def test_the_factory_gain_file_holds_the_firmwares_factory_set():
     assert factory == factory_gains()
     assert factory[GainKey("VEL", "PITCH", "P")] == Gain(*FACTORY_VEL["pitch_pos"], 0.0)
     assert factory != seed_hardware_gains()
+
+
+@pytest.mark.parametrize("fixed_point", [False, True])
+def test_the_direct_links_raw_log_gives_the_series_of_its_typed_samples(fixed_point):
+    # the batch collector (raw log, rounded in one vectorised pass) against the per-sample
+    # collector fed with the typed samples of the same ticks: the same floats, bit for bit
+    import numpy as np
+
+    from app.core.experiments import _Collector
+    from app.core.links.direct import DirectClient, DirectCollector
+
+    client = DirectClient(load_params(), seed=2, fixed_point=fixed_point)
+    fast, slow = client.series_collector(), _Collector()
+    assert isinstance(fast, DirectCollector)
+    client.add_listener(fast)
+    client.add_listener(slow)
+    client.set_telemetry_rate(100)
+    client.set_setpoint("JPOS", (0.4, -0.3, 0.9))
+    client.wait_ticks(60)
+    client.sim_base("PITCH", 0.2, 3.0)
+    client.wait_ticks(40)
+    client.device.truth_enabled = False  # ticks without truth: NaN rows in both
+    client.wait_ticks(10)
+    client.device.truth_enabled = True
+    client.wait_ticks(10)
+    for tick_from in (None, 37, client.last_tick - 15):
+        a, b = fast.series(tick_from), slow.series(tick_from)
+        assert len(a) == len(b) > 10
+        for name in ("tick", "theta", "omega", "gyro", "att", "theta_ref", "omega_ref", "motor", "truth"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.shape == y.shape and x.dtype == y.dtype, name
+            assert np.array_equal(x, y, equal_nan=True), name
+            assert np.array_equal(np.signbit(x), np.signbit(y)), name  # no -0.0 where the wire gives 0
+    assert np.isnan(a.truth).any() and np.isfinite(a.truth).any()
+    whole = fast.series()
+    assert np.ptp(whole.theta[:, 2]) > 0.3 and np.ptp(whole.gyro[:, 2]) > 0.3
+    assert fast.latest() == slow.latest()
+    # detached: the device stops logging; with no listener it builds no samples either
+    client.remove_listener(fast)
+    client.remove_listener(slow)
+    n = len(client.device.telemetry_log)
+    client.wait_ticks(5)
+    assert len(client.device.telemetry_log) == n and not client.device.emit_samples
+    client.close()
+
+
+def test_the_vectorised_wire_rounding_is_the_per_sample_rounding():
+    import numpy as np
+
+    from app.core.links import direct
+
+    rng = np.random.default_rng(1)
+    pi = math.pi
+    x = np.concatenate([rng.uniform(-12, 12, 4000), rng.uniform(-1e-4, 1e-4, 400),
+                        [0.0, -0.0, pi, -pi, 3 * pi, -3 * pi, np.nextafter(pi, 0), np.nextafter(-pi, 0),
+                         direct.ANGLE_LSB_RAD / 2, -direct.ANGLE_LSB_RAD / 2, 1e3, -1e3]])
+    angles = [round(((v + pi) % (2 * pi) - pi) * direct._PER_ANGLE) * direct.ANGLE_LSB_RAD for v in x.tolist()]
+    sat = direct.RATE_SAT_LSB
+    rates = [(v if -sat <= (v := round(r * direct._PER_RATE)) <= sat else (sat if v > 0 else -sat))
+             * direct.RATE_LSB_RAD_S for r in x.tolist()]
+    for got, want in ((direct._wire_angles(x), angles), (direct._wire_rates(x), rates)):
+        want = np.array(want, float)
+        assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
+    assert direct._wire_angles(np.array([pi]))[0] == pytest.approx(-pi, abs=direct.ANGLE_LSB_RAD)
