@@ -62,6 +62,10 @@ class LockstepTransport(Transport, Protocol):
         ...
 
 
+#: pyserial port modules whose ``in_waiting`` is 1 when anything waits, not a byte count
+_READINESS_ONLY_MODULES = frozenset({"serial.urlhandler.protocol_socket"})
+
+
 class SerialTransport:
     """A :class:`Transport` over a pyserial port object (from ``serial_for_url``).
 
@@ -69,14 +73,24 @@ class SerialTransport:
     one writer).  Errors of a vanished port (pty closed, cable pulled, socket reset)
     become :class:`LinkLost`; a write that cannot finish within ``write_timeout_s``
     becomes :class:`LinkError`.
+
+    ``read`` returns everything that has arrived (up to ``max_bytes``) in one call, waiting
+    only for the first byte.  On a serial device or pty ``in_waiting`` counts the bytes
+    waiting; pyserial's ``socket://`` port only says whether one is there
+    (``in_waiting_counts=False``, found from the port's type when None), so there the rest
+    is read with a zero timeout after the first byte instead of byte by byte.
     """
 
-    def __init__(self, port, name: str, *, write_timeout_s: float = 2.0) -> None:
+    def __init__(self, port, name: str, *, write_timeout_s: float = 2.0,
+                 in_waiting_counts: bool | None = None) -> None:
         self._port = port
         self.name = name
         self._closed = False
         self._timeout_s: float | None = None
         self._write_lock = threading.Lock()
+        if in_waiting_counts is None:
+            in_waiting_counts = type(port).__module__ not in _READINESS_ONLY_MODULES
+        self._in_waiting_counts = in_waiting_counts
         try:
             port.write_timeout = write_timeout_s
         except Exception:  # not every URL handler has it; writes then block as pyserial does
@@ -113,6 +127,8 @@ class SerialTransport:
             raise LinkLost(f"link {self.name} is closed")
         port = self._port
         try:
+            if not self._in_waiting_counts:
+                return self._read_socket(max_bytes, timeout_s)
             if timeout_s != self._timeout_s:  # reconfiguring a real UART is a syscall: only on change
                 port.timeout = timeout_s
                 self._timeout_s = timeout_s
@@ -129,6 +145,17 @@ class SerialTransport:
             if self._closed:
                 return b""
             raise self._lost("read", exc) from None
+
+    def _read_socket(self, max_bytes: int, timeout_s: float) -> bytes:
+        """The first byte within ``timeout_s``, then what else is there (zero timeout: one recv)."""
+        port = self._port
+        port.timeout = timeout_s  # free on a socket: pyserial ignores port settings there
+        data = port.read(1)
+        if data and max_bytes > 1:
+            port.timeout = 0
+            data += port.read(max_bytes - 1)
+        self._timeout_s = None
+        return data
 
     def close(self) -> None:
         if self._closed:

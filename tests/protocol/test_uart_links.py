@@ -138,3 +138,57 @@ def test_client_over_a_real_pty():
         client.close()
         os.close(master)
         os.close(slave)
+
+
+class CountingPort:
+    """A pyserial-like port holding ``data``; counts ``read`` calls.  ``counts=False`` behaves as
+    pyserial's ``socket://`` port: ``in_waiting`` is 1 whenever anything waits."""
+
+    def __init__(self, data: bytes, *, counts: bool) -> None:
+        self.data, self.counts, self.reads, self.timeout = bytearray(data), counts, 0, None
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self.data) if self.counts else int(bool(self.data))
+
+    def read(self, n: int = 1) -> bytes:
+        self.reads += 1
+        out = bytes(self.data[:n])
+        del self.data[:n]
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("counts", [True, False])
+def test_serial_read_returns_whole_available_chunk_in_two_port_reads_at_most(counts):
+    from protocol.links import SerialTransport
+
+    payload = m.encode_telemetry_t(7, (0.1, 0.2, 0.3), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0)) * 4
+    port = CountingPort(payload, counts=counts)
+    t = SerialTransport(port, "fake", in_waiting_counts=counts)
+    assert t.read(4096, 0.05) == payload and port.reads <= 2  # not one byte per call
+    port.data += payload
+    assert t.read(100, 0.05) == payload[:100] and t.read(4096, 0.05) == payload[100:]
+    assert t.read(4096, 0.05) == b""
+
+
+def test_socket_url_reads_what_arrived_in_one_call():
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    t = open_serial_transport(f"socket://127.0.0.1:{server.getsockname()[1]}", 921600)
+    conn, _ = server.accept()
+    try:
+        payload = b"".join(m.encode_telemetry_r(k, (0.1, 0, 0), (0, 0, 0)) for k in range(10))
+        conn.sendall(payload)  # one loopback segment: all of it is there once the first byte is
+        assert t.read(4096, 2.0) == payload  # pyserial's in_waiting (0 or 1) gave one byte a call
+        assert t.read(4096, 0.01) == b""
+        conn.sendall(b"$PONG,1,x*00\r\n")
+        assert t.read(4, 2.0) == b"$PON"  # max_bytes holds; the rest waits for the next call
+        assert t.read(4096, 2.0) == b"G,1,x*00\r\n"
+    finally:
+        t.close()
+        conn.close()
+        server.close()
