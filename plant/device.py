@@ -150,6 +150,8 @@ class SimulatedGimbal:
         #: control ticks run since power-up (not wrapped)
         self.ticks = 0
         self.bytes_sent = 0
+        #: called after ``uart_write`` queued a command (the pacing thread's ``poke``)
+        self.input_hook: Callable[[], None] | None = None
 
     # -- configuration --------------------------------------------------------------------
     @property
@@ -204,6 +206,8 @@ class SimulatedGimbal:
                 else:
                     self.rx_overflow += 1
             self.firmware.rx_bad = self.decoder.dropped_total + self.rx_overflow
+        if self.input_hook is not None and (inbox or stops):
+            self.input_hook()
 
     def uart_read(self, max_bytes: int | None = None) -> bytes:
         """Bytes the UART has transmitted so far and nobody has read yet."""

@@ -4,6 +4,15 @@ The device itself has no clock; this runner converts elapsed monotonic time into
 ticks.  When the CPU cannot keep up (speed too high) it runs flat out and, once more than
 ``MAX_LAG_TICKS`` behind, forgets the missed time instead of spiralling; ``lagged_ticks``
 counts what was skipped.
+
+Wake-ups: at rest the thread wakes about every ``WAKE_S`` (20 ms: two ticks at 1x) and runs
+the ticks that fell due since, one after the other; each wake-up of a Python thread costs
+several times the work of a tick (cold caches on a busy machine), and the host sees its
+telemetry in 20 ms bursts, as through a USB-serial adapter.  While the device holds an
+unanswered command (``device.awaiting_reply()``, if it has one) it runs every tick on time,
+and :meth:`RealtimeRunner.poke` (the device's ``input_hook``) wakes it at once when a
+command arrives: replies are as prompt as with one wake-up per tick.  The ticks themselves,
+and so every physics result, are the same either way.
 """
 
 from __future__ import annotations
@@ -18,6 +27,8 @@ from protocol.types import TICK_S
 MAX_LAG_TICKS = 25
 #: ticks run in one go while catching up, so other threads get the device lock
 BATCH_TICKS = 5
+#: at rest, wake up about this often (and run the ticks due since)
+WAKE_S = 0.02
 
 
 def _check_speed(speed: float) -> None:
@@ -49,7 +60,11 @@ class RealtimeRunner:
         self._stop = threading.Event()
         self._paused = threading.Event()
         self._rebase = threading.Event()
+        self._wake = threading.Event()
         self._thread: threading.Thread | None = None
+        self._awaiting_reply = getattr(device, "awaiting_reply", None)
+        if hasattr(device, "input_hook"):
+            device.input_hook = self.poke
 
     @property
     def speed(self) -> float:
@@ -71,6 +86,11 @@ class RealtimeRunner:
     def resume(self) -> None:
         self._paused.clear()
         self._rebase.set()
+        self._wake.set()
+
+    def poke(self) -> None:
+        """Input arrived: look at once whether a tick is due (instead of at the next batch)."""
+        self._wake.set()
 
     @property
     def running(self) -> bool:
@@ -84,8 +104,19 @@ class RealtimeRunner:
 
     def stop(self, timeout_s: float = 2.0) -> None:
         self._stop.set()
+        self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout_s)
+
+    def _wake_ticks(self) -> int:
+        """Ticks to let fall due before waking up: ``WAKE_S`` worth, one while a reply is owed."""
+        if self._awaiting_reply is not None and self._awaiting_reply():
+            return 1
+        return max(1, min(BATCH_TICKS, int(WAKE_S * self._speed / TICK_S + 1e-9)))
+
+    def _sleep(self, wait_s: float) -> None:
+        self._wake.wait(max(0.0, min(wait_s, 0.05)))
+        self._wake.clear()
 
     def _run(self) -> None:
         t0 = time.monotonic()
@@ -94,19 +125,19 @@ class RealtimeRunner:
             if self._rebase.is_set() or self._paused.is_set():
                 self._rebase.clear()
                 if self._paused.is_set():
-                    self._stop.wait(0.02)
+                    self._sleep(0.02)
                 t0 = time.monotonic()
                 done = 0
                 continue
-            target = int((time.monotonic() - t0) * self._speed / TICK_S)
-            behind = target - done
-            if behind <= 0:
-                wait_s = (done + 1) * TICK_S / self._speed - (time.monotonic() - t0)
-                self._stop.wait(max(0.0, min(wait_s, 0.05)))
+            elapsed_s = time.monotonic() - t0
+            behind = int(elapsed_s * self._speed / TICK_S) - done
+            need = self._wake_ticks()
+            if behind < need:
+                self._sleep((done + need) * TICK_S / self._speed - elapsed_s)
                 continue
             if behind > MAX_LAG_TICKS:
                 self.lagged_ticks += behind - BATCH_TICKS
-                done = target - BATCH_TICKS
+                done += behind - BATCH_TICKS
                 behind = BATCH_TICKS
             n = min(behind, BATCH_TICKS)
             try:

@@ -25,6 +25,14 @@ Ticks
     (:func:`protocol.uart.codec.unwrap_u32`) and emits samples whose ``tick`` is the
     unwrapped value.  ``last_tick`` is the newest tick of any ``$T``/``$R``/``$S``.
 
+Coalescing (transports paced by the wall clock)
+    While no command waits for its reply, the reader pauses ``coalesce_s`` (20 ms) after
+    each chunk it handled, so that one wake-up takes the sentences of about two telemetry
+    ticks instead of one: the cost of a wake-up, not of the decoding, dominates at rest.
+    Sending a command ends the pause at once, and no pause is taken while a reply is owed,
+    so replies come as fast as before; telemetry reaches the listeners up to 20 ms later.
+    A full chunk (``READ_CHUNK_BYTES``) is followed by the next read at once.
+
 Lock-step handshake (``wait_ticks`` on an in-process simulator)
     If the transport is a :class:`protocol.links.LockstepTransport`, ``wait_ticks(n)`` calls
     its ``advance_ticks(n)`` (the device runs n ticks synchronously and queues its output for
@@ -71,6 +79,8 @@ log = logging.getLogger(__name__)
 
 CAL_TIMEOUT_S = 2.0
 READ_CHUNK_BYTES = 4096
+#: the reader's pause after a chunk while no reply is owed (module docstring, "Coalescing")
+COALESCE_S = 0.02
 
 
 class _Pending:
@@ -103,6 +113,9 @@ class UartClient(GimbalClient):
     lockstep_read_timeout_s
         The same on a lock-step transport (:class:`protocol.links.LockstepTransport`), kept
         short so that the reader sees a ``close()`` at once there too.
+    coalesce_s
+        The reader's pause after a chunk while no reply is owed (see "Coalescing" above);
+        0 reads again at once.  Never on a lock-step transport.
     name
         For messages and the reader thread's name (default: the transport's ``name``).
     """
@@ -117,6 +130,7 @@ class UartClient(GimbalClient):
         retries: int = 3,
         read_timeout_s: float = 0.05,
         lockstep_read_timeout_s: float = 0.002,
+        coalesce_s: float = COALESCE_S,
         name: str | None = None,
     ) -> None:
         super().__init__()
@@ -126,6 +140,8 @@ class UartClient(GimbalClient):
         self.retries = retries
         self._lockstep = isinstance(transport, LockstepTransport)
         self._read_timeout_s = lockstep_read_timeout_s if self._lockstep else read_timeout_s
+        self._coalesce_s = 0.0 if self._lockstep else max(0.0, float(coalesce_s))
+        self._rx_wake = threading.Event()  # ends the reader's coalescing pause (a command, close)
         self._decoder = FrameDecoder(on_drop=self._on_drop)
         # One command in flight, plus STOP, which never waits behind another command.
         self._slot_locks = {"cmd": threading.Lock(), "stop": threading.Lock()}
@@ -162,6 +178,7 @@ class UartClient(GimbalClient):
             self._closing = True
             self._connected = False
             self._fail_pending(LinkLost(f"link {self.name} closed"))
+        self._rx_wake.set()
         try:
             self.transport.close()
         finally:
@@ -220,11 +237,20 @@ class UartClient(GimbalClient):
                 with self._state:
                     self._rx_done_bytes += len(data)
                     self._state.notify_all()
+                if self._coalesce_s and data and len(data) < READ_CHUNK_BYTES:
+                    self._coalesce()
         except (LinkError, OSError) as exc:
             self._link_lost(str(exc) or type(exc).__name__)
         except Exception as exc:  # pragma: no cover - a bug; still tell the app the link is dead
             log.exception("UART reader crashed")
             self._link_lost(f"reader crashed: {exc}")
+
+    def _coalesce(self) -> None:
+        """Pause ``coalesce_s`` unless a reply is owed; a command sent meanwhile ends the pause."""
+        self._rx_wake.clear()  # before looking: a command sent from now on sets it again
+        pending = self._pending
+        if pending["cmd"] is None and pending["stop"] is None and not self._tx_events and not self._closing:
+            self._rx_wake.wait(self._coalesce_s)
 
     def _link_lost(self, reason: str) -> None:
         with self._state:
@@ -322,6 +348,7 @@ class UartClient(GimbalClient):
             pending = _Pending(command.TYPE, match, on_ack)
             with self._state:
                 self._pending[slot] = pending
+            self._rx_wake.set()  # the reader reads again now: no coalescing while a reply is owed
             try:
                 for attempt in range(retries + 1):
                     if attempt:

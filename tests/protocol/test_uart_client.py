@@ -392,3 +392,33 @@ def test_wait_ticks_lockstep_delivers_every_sample_before_returning():
         assert client.ping().firmware_id == "ls"
     finally:
         client.close()
+
+
+def test_reader_coalesces_at_rest_and_a_command_ends_the_pause():
+    host, dev = pipe_pair()
+    device = FakeDevice(dev)
+    client = UartClient(host, timeout_s=1.0, coalesce_s=30.0)  # a pause no test run outlasts
+    ticks = []
+    client.add_listener(lambda e, p: ticks.append(p.tick) if e == "telemetry" else None)
+    try:
+        device.send(telemetry(1))
+        assert wait_until(lambda: ticks == [1])
+        device.send(telemetry(2))
+        time.sleep(0.2)  # the reader without a pause takes it within a millisecond or two
+        assert ticks == [1] and host.pending_bytes() > 0  # waiting for the next wake-up
+        assert client.ping().firmware_id == "fake-1"  # a command ends the pause at once...
+        assert ticks == [1, 2]  # ...and what came before its reply is handled first
+    finally:
+        device.stop_flag = True
+        client.close()  # ends a pause too
+    assert not client._reader.is_alive()
+
+
+def test_lockstep_reader_never_coalesces():
+    transport = LockstepPipeTransport()
+    client = UartClient(transport, coalesce_s=30.0)
+    try:
+        for k in range(5):  # each wait needs the reader to read again right after the last chunk
+            assert client.wait_ticks(1, timeout_s=5.0) == k + 1
+    finally:
+        client.close()
