@@ -51,13 +51,29 @@ def register(sub) -> None:
 
 
 def _inputs(args):
-    from app.core.experiments import TestDefinitionError, load_test_file
     from app.core.gains import load_gain_set
+
+    specs, varies, cases, base = _plant_cases(args, args.file)
+    gain_sets = []
+    for path in args.gains:
+        try:
+            gain_sets.append((Path(path).stem, load_gain_set(path)))
+        except (ValueError, OSError) as exc:
+            raise CliError(f"--gains {path}: {exc}") from None
+    if len({n for n, _ in gain_sets}) != len(gain_sets):
+        raise CliError("--gains: two sets with the same file name")
+    return specs, varies, cases, base, gain_sets or [("factory", None)]
+
+
+def _plant_cases(args, test_file):
+    """The test file's specs, the ``--vary`` ranges, the cases (grid or ``--samples`` Latin
+    hypercube), the base params; ``--workers`` checked."""
+    from app.core.experiments import TestDefinitionError, load_test_file
     from app.core.robust.variations import grid_cases, lhs_cases, parse_vary
     from plant.params import load_params
 
     try:
-        _meta, specs = load_test_file(args.file)
+        _meta, specs = load_test_file(test_file)
     except TestDefinitionError as exc:
         raise CliError(str(exc)) from None
     try:
@@ -80,15 +96,7 @@ def _inputs(args):
         base = load_params(args.params)
     except (ValueError, OSError) as exc:
         raise CliError(f"--params: {exc}") from None
-    gain_sets = []
-    for path in args.gains:
-        try:
-            gain_sets.append((Path(path).stem, load_gain_set(path)))
-        except (ValueError, OSError) as exc:
-            raise CliError(f"--gains {path}: {exc}") from None
-    if len({n for n, _ in gain_sets}) != len(gain_sets):
-        raise CliError("--gains: two sets with the same file name")
-    return specs, varies, cases, base, gain_sets or [("factory", None)]
+    return specs, varies, cases, base
 
 
 class _Progress:
@@ -114,19 +122,28 @@ class _Progress:
             print(line, file=sys.stderr, flush=True)
 
 
+def _open_runner(args):
+    from app.core.robust.engine import SweepRunner
+
+    return SweepRunner(workers=args.workers, scheduler=args.scheduler)
+
+
+def _cluster_error(args, exc: OSError) -> CliError:
+    return CliError(f"--scheduler {args.scheduler}: {exc}" if args.scheduler else str(exc))
+
+
 def _cmd_robust(args) -> int:
-    from app.core.robust.engine import SweepRunner, sweep_jobs
+    from app.core.robust.engine import sweep_jobs
     from app.core.robust.report import write_all
 
     specs, varies, cases, base, gain_sets = _inputs(args)
     out = Path(args.out or f"robust-{Path(args.file).stem}")
     jobs = sweep_jobs(gain_sets, cases)
     try:
-        runner = SweepRunner(workers=args.workers, scheduler=args.scheduler)
-        with runner:
+        with _open_runner(args) as runner:
             outcome = runner.run(specs, base, jobs, args.seed, progress=_Progress())
     except OSError as exc:
-        raise CliError(f"--scheduler {args.scheduler}: {exc}" if args.scheduler else str(exc)) from None
+        raise _cluster_error(args, exc) from None
     varied = [v.name for v in varies]
     summary = write_all(outcome.rows, specs, varied, out, cancelled=outcome.cancelled, total=outcome.total)
     summary.update(workers=outcome.workers, batch=outcome.batch, wall_s=round(outcome.wall_s, 3),
@@ -161,3 +178,90 @@ def _print_summary(s: dict) -> None:
 
 def _num(v) -> str:
     return "nan" if v is None else f"{v:.4g}"
+
+
+# -- kardan tune --robust (the flags hooked into app/cli/tune_cmd.py) ---------------------------
+def add_tune_robust_arguments(p) -> None:
+    """``kardan tune``'s robust-tuning flags (app.core.tuning.robust_tune)."""
+    g = p.add_argument_group("robust tuning (--robust: the gains with the best worst case over varied plants)")
+    g.add_argument("--robust", action="store_true",
+                   help="tune the nominal plant, then scale its loop gains per axis to the best worst case over "
+                        "the --vary cases (simulated, lock-step)")
+    g.add_argument("--vary", action="append", default=[], metavar="NAME=LO:HI:N",
+                   help="with --robust: a quantity to vary (repeatable; names as in kardan robust)")
+    g.add_argument("--samples", type=int, default=None, metavar="N",
+                   help="with --robust: N Latin hypercube cases instead of the grid (seeded by --seed)")
+    w = g.add_mutually_exclusive_group()
+    w.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="with --robust: local Dask workers (default one per core; 0: no Dask)")
+    w.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="with --robust: a Dask scheduler")
+    g.add_argument("--tests", default=None, metavar="FILE",
+                   help="with --robust: the test file of every case (default assets/tests/seed.toml)")
+    g.add_argument("--out", default=None, metavar="SET.toml", help="with --robust: write the proposed gain set")
+
+
+def cmd_tune_robust(args) -> int:
+    """``kardan tune --robust``: exit 0 when the proposed set settles every position step
+    without a limit cycle in every case, 1 when not, 2 bad input, 130 interrupted."""
+    from app.core.tuning.autotune import SEED_TESTS
+    from app.core.tuning.robust_tune import robust_tune
+
+    if not args.vary:
+        raise CliError("--robust needs at least one --vary NAME=LO:HI:N")
+    if args.apply or args.save:
+        raise CliError("--robust proposes a set for the varied plants: write it with --out and apply it with "
+                       "kardan gains apply (not --apply/--save)")
+    if args.link not in ("sim", "direct"):
+        raise CliError("--robust evaluates simulated plants: --link must be sim or direct")
+    specs, varies, cases, base = _plant_cases(args, args.tests or SEED_TESTS)
+    axes = tuple(dict.fromkeys(args.axis or ("yaw", "roll", "pitch")))
+    try:
+        with _open_runner(args) as runner:
+            out = robust_tune(cases, specs=specs, base_params=base, seed=args.seed, axes=axes,
+                              objective=args.objective, params_path=args.params, runner=runner,
+                              progress=lambda text: print(text, file=sys.stderr, flush=True))
+    except OSError as exc:
+        raise _cluster_error(args, exc) from None
+    except (RuntimeError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    if args.out:
+        from app.core.gains import save_gain_set
+
+        try:
+            save_gain_set(args.out, out.proposed, {"name": Path(args.out).stem,
+                                                   "source": f"kardan tune --robust over {len(cases)} cases"})
+        except OSError as exc:
+            raise CliError(f"--out {args.out}: {exc.strerror or exc}") from None
+    doc = out.as_json()
+    if args.json:
+        print(json.dumps(doc, allow_nan=False))
+    else:
+        _print_tune(doc, out)
+    return 0 if out.scores["proposed"].violations == 0 else 1
+
+
+def _print_tune(doc: dict, out) -> None:
+    print(f"robust tune over {doc['cases']} cases (varied: {', '.join(doc['varied'])}), axes {' '.join(doc['axes'])}: "
+          f"{doc['candidates']} candidate sets, {doc['workers'] or 'no'} Dask workers, {doc['wall_s']:.1f} s")
+    print(f"  {'set':<9} {'violations':>10} {'cost':>8} {'pass':>6}  worst case per metric")
+    for name in ("present", "nominal", "proposed"):
+        w = doc[name]["worst"]
+        rate = "-" if w["pass_rate"] is None else f"{100 * w['pass_rate']:.0f} %"
+        cells = "  ".join(f"{m.rsplit('.', 1)[0]}={_num(v['value'])}" for m, v in w["worst"].items()
+                          if m.endswith("residual_peak_deg"))
+        print(f"  {name:<9} {w['violations']:>10} {_num(w['cost']):>8} {rate:>6}  {cells}")
+    scales = "  ".join(f"{a} vel x{s['vel']:g} pos x{s['pos']:g}" for a, s in doc["proposed"]["scales"].items())
+    print(f"proposed = nominal scaled: {scales}" + ("" if out.improved else " (no candidate beat the nominal set)"))
+    for key in sorted(out.proposed):
+        a, b = out.nominal[key], out.proposed[key]
+        if a != b:
+            print(f"  {key!s:<14} nominal K={a.K:<9.4g} Ti={a.Ti_s:<7.4g}  proposed K={b.K:<9.4g} Ti={b.Ti_s:<7.4g}")
+
+
+def robust_flags_alone(args) -> None:
+    """Refuse the robust-only flags of ``kardan tune`` without ``--robust``."""
+    given = [f for f, v in (("--vary", args.vary), ("--samples", args.samples), ("--workers", args.workers),
+                            ("--scheduler", args.scheduler), ("--tests", args.tests), ("--out", args.out))
+             if v not in (None, [])]
+    if given:
+        raise CliError(f"{', '.join(given)}: only with --robust")

@@ -33,10 +33,18 @@ def register(sub) -> None:
     p.add_argument("--params", default=None, help="params file with the motor and gear constants "
                                                   "(default assets/gimbal.toml)")
     p.add_argument("--log-dir", default=None, help="folder of the verification session files")
+    from app.cli.robust_cmd import add_tune_robust_arguments
+
+    add_tune_robust_arguments(p)  # --robust --vary ... (issue 12, app/core/tuning/robust_tune.py)
     p.set_defaults(func=_cmd_tune)
 
 
 def _cmd_tune(args) -> int:
+    from app.cli.robust_cmd import cmd_tune_robust, robust_flags_alone
+
+    if args.robust:
+        return cmd_tune_robust(args)
+    robust_flags_alone(args)
     from app.core.links import open_client
     from app.core.tuning.autotune import residual_summary, run_tune
     from plant.params import load_params
