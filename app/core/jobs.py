@@ -153,6 +153,7 @@ class Job:
         self._t0 = time.monotonic()
         self._done = threading.Event()
         self._progress_listeners: list[Callable[[Job], None]] = []
+        self._hold: Callable[[], None] | None = None  # the lane's safe hold, sent once
 
     @property
     def reason(self) -> str | None:
@@ -165,6 +166,14 @@ class Job:
     def cancel(self, reason: str = "cancelled") -> bool:
         """Ask the job to end (within one control tick); True if this call cancelled it."""
         return self.token.cancel(reason)
+
+    def hold_if_cancelled(self) -> None:
+        """After a Cancel (not STOP): hold the joints where they are, once.  The lane does it
+        when the job function returns; a job with more to do after its motion (a test run
+        writing its files) calls it as soon as the motion has ended."""
+        hold, self._hold = self._hold, None
+        if hold is not None and self.token.cancelled and self.reason != STOP_REASON:
+            hold()
 
     def wait(self, timeout_s: float | None = None) -> bool:
         """Block until the job has ended; False on timeout."""
@@ -256,6 +265,7 @@ class JobLane:
         client = self.client
         client.add_listener(self._listen)
         guarded = GuardedClient(client, job.token)
+        job._hold = lambda: self._hold(client)
         job.start_tick = client.last_tick
         job._mark("job_start", self._recorders(job), tick=job.start_tick)
         self._emit("job_started", job)
@@ -273,8 +283,9 @@ class JobLane:
                 job.error = str(exc) or type(exc).__name__
         finally:
             client.remove_listener(self._listen)
-        if job.state == "cancelled" and job.reason != STOP_REASON:
-            self._hold(client)
+        if job.state == "cancelled":
+            job.hold_if_cancelled()
+        job._hold = None
         job.end_tick = client.last_tick
         job._mark("job_end", self._recorders(job), status=job.state, reason=job.reason, error=job.error,
                   tick=job.end_tick)

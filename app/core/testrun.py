@@ -66,6 +66,8 @@ def run_tests(client, specs: list[TestSpec], *, link: str, recorder=None, log_di
                         token=token)
     try:
         results = engine.run_all(specs)
+        if job is not None:
+            job.hold_if_cancelled()  # at once: writing the finished tests' PNGs below takes seconds
     finally:
         engine.close()
     session = Path(recorder.path)

@@ -139,3 +139,34 @@ def test_cancel_token_first_reason_wins():
     assert token.cancel("a") and not token.cancel("b") and token.reason == "a"
     with pytest.raises(JobCancelled, match="a"):
         token.check()
+
+
+def test_cancel_holds_before_the_finished_tests_are_written_out(session, tmp_path, monkeypatch):
+    """A cancel after some tests have finished holds the joints at once, not after their PNGs
+    (on a real-time gimbal writing them takes seconds, while a JVEL step would run on until
+    its setpoint expires)."""
+    import app.core.testrun as testrun
+
+    device = _device(session)
+    seen = {}
+    real_write = testrun.write_outputs
+
+    def write_outputs(*args, **kwargs):
+        seen["mode_when_writing"] = device.firmware.mode
+        return real_write(*args, **kwargs)
+
+    monkeypatch.setattr(testrun, "write_outputs", write_outputs)
+    specs = [TestSpec("step", axis="roll", loop="pos", amplitude_rad=0.2, duration_s=0.5, pre_s=0.3, name="done first"),
+             TestSpec("step", axis="yaw", loop="vel", amplitude_rad=0.8, duration_s=1.5, pre_s=0.3, name="cancelled")]
+
+    def hook(j):
+        if "tick" not in seen and j.label == "cancelled" and device.firmware.mode == "JVEL":
+            seen["tick"] = device.ticks
+            j.cancel()
+
+    job = start_test_run(session, specs, link="sim", log_dir=tmp_path / "runs", plots=False, on_progress=hook)
+    assert job.wait(60)
+    assert "tick" in seen and job.state == "cancelled"
+    assert [r.cancelled for r in job.result.results] == [None, "cancelled"]
+    assert seen["mode_when_writing"] == "JPOS"  # held before the outputs, not still in the test's JVEL
+    assert device.firmware.mode == "JPOS" and device.firmware.motors_on
