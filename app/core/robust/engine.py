@@ -103,11 +103,15 @@ def run_batch(spec_dicts: list[dict], base_params, jobs: list[CaseJob], seed: in
         try:
             rows.append(run_case(specs, base_params, job, seed=seed))
         except Exception as exc:  # reported with the case's parameters; the sweep goes on
-            row = _head(job)
-            row.update(passed=False, error=f"{type(exc).__name__}: {exc}",
-                       traceback="".join(traceback.format_exception(exc))[-2000:])
-            rows.append(row)
+            rows.append(_failed(job, exc))
     return rows
+
+
+def _failed(job: CaseJob, exc: BaseException) -> dict[str, Any]:
+    row = _head(job)
+    row.update(passed=False, error=f"{type(exc).__name__}: {exc}",
+               traceback="".join(traceback.format_exception(exc))[-2000:])
+    return row
 
 
 def evaluate(gains: dict | None, cases: list[dict[str, float]], *, specs: list[TestSpec], base_params,
@@ -225,14 +229,21 @@ class SweepRunner:
                 from dask.distributed import as_completed
 
                 c = self.client
-                specs_f = c.scatter(spec_dicts, broadcast=True)
-                params_f = c.scatter(base_params, broadcast=True)
-                futures = [c.submit(run_batch, specs_f, params_f, b, seed, pure=False) for b in batches]
+                # unique keys (hash=False): a run right after another would otherwise scatter the
+                # same key while the previous run's release of it is still on its way ("lost
+                # dependencies")
+                specs_f = c.scatter(spec_dicts, broadcast=True, hash=False)
+                params_f = c.scatter(base_params, broadcast=True, hash=False)
+                futures = {c.submit(run_batch, specs_f, params_f, b, seed, pure=False): b for b in batches}
                 try:
-                    for fut in as_completed(futures):
-                        take(fut.result())
+                    for fut in as_completed(list(futures)):
+                        try:
+                            batch_rows = fut.result()
+                        except Exception as exc:  # the task itself failed (a worker lost ...): its cases
+                            batch_rows = [_failed(job, exc) for job in futures[fut]]
+                        take(batch_rows)
                 except BaseException:
-                    c.cancel(futures)
+                    c.cancel(list(futures))
                     raise
         except KeyboardInterrupt:
             cancelled = "interrupted (Ctrl-C)"

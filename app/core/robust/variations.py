@@ -157,7 +157,8 @@ class Vary:
 
     def values(self) -> list[float]:
         vals = [self.lo] if self.n == 1 else np.linspace(self.lo, self.hi, self.n).tolist()
-        return [round(v) if VARIABLES[self.name].integer else float(v) for v in vals]
+        # 12 significant digits: the decimal levels meant (0.3, not linspace's 0.30000000000000004)
+        return [round(v) if VARIABLES[self.name].integer else float(f"{v:.12g}") for v in vals]
 
 
 _VARY_RE = re.compile(r"^\s*([a-z_0-9]+)\s*=\s*([^:]+):([^:]+)(?::(\d+))?\s*$")

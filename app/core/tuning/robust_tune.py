@@ -13,11 +13,12 @@ set of simulated plants is best.
 3. **Score** of a set over the cases (:func:`score_rows`, from the rows of
    :func:`app.core.robust.evaluate`, the sweep engine): constraints first, ``violations``
    = cases x position steps that do not settle in the 2 % band or end in a limit cycle,
-   plus cases that raised; then ``cost`` = the largest *limit utilisation* over the cases
+   plus cases that raised; then ``failed_cases``, the cases in which some test fails a
+   limit of the test file; then ``cost`` = the largest *limit utilisation* over the cases
    of the robustness metrics: every stabilisation residual (``residual_peak_deg``) and
    every step overshoot (``overshoot_pct``, the sensitivity-peak proxy of the loop), each
    divided by its limit in the test file (:data:`DEFAULT_LIMITS` where the file gives
-   none).  Lower is better, ``(violations, cost)`` compared in that order.
+   none).  Lower is better, ``(violations, failed_cases, cost)`` compared in that order.
 4. The proposal is the best set of all those evaluated (the nominal set is one of them, so
    the proposal's worst case is never worse than the nominal set's on the same cases); its
    numbers in the outcome are the rows of that evaluation, which equal an independent
@@ -46,6 +47,8 @@ class Score:
 
     violations: int
     cost: float
+    #: cases (without an error) in which some test of the file fails one of its limits
+    failed_cases: int = 0
     not_settled: int = 0
     limit_cycles: int = 0
     errors: int = 0
@@ -54,11 +57,12 @@ class Score:
     worst: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
-    def key(self) -> tuple[int, float]:
-        return (self.violations, self.cost)
+    def key(self) -> tuple[int, int, float]:
+        return (self.violations, self.failed_cases, self.cost)
 
     def as_json(self) -> dict[str, Any]:
-        return {"violations": self.violations, "cost": _num(self.cost), "not_settled": self.not_settled,
+        return {"violations": self.violations, "failed_cases": self.failed_cases, "cost": _num(self.cost),
+                "not_settled": self.not_settled,
                 "limit_cycles": self.limit_cycles, "errors": self.errors, "pass_rate": self.pass_rate,
                 "worst": self.worst}
 
@@ -76,7 +80,7 @@ def _limit(spec, metric: str) -> float:
 def score_rows(rows: list[dict[str, Any]], specs, varied: list[str], *, axis: str | None = None) -> Score:
     """The score of one gain set's rows (one per case); ``axis`` restricts it to that axis's tests."""
     specs = [s for s in specs if axis is None or s.axis == axis]
-    violations = not_settled = cycles = errors = 0
+    violations = not_settled = cycles = errors = failed = 0
     cost = 0.0
     worst: dict[str, dict[str, Any]] = {}
     for row in rows:
@@ -84,6 +88,7 @@ def score_rows(rows: list[dict[str, Any]], specs, varied: list[str], *, axis: st
             errors += 1
             continue
         params = {k: row[k] for k in varied if k in row}
+        failed += any(not row.get(f"{s.name}.passed", True) for s in specs)
         for s in specs:
             if s.kind == "step" and s.loop == "pos":
                 settled = row.get(f"{s.name}.settling_time_s")
@@ -107,7 +112,7 @@ def score_rows(rows: list[dict[str, Any]], specs, varied: list[str], *, axis: st
         w["ratio"] = _num(w["ratio"])
     ok = [r for r in rows if not r.get("error")]
     rate = sum(bool(r.get("passed")) for r in rows) / len(rows) if rows else None
-    return Score(violations, cost if ok else math.inf, not_settled, cycles, errors, rate, worst)
+    return Score(violations, cost if ok else math.inf, failed, not_settled, cycles, errors, rate, worst)
 
 
 def scaled_set(nominal: dict[GainKey, Gain], scales: dict[str, tuple[float, float]]) -> dict[GainKey, Gain]:
@@ -147,6 +152,11 @@ class RobustTuneOutcome:
     def improved(self) -> bool:
         return self.scores["proposed"].key < self.scores["nominal"].key
 
+    @property
+    def present_better(self) -> bool:
+        """The present set's worst case beats the proposal (the family of the nominal set)."""
+        return self.scores["present"].key < self.scores["proposed"].key
+
     def as_json(self) -> dict[str, Any]:
         def gains(s):
             return {str(k): {"K": g.K, "Ti_s": g.Ti_s, "Td_s": g.Td_s} for k, g in sorted(s.items())}
@@ -154,6 +164,7 @@ class RobustTuneOutcome:
         return {
             "cases": len(self.cases), "varied": self.varied, "axes": list(self.axes),
             "objective": {"constraints": "every position step settles in the 2 % band, no limit cycle, no case raises",
+                          "then": "fewest cases failing a limit of the test file",
                           "cost": "largest value / limit over the cases of residual_peak_deg (stabilise) and "
                                   "overshoot_pct (steps)", "default_limits": DEFAULT_LIMITS},
             "proposed": {"gains": gains(self.proposed), "scales": {a: {"vel": v, "pos": p}
@@ -162,7 +173,8 @@ class RobustTuneOutcome:
             "nominal": {"gains": gains(self.nominal), "worst": self.scores["nominal"].as_json(),
                         "tune": self.nominal_tune},
             "present": {"gains": gains(self.present), "worst": self.scores["present"].as_json()},
-            "improved": self.improved, "candidates": self.candidates, "search": self.search,
+            "improved": self.improved, "present_better": self.present_better, "candidates": self.candidates,
+            "search": self.search,
             "wall_s": round(self.wall_s, 2), "workers": self.workers,
         }
 
@@ -227,7 +239,7 @@ def robust_tune(cases: list[dict[str, float]], *, specs, base_params, seed: int 
 
     rows = run([("present", present), ("nominal", nominal)])
     scores = {name: score_rows(r, specs, varied) for name, r in rows.items()}
-    evaluated: list[tuple[tuple[int, float], dict, dict, list]] = [
+    evaluated: list[tuple[tuple[int, int, float], dict, dict, list]] = [
         (scores["nominal"].key, nominal, {a: (1.0, 1.0) for a in axes}, rows["nominal"])]
     centre, centre_rows = {a: (1.0, 1.0) for a in axes}, rows["nominal"]
     search = []
@@ -264,11 +276,13 @@ def robust_tune(cases: list[dict[str, float]], *, specs, base_params, seed: int 
         extra = int(combo != centre and not same)
         search.append({"stage": level, "factors": list(factors), "candidates": len(named) + extra,
                        "per_axis": {a: {"vel": round(combo[a][0], 4), "pos": round(combo[a][1], 4),
-                                        "violations": best_axis[a][0][0], "cost": _num(best_axis[a][0][1])}
+                                        "violations": best_axis[a][0][0], "failed_cases": best_axis[a][0][1],
+                                        "cost": _num(best_axis[a][0][2])}
                                     for a in axes},
-                       "combined": {"violations": key[0], "cost": _num(key[1])}})
+                       "combined": {"violations": key[0], "failed_cases": key[1], "cost": _num(key[2])}})
         centre, centre_rows = combo, r
-        say(f"stage {level + 1}/{len(stages)}: combined worst case {key[0]} violations, cost {_num(key[1])}")
+        say(f"stage {level + 1}/{len(stages)}: combined set {key[0]} violations, {key[1]} failed cases, "
+            f"cost {_num(key[2])}")
     best = min(evaluated, key=lambda e: e[0])  # first of equals: the nominal set wins ties
     _key, proposed, scales, prow = best
     rows["proposed"] = prow

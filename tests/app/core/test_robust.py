@@ -259,3 +259,9 @@ def test_the_vectorised_wire_rounding_is_the_per_sample_rounding():
         want = np.array(want, float)
         assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
     assert direct._wire_angles(np.array([pi]))[0] == pytest.approx(-pi, abs=direct.ANGLE_LSB_RAD)
+
+
+def test_grid_levels_are_the_decimal_values_meant():
+    assert parse_vary("payload_kg=0:0.5:6").values() == [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
+    assert parse_vary("vbat_v=14:17:3").values() == [14.0, 15.5, 17.0]
+    assert parse_vary("encoder_bits=10:14:3").values() == [10, 12, 14]

@@ -53,19 +53,23 @@ def _metric_values(row):
 def test_score_counts_violations_and_takes_the_worst_limit_utilisation(pitch_specs):
     _path, specs = pitch_specs
     ok = {"case": 0, "payload_kg": 0.0, "pos step pitch.settling_time_s": 0.3, "pos step pitch.limit_cycle": 0.0,
-          "pos step pitch.overshoot_pct": 2.0, "stab pitch.residual_peak_deg": 2.0, "passed": True}
+          "pos step pitch.overshoot_pct": 2.0, "stab pitch.residual_peak_deg": 2.0, "passed": True,
+          "pos step pitch.passed": True, "stab pitch.passed": True}
     bad = {**ok, "case": 1, "payload_kg": 0.5, "pos step pitch.settling_time_s": math.nan,
            "pos step pitch.limit_cycle": 1.0, "pos step pitch.overshoot_pct": 9.0,
-           "stab pitch.residual_peak_deg": 3.0, "passed": False}
+           "stab pitch.residual_peak_deg": 3.0, "passed": False, "pos step pitch.passed": False}
+    slow = {**ok, "case": 3, "stab pitch.passed": False, "passed": False}  # a limit of the file failed
     raised = {"case": 2, "payload_kg": 1.0, "passed": False, "error": "RuntimeError: x"}
-    s = rt.score_rows([ok, bad, raised], specs, ["payload_kg"])
-    assert (s.not_settled, s.limit_cycles, s.errors, s.violations) == (1, 1, 1, 3)
+    s = rt.score_rows([ok, bad, raised, slow], specs, ["payload_kg"])
+    assert (s.not_settled, s.limit_cycles, s.errors, s.violations, s.failed_cases) == (1, 1, 1, 3, 2)
     assert s.cost == pytest.approx(0.9)  # overshoot 9 of 10 beats residual 3 of 4
     assert s.worst["stab pitch.residual_peak_deg"]["params"] == {"payload_kg": 0.5}
     assert s.worst["stab pitch.residual_peak_deg"]["ratio"] == pytest.approx(0.75)
-    assert s.pass_rate == pytest.approx(1 / 3)
-    assert rt.score_rows([ok], specs, ["payload_kg"]).key == (0, pytest.approx(0.5))
-    assert rt.score_rows([ok], specs, ["payload_kg"], axis="yaw").key == (0, 0.0)  # no yaw test
+    assert s.pass_rate == pytest.approx(1 / 4)
+    assert rt.score_rows([ok], specs, ["payload_kg"]).key == (0, 0, pytest.approx(0.5))
+    assert rt.score_rows([ok], specs, ["payload_kg"], axis="yaw").key == (0, 0, 0.0)  # no yaw test
+    # constraints first, then failed cases, then the cost
+    assert rt.score_rows([ok, slow], specs, ["payload_kg"]).key > rt.score_rows([ok, ok], specs, ["payload_kg"]).key
     assert rt.score_rows([ok], specs, ["payload_kg"]).key < s.key
 
 
@@ -121,10 +125,12 @@ def test_evaluate_sets_on_a_cluster_gives_the_rows_of_evaluate(pitch_specs):
     soft = {GainKey("POS", "PITCH", d): Gain(20.0, 0.0, 0.0) for d in "PN"}
     local = rt.evaluate_sets([("a", factory), ("b", soft)], cases, specs=specs, base_params=base, seed=0)
     with SweepRunner(workers=1) as runner:
-        remote = rt.evaluate_sets([("a", factory), ("b", soft)], cases, specs=specs, base_params=base, seed=0,
-                                  runner=runner)
-    for name in ("a", "b"):
-        assert [_metric_values(r) for r in remote[name]] == [_metric_values(r) for r in local[name]]
+        # back to back on one cluster, as the search does (each run scatters the specs anew)
+        for _ in range(3):
+            remote = rt.evaluate_sets([("a", factory), ("b", soft)], cases, specs=specs, base_params=base, seed=0,
+                                      runner=runner)
+            for name in ("a", "b"):
+                assert [_metric_values(r) for r in remote[name]] == [_metric_values(r) for r in local[name]]
     assert local["a"][0]["pos step pitch.overshoot_pct"] != local["b"][0]["pos step pitch.overshoot_pct"]
 
 
