@@ -39,6 +39,24 @@ def register(sub) -> None:
     p.set_defaults(func=_cmd_tune)
 
 
+def run_tune_job(client, **kw):
+    """``run_tune`` as a job on a lane of ``client``, waited for as the CLI does (Ctrl-C
+    cancels it: the job ends, the present gains are written back, exit 2 with the reason)."""
+    from app.cli.test_cmd import _Bar, wait_job
+    from app.core.jobs import JobLane
+    from app.core.tuning.autotune import run_tune
+
+    bar = _Bar()
+    job = JobLane(client).start("tune", lambda c, j: run_tune(c, progress=j.progress, token=j.token, **kw),
+                                on_progress=lambda j: bar(j.fraction, j.label))
+    wait_job(job, bar)
+    if job.state == "cancelled":
+        raise CliError(f"tune cancelled: {job.reason}")
+    if job.state == "failed":
+        raise CliError(job.error or "tune failed")
+    return job.result
+
+
 def _cmd_tune(args) -> int:
     from app.cli.robust_cmd import cmd_tune_robust, robust_flags_alone
 
@@ -46,7 +64,7 @@ def _cmd_tune(args) -> int:
         return cmd_tune_robust(args)
     robust_flags_alone(args)
     from app.core.links import open_client
-    from app.core.tuning.autotune import residual_summary, run_tune
+    from app.core.tuning.autotune import residual_summary
     from plant.params import load_params
 
     axes = tuple(dict.fromkeys(args.axis or ("yaw", "roll", "pitch")))
@@ -56,10 +74,8 @@ def _cmd_tune(args) -> int:
         raise CliError(f"--params: {exc}") from None
     client = open_client(args.link, seed=args.seed, record=False)
     try:
-        out = run_tune(client, axes=axes, objective=args.objective, params=args.params, apply=args.apply or args.save,
-                       save=args.save, link=args.link, log_dir=args.log_dir)
-    except (RuntimeError, ValueError) as exc:
-        raise CliError(str(exc)) from None
+        out = run_tune_job(client, axes=axes, objective=args.objective, params=args.params,
+                           apply=args.apply or args.save, save=args.save, link=args.link, log_dir=args.log_dir)
     finally:
         client.close()
     if args.json:
@@ -73,7 +89,11 @@ def _cmd_tune(args) -> int:
         mark = "" if a == b else "   *"
         print(f"{key!s:<14} present K={a.K:<9.4g} Ti={a.Ti_s:<7.4g}  proposed K={b.K:<9.4g} Ti={b.Ti_s:<7.4g}{mark}")
     for key, m in out.margins.items():
-        print(f"margins {key:<14} fc={m['crossover_hz']} Hz PM={m['pm_deg']} deg GM={m['gm_db']} dB Ms={m['ms']}")
+        src = "measured" if key.startswith("VEL") else "model"
+        print(f"margins {key:<14} ({src}) fc={m['crossover_hz']} Hz PM={m['pm_deg']} deg GM={m['gm_db']} dB "
+              f"Ms={m['ms']}")
+    for line in out.unmet:
+        print(f"UNMET {line}")
     for row in out.verify["tests"]:
         if row["failures"]:
             print(f"FAIL  {row['name']}: {'; '.join(row['failures'])}")

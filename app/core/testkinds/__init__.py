@@ -29,7 +29,7 @@ from app.core.testkinds.base import (
 )
 
 #: modules registering the built-in kinds, in the order they are listed
-BUILTIN = ("step", "stabilise", "sweep", "hold", "duty_step", "friction", "loop")
+BUILTIN = ("step", "stabilise", "sweep", "hold", "duty_step", "friction", "loop", "hunt")
 
 for _name in BUILTIN:
     importlib.import_module(f"{__name__}.{_name}")

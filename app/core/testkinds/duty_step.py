@@ -2,11 +2,12 @@
 
 From a start pose held in JPOS, the motor of ``axis`` gets the signed duties of ``duties``
 (permille) in turn, each for ``hold_s``.  DUTY is open loop on every axis, so the other
-axes get duty 0 and rest on their gear friction for the second or so of the run.  Bounded: every duty is within
-``max_duty_permille`` (400 by default), and the run aborts at once (duty 0, back to
-JPOS) when the joint comes within ``margin_rad`` of a joint limit or its rate exceeds
-``max_rate_rad_s`` for more than 0.2 s.  The result carries the duty and angle series that
-:mod:`app.core.tuning.plant_id` fits.
+axes get duty 0 and rest on their gear friction for the second or so of the run.  Bounded:
+every duty is within ``max_duty_permille`` (800 by default), and the guard of
+:mod:`app.core.tuning.guard`, checked every 50 ms, aborts the run at once with the motors
+off (STOP) and a one-line reason when the joint comes within ``margin_rad`` of a joint
+limit, its rate exceeds ``max_rate_rad_s`` or the duty is saturated for more than 0.2 s.
+The result carries the duty and angle series that :mod:`app.core.tuning.plant_id` fits.
 """
 
 from __future__ import annotations
@@ -26,10 +27,8 @@ from app.core.testkinds.base import (
 )
 from protocol.types import AXES, DEFAULT_JOINT_LIMITS_RAD
 
-#: DUTY setpoints expire after 0.5 s: re-send well inside that
-KEEPALIVE_TICKS = 20
-#: a rate above the bound for this long aborts the run (issue 11)
-DIVERGE_S = 0.2
+#: ticks between two guard checks (and DUTY re-sends)
+CHECK_TICKS = 5
 
 
 class DutyStepKind(TestKind):
@@ -61,6 +60,8 @@ class DutyStepKind(TestKind):
         return ticks(spec.pre_s) + ticks(spec.params["hold_s"]) * len(spec.params["duties"]) + 30
 
     def run(self, engine, spec: TestSpec) -> TestResult:
+        from app.core.tuning.guard import LIMIT_MARGIN_RAD, ExperimentAborted, Guard
+
         client, p = engine.client, spec.params
         i = axis_index(spec.axis)
         lo, hi = DEFAULT_JOINT_LIMITS_RAD[AXES[i]]
@@ -69,36 +70,32 @@ class DutyStepKind(TestKind):
         client.set_setpoint("JPOS", tuple(pose))
         tick0 = engine.wait(ticks(spec.pre_s))
         engine.mark("test_start", spec, tick_step=tick0)
+        # the guard aborts margin_rad from a limit (its own margin is inside that)
+        inset = max(0.0, float(p["margin_rad"]) - LIMIT_MARGIN_RAD)
+        guard = Guard(engine, i, (lo + inset, hi - inset), float(p["max_rate_rad_s"]), what=spec.name or "duty step")
         aborted = ""
-        over_ticks = 0
         try:
             for duty in p["duties"]:
                 cmd = [0.0, 0.0, 0.0]
                 cmd[i] = float(duty)
                 left = ticks(p["hold_s"])
-                while left > 0 and not aborted:
-                    client.set_setpoint("DUTY", tuple(cmd))
-                    n = min(left, 5)
+                while left > 0:
+                    client.set_setpoint("DUTY", tuple(cmd))  # re-sent every slice: DUTY expires after 0.5 s
+                    n = min(left, CHECK_TICKS)
                     engine.wait(n)
                     left -= n
-                    s = engine.series(engine.now() - n)
-                    if len(s):
-                        th = s.theta[-1, i]
-                        if th < lo + p["margin_rad"] or th > hi - p["margin_rad"]:
-                            aborted = f"joint {spec.axis} at {th * DEG:.1f} deg, near its limit"
-                        over_ticks = over_ticks + n if np.max(np.abs(s.omega[:, i])) > p["max_rate_rad_s"] else 0
-                        if over_ticks * TICK_S > DIVERGE_S:
-                            aborted = (f"rate of {spec.axis} above {p['max_rate_rad_s']:g} rad/s "
-                                       f"for more than {DIVERGE_S:g} s")
-                if aborted:
-                    break
+                    guard.check()
+        except ExperimentAborted as exc:
+            aborted = str(exc)  # the guard has stopped the motors (STOP)
         finally:
-            client.set_setpoint("DUTY", (0.0, 0.0, 0.0))
-            tick1 = engine.wait(5)  # the fitted span ends once the joint coasted to rest
+            if not aborted:
+                client.set_setpoint("DUTY", (0.0, 0.0, 0.0))
+        tick1 = engine.wait(5)  # the fitted span ends once the joint coasted to rest
+        if not aborted:
             client.set_setpoint("JPOS", tuple(pose))
         engine.wait(20)
         if aborted:
-            engine.note(f"{spec.name}: aborted: {aborted}")
+            engine.note(f"{spec.name}: {aborted}")
         series = engine.series(tick0 - 2)
         result = analyse_duty(series, spec, tick0, tick1, aborted)
         engine.mark("test_end", spec, metrics=result.as_json())

@@ -120,7 +120,7 @@ class LoopKind(TestKind):
         return {"loop": spec.loop}
 
     def device_ticks(self, spec: TestSpec) -> int:
-        return 2 * int(spec.params["legs"]) * (SETTLE_TICKS + N_PERIOD) + 260
+        return 2 * int(spec.params["legs"]) * (SETTLE_TICKS + N_PERIOD) + 170
 
     def run(self, engine, spec: TestSpec) -> TestResult:
         client = engine.client
@@ -142,9 +142,9 @@ class LoopKind(TestKind):
         start = np.zeros(3)
         start[i] = (lo + hi) / 2 - travel / 2  # the first (+) leg's travel centred in the span
         client.set_setpoint("JPOS", tuple(start))
-        engine.wait(100)
+        engine.wait(80)
         # rest on the rate loop alone first: the factory pitch position loop limit-cycles
-        for _ in range(3):
+        for _ in range(2):
             client.set_setpoint("JVEL", (0.0, 0.0, 0.0))
             engine.wait(20)
         runs = []
@@ -176,7 +176,7 @@ class LoopKind(TestKind):
             runs.append({"direction": direction, "tick_from": int(k0 + SETTLE_TICKS + 1), "tick_to": int(engine.now()),
                          "periods": 1, "ramp_per_tick": direction * v * TICK_S if spec.loop == "pos" else 0.0})
         client.set_setpoint("JPOS", (0.0, 0.0, 0.0))
-        engine.wait(100)
+        engine.wait(50)
         result = analyse_loop(engine.series(runs[0]["tick_from"] - 10), spec, runs)
         engine.mark("test_end", spec, metrics=result.as_json(), runs=runs)
         return result

@@ -1,16 +1,29 @@
-"""``kardan tune``: identify, design, verify (issue 11 part 3).
+"""``kardan tune``: identify, design, measure, verify (issue 11 part 3).
 
 1. identify: per axis and direction a ``duty_step`` run (three duty levels chosen from the
    params file's motor constants and the supply voltage the device reports), fitted by
    :func:`app.core.tuning.plant_id.fit_plant`;
-2. design: :mod:`app.core.tuning.design` (velocity PI per direction, then position P);
-3. verify: the seed test file with the present set and with the proposed set, side by side
+2. design: the velocity PI per direction by MIGO on that model
+   (:func:`app.core.tuning.design.design_axis`);
+3. measure: a ``loop`` test (JVEL, multisine) per axis with those PIs; the plant model is
+   refined on the measured response and the cascade designed again on the refined model and
+   the measured lines together (:func:`app.core.tuning.loopfit.design_axis_measured`); the
+   proposed velocity PIs are measured once more: the margins reported are those measured
+   (``margins``; the model's in ``margins_model``).  A loop that misses PM >= 45 deg or
+   Ms <= 1.6 (or GM >= 6 dB where the band has a phase crossover) gets its K and integral
+   gain scaled by the largest of :data:`BACKOFF_STEPS` at which the measured response,
+   scaled so, meets them, and is measured again when the budget allows (otherwise the
+   scaled measured response is reported: ``scaled_from_measurement``);
+   the position P of each axis is the largest of :data:`K_POS_LEVELS` at which the axis
+   does not hunt at rest after a small step (``hunt`` test kind, :func:`search_position`);
+4. verify: the seed test file with the present set and with the proposed set, side by side
    (two recorded runs, the A/B pair of the Runs panel); the proposed set passes when every
    position step settles in the 2 % band with overshoot <= 10 %, no limit cycle, and every
    stabilisation residual is no worse than the present set's.
 
-The present set is put back after the verification; the proposed set stays in RAM only
-with ``apply`` and only when the verification passed (``save`` also stores it).
+The present set is put back after the measurements and the verification; the proposed set
+stays in RAM only with ``apply`` and only when the verification passed (``save`` also
+stores it).  The public entry point is :func:`run_tune` (keyword arguments only are added).
 """
 
 from __future__ import annotations
@@ -20,7 +33,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from app.core.jobs import JobCancelled
 from app.core.testkinds import DEG, TestSpec
+from app.core.tuning.guard import ExperimentAborted
 from protocol.types import AXES, Gain, GainKey, all_gain_keys
 
 #: start angles (rad) of the positive and negative runs, inside the joint limits with room;
@@ -29,6 +46,18 @@ START_RAD = {"yaw": (-1.0, 1.0), "roll": (-0.35, 0.35), "pitch": (-0.35, 0.35)}
 #: target no-load rates of the three levels (rad/s): slow enough to stay linear and in range
 LEVEL_RATES_RAD_S = (0.5, 0.9, 1.3)
 SEED_TESTS = "assets/tests/seed.toml"
+#: device-time budget of a whole tune (s; issue 11: the whole gimbal in at most 5 min)
+BUDGET_S = 300.0
+#: back-off factors of a measured loop that misses its targets (K and K Ts/Ti scaled)
+BACKOFF_STEPS = (0.9, 0.8, 0.7, 0.6, 0.5)
+#: legs per direction of the design (first) and of the proposed set's loop measurement
+DESIGN_LEGS = 2
+MEASURE_LEGS = 3
+#: device time a seed verification run takes (s), for the budget
+VERIFY_S = 68.0
+#: device time kept after the loop measurements: the hunting probes, two seed runs and a
+#: partial third one (s)
+RESERVE_S = 4 * 3.7 + 2 * VERIFY_S + 45.0
 
 
 @dataclass
@@ -45,6 +74,22 @@ class TuneOutcome:
     device_s: float = 0.0
     #: axes whose tuned gains lost the A/B and that keep the present ones in the proposal
     kept_present: list[str] = field(default_factory=list)
+    #: the model's margins of the proposed loops (``margins`` holds the measured VEL ones)
+    margins_model: dict[str, Any] = field(default_factory=dict)
+    #: every loop measurement: ``{"stage", "axis", "gains", "directions"}``
+    loops: list[dict] = field(default_factory=list)
+    #: velocity loops whose gains were scaled back after a measurement (``VEL.AXIS.DIR``: factor)
+    backoff: dict[str, float] = field(default_factory=dict)
+    #: loops whose measured margins miss the targets in the end
+    unmet: list[str] = field(default_factory=list)
+    #: backed-off loops whose reported margins are the measured response scaled (no budget to measure again)
+    scaled_from_measurement: list[str] = field(default_factory=list)
+    #: margins of tuned loops that lost the A/B (their axes keep the present gains)
+    margins_rejected: dict[str, Any] = field(default_factory=dict)
+    #: what went differently (a refused fit, ...)
+    notes: list[str] = field(default_factory=list)
+    #: the hunting probes of the position-gain search (per probe: axis -> k_pos, residual, hunting)
+    hunts: list[dict] = field(default_factory=list)
 
     def as_json(self) -> dict:
         def gains(s):
@@ -53,8 +98,13 @@ class TuneOutcome:
         return {"models": self.models, "present": gains(self.present), "proposed": gains(self.proposed),
                 "margins": self.margins, "verify": self.verify, "passed": self.passed, "applied": self.applied,
                 "saved": self.saved, "kept_present": self.kept_present, "sessions": self.sessions,
-                "device_s": round(self.device_s, 2),
-                "margins_source": "computed from the identified model"}
+                "device_s": round(self.device_s, 2), "margins_model": self.margins_model, "loops": self.loops,
+                "backoff": self.backoff, "unmet": self.unmet, "hunts": self.hunts,
+                "scaled_from_measurement": self.scaled_from_measurement, "notes": self.notes,
+                "margins_rejected": self.margins_rejected,
+                "margins_source": "VEL: measured on the gimbal (loop test, multisine, python-control); "
+                                  "POS: computed from the velocity plant refined on the measured loop "
+                                  "(the P itself: the largest that does not hunt on the gimbal)"}
 
 
 def identify_specs(axes, *, gear_ratio, Ke: float, V_batt: float) -> list[TestSpec]:
@@ -66,7 +116,7 @@ def identify_specs(axes, *, gear_ratio, Ke: float, V_batt: float) -> list[TestSp
         i = AXES.index(axis.upper())
         levels = duty_levels(i, gear_ratio[i], Ke, V_batt, rates_rad_s=LEVEL_RATES_RAD_S)
         for sign, start in zip((1, -1), START_RAD[axis], strict=True):
-            specs.append(TestSpec("duty_step", axis=axis, pre_s=1.5, name=f"identify {axis} {'+' if sign > 0 else '-'}",
+            specs.append(TestSpec("duty_step", axis=axis, pre_s=1.0, name=f"identify {axis} {'+' if sign > 0 else '-'}",
                                   params={"duties": [round(sign * 1000 * d) for d in levels], "start_rad": start}))
     return specs
 
@@ -84,7 +134,7 @@ def design_set(models: dict[str, Any], present: dict[GainKey, Gain], objective: 
             report[f"VEL.{axis.upper()}.{d}"] = m.as_json()
         for d in ("P", "N"):
             proposed[GainKey("POS", axis.upper(), d)] = Gain(k_pos, 0.0, 0.0)
-            if d in pos_m:
+            if pos_m.get(d) is not None:
                 report[f"POS.{axis.upper()}.{d}"] = pos_m[d].as_json()
     return proposed, report
 
@@ -118,6 +168,23 @@ def verdict(present_doc: dict, proposed_doc: dict) -> tuple[bool, list[dict]]:
     return ok and bool(rows), rows
 
 
+#: time constant (s) and dead zone (unit duty) of the nominal model
+NOMINAL_TAU_S = 0.01
+NOMINAL_D0 = 0.05
+
+
+def nominal_model(spec, *, gear_ratio, Ke: float, V_batt: float):
+    """The velocity plant a params file's motor constants give for ``spec``'s axis and
+    direction (no-load rate per duty ``V / (a Ke)``, :data:`NOMINAL_TAU_S`), used when the
+    duty-step fit is refused."""
+    from app.core.tuning.plant_id import PlantModel
+
+    i = AXES.index(spec.axis.upper())
+    direction = "P" if sum(spec.params["duties"]) >= 0 else "N"
+    return PlantModel(spec.axis, direction, float(V_batt / (gear_ratio[i] * Ke)), NOMINAL_D0, NOMINAL_TAU_S, 0,
+                      math.nan, (), 0.0, "motor constants")
+
+
 def _checked(result):
     if result.cancelled:
         raise RuntimeError(f"tune cancelled: {result.cancelled}")
@@ -146,10 +213,190 @@ def read_gains(client) -> dict[GainKey, Gain]:
     return {k: client.get_gain(k) for k in all_gain_keys()}
 
 
+def loop_metrics(resp) -> dict:
+    """The ``margins`` entry of one measured direction (same keys as the model's)."""
+    def val(x):
+        return None if x is None or not math.isfinite(x) else round(float(x), 4)
+
+    return {"crossover_hz": val(resp.crossover_hz), "pm_deg": val(resp.phase_margin_deg),
+            "gm_db": val(resp.gain_margin_db), "ms": val(resp.ms), "bins_used": int(len(resp.freq_hz))}
+
+
+def misses(m: dict) -> list[str]:
+    """What a measured velocity loop (``loop_metrics``) misses of :data:`design.VEL_TARGET`."""
+    from app.core.tuning.design import VEL_TARGET as T
+
+    out = []
+    if m["pm_deg"] is not None and m["pm_deg"] < T["pm_deg"]:
+        out.append(f"PM {m['pm_deg']:.0f} deg < {T['pm_deg']:g}")
+    if m["ms"] is None or m["ms"] > T["ms"]:
+        out.append(f"Ms {m['ms']} > {T['ms']:g}")
+    if m["gm_db"] is not None and m["gm_db"] < T["gm_db"]:
+        out.append(f"GM {m['gm_db']:.1f} dB < {T['gm_db']:g}")
+    return out
+
+
+class _Measure:
+    """Loop measurements of velocity PIs on the device (JVEL multisine, ``loop`` kind)."""
+
+    def __init__(self, client, engine, out: TuneOutcome, t0: int) -> None:
+        self.client, self.engine, self.out, self.t0 = client, engine, out, t0
+
+    def used_s(self) -> float:
+        return ((self.client.last_tick or 0) - self.t0) * 0.01
+
+    def __call__(self, axis: str, gains: dict[str, Gain], legs: int, stage: str) -> dict[str, Any]:
+        from app.core.testkinds.loop import LOOP
+
+        A = axis.upper()
+        for d, g in gains.items():
+            self.client.set_gain(GainKey("VEL", A, d), g)
+        spec = TestSpec("loop", axis=axis, loop="vel", name=f"tune {stage}: vel loop {axis}", params={"legs": legs})
+        try:
+            result = _checked(self.engine.run(spec))
+        except ExperimentAborted as exc:
+            raise RuntimeError(f"tune aborted in {spec.name}: {exc}") from None
+        resp = result.series["responses"]
+        by_dir = {("P" if k == "+" else "N"): v for k, v in resp.items()}
+        self.out.loops.append({"stage": stage, "axis": axis, "device_ticks": LOOP.device_ticks(spec),
+                               "gains": {d: [g.K, g.Ti_s] for d, g in gains.items()},
+                               "directions": {d: loop_metrics(r) for d, r in by_dir.items()}})
+        return by_dir
+
+
+#: position gains the hunting search tries (1/s), and the probe's device time (s)
+K_POS_LEVELS = (16.0, 20.0, 25.0, 32.0, 40.0, 50.0, 63.0, 80.0, 100.0, 125.0, 160.0)
+HUNT_PROBE_S = 3.7
+
+
+def scaled_response(resp, factor: float):
+    """The measured loop ``resp`` with its PI scaled by ``factor`` (``L factor``), margins again."""
+    import dataclasses
+
+    from app.core.tuning.frf import margins as frd_margins
+
+    if factor == 1.0 or len(resp.freq_hz) < 3:
+        return resp
+    return frd_margins(dataclasses.replace(resp, L=np.asarray(resp.L) * factor))
+
+
+def backoff_factor(resp) -> float:
+    """1.0 when the measured loop ``resp`` meets the targets, else the largest of
+    :data:`BACKOFF_STEPS` at which the same response with the PI scaled meets them (the
+    smallest when none does)."""
+    if not misses(loop_metrics(resp)):
+        return 1.0
+    for f in BACKOFF_STEPS:
+        if not misses(loop_metrics(scaled_response(resp, f))):
+            return f
+    return BACKOFF_STEPS[-1]
+
+
+def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
+    """The largest position P of :data:`K_POS_LEVELS` at which each axis does not hunt after a
+    small step (``hunt`` test kind, all axes at once, the proposed velocity PIs in place):
+    a bisection per axis, about four probes.  An axis that hunts at every level gets the
+    lowest (and an entry in ``out.unmet``)."""
+    from app.core.gains import apply_and_confirm
+
+    lo = {a: -1 for a in axes}
+    hi = {a: len(K_POS_LEVELS) for a in axes}
+    apply_and_confirm(client, out.proposed)
+    while True:
+        probing = {a: (lo[a] + hi[a]) // 2 for a in axes if hi[a] - lo[a] > 1}
+        if not probing:
+            break
+        for a, k in probing.items():
+            for d in ("P", "N"):
+                client.set_gain(GainKey("POS", a.upper(), d), Gain(K_POS_LEVELS[k], 0.0, 0.0))
+        levels = ", ".join(f"{a} {K_POS_LEVELS[k]:g}" for a, k in probing.items())
+        spec = TestSpec("hunt", name=f"tune: hunting at P {levels}", params={"axes": tuple(probing)})
+        result = _checked(engine.run(spec))
+        out.hunts.append({a: {"k_pos": K_POS_LEVELS[k], **result.metrics["axes"][a]} for a, k in probing.items()})
+        for a, k in probing.items():
+            if result.metrics["axes"][a]["hunting"]:
+                hi[a] = k
+            else:
+                lo[a] = k
+    found = {}
+    for a in axes:
+        if lo[a] < 0:
+            out.unmet.append(f"POS.{a.upper()}: hunts at every P tried (down to {K_POS_LEVELS[0]:g})")
+        found[a] = K_POS_LEVELS[max(lo[a], 0)]
+    return found
+
+
+def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list], objective: str,
+                       t0: int, budget_s: float) -> None:
+    """Stages 2 and 3 of the module docstring: fills ``out.proposed`` (VEL and POS of the tuned
+    axes), ``out.margins`` (measured VEL, model POS), ``margins_model``, ``loops``, ``backoff``,
+    ``hunts``."""
+    from app.core.testkinds.loop import STAB_HZ
+    from app.core.tuning.design import design_axis, margins, position_loop, scaled, velocity_loop
+    from app.core.tuning.loopfit import design_axis_measured, refine_model
+
+    measure = _Measure(client, engine, out, t0)
+    refined_all, finals = {}, {}
+    for axis, pair in models.items():
+        A = axis.upper()
+        vel0, _, _ = design_axis(pair, objective)
+        first = measure(axis, {d: g for d, (g, _) in vel0.items()}, DESIGN_LEGS, "design")
+        refined = [refine_model(m, first[m.direction], vel0[m.direction][0]) if m.direction in first else m
+                   for m in pair]
+        measured = {d: [(first[d], vel0[d][0])] for d in first}
+        vel, _, _ = design_axis_measured(refined, measured, objective, STAB_HZ[axis])
+        gains = {d: g for d, (g, _) in vel.items()}
+        final = measure(axis, gains, MEASURE_LEGS, "proposed")
+        # a direction that misses its targets: K and K Ts/Ti scaled down together, the factor
+        # computed on the measured response (L scales with C); measured again when the budget allows
+        factors = {d: backoff_factor(r) for d, r in final.items()}
+        if any(f < 1.0 for f in factors.values()):
+            for d, f in factors.items():
+                if f < 1.0:
+                    gains[d] = scaled(gains[d], f)
+                    out.backoff[f"VEL.{A}.{d}"] = f
+            left = len(models) - len(finals) - 1  # axes still to measure after this one
+            if measure.used_s() + 17.6 * (1 + 1.7 * left) + RESERVE_S <= budget_s:
+                final = measure(axis, gains, MEASURE_LEGS, "backoff")
+            else:
+                final = {d: scaled_response(r, factors[d]) for d, r in final.items()}
+                out.scaled_from_measurement.extend(f"VEL.{A}.{d}" for d, f in factors.items() if f < 1.0)
+        for d, g in gains.items():
+            out.proposed[GainKey("VEL", A, d)] = g
+        refined_all[axis], finals[axis] = refined, final
+    k_pos = search_position(engine, client, out, tuple(models))
+    for axis, refined in refined_all.items():
+        A = axis.upper()
+        out.models.update({f"{m.axis}.{m.direction}": m.as_json() for m in refined})
+        for m in refined:
+            d = m.direction
+            g = out.proposed[GainKey("VEL", A, d)]
+            out.proposed[GainKey("POS", A, d)] = Gain(k_pos[axis], 0.0, 0.0)
+            out.margins_model[f"VEL.{A}.{d}"] = margins(velocity_loop(m, g)).as_json()
+            out.margins_model[f"POS.{A}.{d}"] = out.margins[f"POS.{A}.{d}"] = margins(
+                position_loop(m, g, k_pos[axis])).as_json()
+            if d in finals[axis]:
+                out.margins[f"VEL.{A}.{d}"] = lm = loop_metrics(finals[axis][d])
+                if misses(lm):
+                    out.unmet.append(f"VEL.{A}.{d}: {'; '.join(misses(lm))}")
+            else:
+                out.unmet.append(f"VEL.{A}.{d}: not measured")
+
+
+def restore(client, gains: dict[GainKey, Gain]) -> None:
+    """Write ``gains`` back, also after a cancel (a job's guarded client refuses writes then:
+    its raw client does not)."""
+    from app.core.gains import apply_and_confirm
+
+    apply_and_confirm(getattr(client, "raw", client), gains)
+
+
 def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabilise", params=None,
              apply: bool = False, save: bool = False, link: str = "sim", log_dir=None, progress=None,
-             token=None, tests_path: str | Path = SEED_TESTS) -> TuneOutcome:
-    """Identify, design and verify on ``client`` (see the module docstring)."""
+             token=None, tests_path: str | Path = SEED_TESTS, budget_s: float = BUDGET_S) -> TuneOutcome:
+    """Identify, design, measure and verify on ``client`` (see the module docstring); returns a
+    :class:`TuneOutcome`.  ``token`` (a job's cancel token) cancels it: RuntimeError
+    ``tune cancelled: ...``, the present set written back."""
     from app.core.experiments import TestEngine, load_test_file
     from app.core.gains import apply_and_confirm
     from app.core.testrun import run_tests
@@ -159,27 +406,40 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
     out = TuneOutcome()
     t0 = client.last_tick or client.wait_ticks(1)
     out.present = read_gains(client)
+    out.proposed = dict(out.present)
     status = getattr(client, "last_status", None)
     v_batt = status.vbat_v if status is not None and status.vbat_v > 1.0 else p.V_batt
 
     def stage(lo, hi, label):
         return None if progress is None else (lambda f, text: progress(lo + (hi - lo) * f, f"{label}: {text}"))
 
-    engine = TestEngine(client, progress=stage(0.0, 0.3, "identify"), token=token)
+    engine = TestEngine(client, progress=stage(0.0, 0.1, "identify"), token=token)
     models: dict[str, list] = {}
     try:
         for spec in identify_specs(axes, gear_ratio=p.motor.gear_ratio, Ke=p.motor.Ke, V_batt=v_batt):
-            models.setdefault(spec.axis, []).append(_identify(engine, spec))
+            try:
+                model = _identify(engine, spec)
+            except ValueError as exc:
+                # gravity or friction spoils the open-loop fit: start from the motor constants,
+                # the loop measurement refines the model (closed loop, gravity held)
+                model = nominal_model(spec, gear_ratio=p.motor.gear_ratio, Ke=p.motor.Ke, V_batt=v_batt)
+                engine.note(f"{exc}; starting from the motor constants ({model.K_rad_s:.3g} rad/s per duty)")
+                out.notes.append(str(exc))
+            models.setdefault(spec.axis, []).append(model)
+        out.models = {f"{m.axis}.{m.direction}": m.as_json() for pair in models.values() for m in pair}
+        engine.progress = stage(0.1, 0.45, "measure loops")
+        measure_and_design(client, engine, out, models, objective, t0, budget_s)
+    except JobCancelled as exc:
+        raise RuntimeError(f"tune cancelled: {exc.reason}") from None
     finally:
         engine.close()
-    out.models = {f"{m.axis}.{m.direction}": m.as_json() for pair in models.values() for m in pair}
-    out.proposed, out.margins = design_set(models, out.present, objective)
+        restore(client, out.present)
     meta, specs = load_test_file(tests_path)
     docs = {}
 
-    def verify(name, gains, lo, hi):
+    def verify(name, gains, lo, hi, tests=None):
         apply_and_confirm(client, gains)
-        run = run_tests(client, specs, link=link, log_dir=log_dir, title=f"tune verify: {name} set",
+        run = run_tests(client, tests or specs, link=link, log_dir=log_dir, title=f"tune verify: {name} set",
                         file_meta=meta, progress=stage(lo, hi, f"verify {name}"), token=token, plots=False)
         if run.cancelled:
             raise RuntimeError(f"tune cancelled: {run.cancelled}")
@@ -187,19 +447,29 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
         out.sessions.append(str(run.session))
 
     try:
-        verify("present", out.present, 0.3, 0.55)
-        verify("proposed", out.proposed, 0.55, 0.8)
+        verify("present", out.present, 0.45, 0.7)
+        verify("proposed", out.proposed, 0.7, 0.95)
         out.passed, rows = verdict(docs["present"], docs["proposed"])
         failing = {row["axis"] for row in rows if row["failures"]}
         kept = [a for a in axes if a in failing]
-        if kept and len(kept) < len(axes):
-            # axes whose tuned gains lose to the present ones keep theirs: verify the mix again
+        redo = [t for t in specs if t.axis not in kept]
+        redo_s = sum(t.device_ticks() for t in redo) * 0.01
+        if kept and len(kept) < len(axes) and ((client.last_tick or 0) - t0) * 0.01 + redo_s <= budget_s:
+            # axes whose tuned gains lose to the present ones keep theirs; the tests of the
+            # other axes run again with that mix (the kept axes' rows are the present set's)
             out.proposed = {k: (out.present[k] if k.axis.lower() in kept else g) for k, g in out.proposed.items()}
             out.kept_present = kept
-            verify("proposed", out.proposed, 0.8, 1.0)
+            verify("proposed", out.proposed, 0.95, 1.0, redo)
+            for key in [k for k in out.margins if k.split(".")[1].lower() in kept]:
+                # the kept axes' margins were those of the tuned gains, which are not proposed
+                out.margins_rejected[key] = out.margins.pop(key)
+            out.unmet = [u for u in out.unmet if u.split(".")[1].split(":")[0].lower() not in kept]
+            out.unmet += [f"{a.upper()}: the present gains kept (their margins were not measured)" for a in kept]
+            again = {t["name"]: t for t in docs["proposed"].get("tests", [])}
+            docs["proposed"]["tests"] = [again.get(t["name"], t) for t in docs["present"].get("tests", [])]
             out.passed, rows = verdict(docs["present"], docs["proposed"])
     finally:
-        apply_and_confirm(client, out.present)
+        restore(client, out.present)
     out.verify = {"tests": rows, "present_session": out.sessions[0], "proposed_session": out.sessions[-1]}
     if out.passed and (apply or save):
         apply_and_confirm(client, out.proposed)

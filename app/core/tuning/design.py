@@ -3,25 +3,26 @@
 The loop the firmware runs (docs/firmware.md), sampled at Ts = 10 ms, as a discrete model:
 
 * plant: :class:`app.core.tuning.plant_id.PlantModel`, ``K/(tau s + 1)`` with a zero-order
-  hold on the duty and the identified delay of whole samples; the encoder's raw rate
-  (3.6) is the *mean* rate over the last sample (a backward difference of the angle);
+  hold on the duty, the identified delay of whole samples and, once a loop response was
+  measured, a fitted extra delay ``lag_s`` (:mod:`app.core.tuning.loopfit`); the encoder's
+  raw rate (3.6) is the *mean* rate over the last sample (a backward difference of the angle);
 * velocity filter (3.8): ``w = 3/4 w + 1/4 w_raw``; angle filter (3.7): ``1/2, 1/2``;
 * velocity PI, Algorithm 3.1 with Td = 0: ``C(z) = K + K Ts/Ti / (1 - z^-1)``;
 * position P on the filtered angle around the closed velocity loop.
 
-Rule (loop shaping on this model, a grid search): the velocity PI is the one with the
-largest integral gain ``K Ts/Ti`` (low-frequency disturbance rejection: what stabilisation
-needs) whose loop has phase margin >= 45 deg, gain margin >= 6 dB and Ms <= 1.6 and whose
-proportional path passes one encoder count of rate flicker (0.614 rad/s, filtered to 0.154)
-as at most :func:`flicker_bound` of duty (encoder quantisation: more shows as buzz and
-hunting).
-The position P is the largest with phase margin >= 35 deg, gain margin >= 4 dB, Ms <= 2.0
-and a linear step overshoot <= 8 % on the model (the issue's targets for that loop are
-time-domain ones, checked by the verification: settling, overshoot <= 10 %), and
-per direction the velocity PI is picked, among those meeting its rule, as the one that
-admits a position P within 20 % of the largest, with the largest integral gain
-(:func:`design_axis`).  Objective ``track`` takes the
-velocity PI with the largest ``K`` instead.
+Rule for the velocity PI (MIGO, Åström and Hägglund: M-constrained integral gain
+optimisation): of every ``(K, Ti)`` on a log grid whose loop has Ms <= 1.5, phase margin
+>= 50 deg and gain margin >= 6 dB (:data:`VEL_RULE`: inside the issue's Ms <= 1.6,
+PM >= 45 deg, which the *measured* loop must meet, :data:`VEL_TARGET`) and whose
+integral time is at most 0.15 s, and whose
+proportional path passes one encoder count of rate flicker (0.614 rad/s, 0.154 after (3.8))
+as at most :func:`flicker_bound` of duty (encoder quantisation), the one with the largest
+integral gain ``K Ts/Ti``: the low-frequency loop gain that holds the camera against the
+base's friction and back-EMF drag.  Objective ``track`` takes the largest ``K`` instead.
+
+Rule for the position P (one per axis, both directions' loops): the largest on a log grid
+4-160 1/s whose loop (through the closed velocity loop) has phase margin >= 40 deg, gain
+margin >= 6 dB, Ms <= 1.7 (:data:`POS_RULE`) and a linear step overshoot <= 8 % on the model.
 """
 
 from __future__ import annotations
@@ -36,10 +37,13 @@ from protocol.types import TICK_S, Gain
 #: one encoder count per sample as a rate (rad/s), after the (3.8) filter's 1/4
 FLICKER_RAD_S = 2 * math.pi / 1024 / TICK_S * 0.25
 MAX_FLICKER_DUTY = 0.12
-VEL_RULE = {"pm_deg": 45.0, "gm_db": 6.0, "ms": 1.6}
-POS_RULE = {"pm_deg": 35.0, "gm_db": 4.0, "ms": 2.0, "overshoot_pct": 8.0}
+#: what the design asks of the model's velocity loop (room below the measured targets)
+VEL_RULE = {"pm_deg": 50.0, "gm_db": 6.0, "ms": 1.5}
+#: what the measured velocity loop must meet (issue 11 part 3)
+VEL_TARGET = {"pm_deg": 45.0, "gm_db": 6.0, "ms": 1.6}
+POS_RULE = {"pm_deg": 40.0, "gm_db": 6.0, "ms": 1.7, "overshoot_pct": 8.0}
 #: frequencies of the model's response (rad/sample), up to Nyquist
-W = np.geomspace(1e-3, math.pi, 1500)
+W = np.geomspace(1e-3, math.pi, 1200)
 Z1 = np.exp(-1j * W)  # z^-1
 
 
@@ -54,26 +58,35 @@ class Margins:
         return {k: (None if not math.isfinite(v) else round(v, 4)) for k, v in self.__dict__.items()}
 
 
-def plant_response(model) -> np.ndarray:
-    """Duty -> raw encoder rate (mean over the sample) of ``model`` on :data:`W`."""
+def plant_response(model, z1: np.ndarray = Z1) -> np.ndarray:
+    """Duty -> raw encoder rate (mean over the sample) of ``model`` at ``z1 = exp(-jw)``."""
     a = math.exp(-TICK_S / model.tau_s)
     c = model.tau_s / TICK_S * (1.0 - a)
-    omega = model.K_rad_s * (1 - a) * Z1 / (1 - a * Z1)  # rate at the sample instants
-    mean = Z1 * (model.K_rad_s * (1 - c) + c * omega)
-    return mean * Z1 ** model.delay_ticks
+    omega = model.K_rad_s * (1 - a) * z1 / (1 - a * z1)  # rate at the sample instants
+    mean = z1 * (model.K_rad_s * (1 - c) + c * omega)
+    lag = getattr(model, "lag_s", 0.0)
+    return mean * z1 ** model.delay_ticks * np.exp(1j * np.angle(z1) * (lag / TICK_S))
 
 
-def pi_response(gain: Gain) -> np.ndarray:
-    ki = gain.K * TICK_S / gain.Ti_s if gain.Ti_s > 0 else 0.0
-    return gain.K + ki / (1 - Z1)
+def pi_response(gain: Gain, z1: np.ndarray = Z1) -> np.ndarray:
+    return gain.K + _ki(gain) / (1 - z1)
 
 
-VEL_FILTER = 0.25 / (1 - 0.75 * Z1)
-POS_FILTER = 0.5 / (1 - 0.5 * Z1)
+def vel_filter(z1: np.ndarray = Z1) -> np.ndarray:
+    return 0.25 / (1 - 0.75 * z1)
 
 
-def margins(L: np.ndarray) -> Margins:
-    """Crossover, phase margin, gain margin (dB) and sensitivity peak of a loop gain on :data:`W`."""
+def pos_filter(z1: np.ndarray = Z1) -> np.ndarray:
+    return 0.5 / (1 - 0.5 * z1)
+
+
+VEL_FILTER = vel_filter()
+POS_FILTER = pos_filter()
+
+
+def margins(L: np.ndarray, w: np.ndarray = W) -> Margins:
+    """Crossover, phase margin, gain margin (dB) and sensitivity peak of a loop gain on ``w``
+    (rad/sample, ascending)."""
     mag = np.abs(L)
     phase = np.unwrap(np.angle(L))
     ms = float(np.max(1.0 / np.abs(1.0 + L)))
@@ -82,7 +95,7 @@ def margins(L: np.ndarray) -> Margins:
         k = cross[0]
         pm = math.degrees(phase[k]) + 180.0
         pm = (pm + 180.0) % 360.0 - 180.0
-        wc = W[k] / TICK_S / (2 * math.pi)
+        wc = w[k] / TICK_S / (2 * math.pi)
     else:
         pm, wc = math.inf, math.nan
     # phase crossings of -180 deg (+ k 360)
@@ -92,15 +105,15 @@ def margins(L: np.ndarray) -> Margins:
     return Margins(float(wc), float(pm), float(gm), ms)
 
 
-def velocity_loop(model, gain: Gain) -> np.ndarray:
-    return pi_response(gain) * plant_response(model) * VEL_FILTER
+def velocity_loop(model, gain: Gain, z1: np.ndarray = Z1) -> np.ndarray:
+    return pi_response(gain, z1) * plant_response(model, z1) * vel_filter(z1)
 
 
-def position_loop(model, vel_gain: Gain, k_pos: float) -> np.ndarray:
+def position_loop(model, vel_gain: Gain, k_pos: float, z1: np.ndarray = Z1) -> np.ndarray:
     """Position loop gain: P, the closed velocity loop (to the angle), the (3.7) filter."""
-    cp = pi_response(vel_gain) * plant_response(model)
-    theta_per_ref = TICK_S / (1 - Z1) * cp / (1 + cp * VEL_FILTER)
-    return k_pos * theta_per_ref * POS_FILTER
+    cp = pi_response(vel_gain, z1) * plant_response(model, z1)
+    theta_per_ref = TICK_S / (1 - z1) * cp / (1 + cp * vel_filter(z1))
+    return k_pos * theta_per_ref * pos_filter(z1)
 
 
 def _passes(m: Margins, rule: dict) -> bool:
@@ -113,17 +126,26 @@ def flicker_bound(model) -> float:
     return max(MAX_FLICKER_DUTY, 2.5 * model.d0)
 
 
-def velocity_candidates(model) -> list[tuple[Gain, Margins]]:
-    """Every velocity PI on the grid whose loop meets :data:`VEL_RULE` and the flicker bound."""
+#: loop gains K * K_plant tried, and integral times (s): at most 0.15 s, so that the integral
+#: takes up a friction step (a reversal, a gravity change) within a fraction of a second
+LOOP_GAIN_GRID = np.geomspace(0.05, 6.0, 44)
+TI_GRID_S = np.geomspace(0.008, 0.15, 30)
+
+
+def velocity_candidates(model, rule: dict | None = None) -> list[tuple[Gain, Margins]]:
+    """Every velocity PI on the grid whose loop meets ``rule`` (default :data:`VEL_RULE`) and
+    the flicker bound."""
+    rule = VEL_RULE if rule is None else rule
     out = []
-    for g in np.geomspace(0.05, 6.0, 36):
+    plant = plant_response(model) * VEL_FILTER
+    for g in LOOP_GAIN_GRID:
         K = float(g / model.K_rad_s)
         if K * FLICKER_RAD_S > flicker_bound(model):
             continue
-        for Ti in np.geomspace(0.01, 1.0, 30):
+        for Ti in TI_GRID_S:
             gain = Gain(round(K, 6), round(float(Ti), 6), 0.0)
-            m = margins(velocity_loop(model, gain))
-            if _passes(m, VEL_RULE):
+            m = margins(pi_response(gain) * plant)
+            if _passes(m, rule):
                 out.append((gain, m))
     return out
 
@@ -132,8 +154,8 @@ def _ki(gain: Gain) -> float:
     return gain.K * TICK_S / gain.Ti_s if gain.Ti_s > 0 else 0.0
 
 
-def design_velocity(model, objective: str = "stabilise") -> tuple[Gain, Margins]:
-    """The velocity PI alone: the largest integral gain (``stabilise``) or proportional gain
+def design_velocity(model, objective: str = "stabilise", rule: dict | None = None) -> tuple[Gain, Margins]:
+    """The velocity PI by MIGO: the largest integral gain (``stabilise``) or proportional gain
     (``track``) among :func:`velocity_candidates`.
 
     Raises
@@ -141,72 +163,26 @@ def design_velocity(model, objective: str = "stabilise") -> tuple[Gain, Margins]
     ValueError
         No PI on the grid meets the rule (the plant is too slow or too delayed for it).
     """
-    cands = velocity_candidates(model)
+    rule = VEL_RULE if rule is None else rule
+    cands = velocity_candidates(model, rule)
     if not cands:
-        raise ValueError(f"{model.axis} {model.direction}: no velocity PI meets PM >= {VEL_RULE['pm_deg']:g} deg, "
-                         f"GM >= {VEL_RULE['gm_db']:g} dB, Ms <= {VEL_RULE['ms']:g}")
+        raise ValueError(f"{model.axis} {model.direction}: no velocity PI meets PM >= {rule['pm_deg']:g} deg, "
+                         f"GM >= {rule['gm_db']:g} dB, Ms <= {rule['ms']:g}")
     key = (lambda c: (_ki(c[0]), c[0].K)) if objective == "stabilise" else (lambda c: (c[0].K, _ki(c[0])))
     return max(cands, key=key)
 
 
-def max_position_gain(model, vel_gain: Gain) -> tuple[float, Margins | None]:
-    """The largest position P on :data:`K_POS_GRID` meeting :data:`POS_RULE` (0, None if none)."""
-    for k_pos in K_POS_GRID[::-1]:
-        L = position_loop(model, vel_gain, float(k_pos))
-        m = margins(L)
-        if _passes(m, POS_RULE) and step_overshoot_pct(L, model, vel_gain, float(k_pos)) <= POS_RULE["overshoot_pct"]:
-            return float(k_pos), m
-    return 0.0, None
-
-
 #: position gains tried (1/s)
-K_POS_GRID = np.round(np.geomspace(4.0, 120.0, 40), 1)
+K_POS_GRID = np.round(np.geomspace(4.0, 160.0, 44), 1)
 
 
-def design_axis(pair, objective: str = "stabilise"):
-    """Velocity PI per direction and one position P for an axis, chosen together.
-
-    ``stabilise``: of the velocity PIs meeting the rule, per direction those that admit a
-    position P within 20 % of the largest any admits (the outer loop's gain rejects a base
-    disturbance), and of those the one with the largest integral gain (what overcomes
-    Coulomb friction); the axis's P is the smaller of the two directions' maxima.
-    ``track``: the velocity PI of :func:`design_velocity` with the largest ``K``, then the
-    largest P.  Returns ``({direction: (Gain, Margins)}, k_pos, {direction: Margins})``.
-    """
-    scored = {}
-    for model in pair:
-        if objective == "track":
-            g, m = design_velocity(model, "track")
-            scored[model.direction] = [(max_position_gain(model, g)[0], _ki(g), g, m)]
-            continue
-        cands = velocity_candidates(model)
-        if not cands:
-            design_velocity(model)  # raises with the rule in the message
-        # the strongest few by integral gain and by K: the position search is the slow part
-        pool = sorted(cands, key=lambda c: _ki(c[0]))[-12:] + sorted(cands, key=lambda c: c[0].K)[-12:]
-        scored[model.direction] = [(max_position_gain(model, g)[0], _ki(g), g, m) for g, m in pool]
-    error = None
-    for share in (0.8, 1.0):  # within 20 % of the largest P, the strongest integral; else the largest P
-        vel = {}
-        for d, rows in scored.items():
-            top = max(x[0] for x in rows)
-            best = max((x for x in rows if x[0] >= share * top), key=lambda x: (x[1], x[0]))
-            vel[d] = (best[2], best[3])
-        try:
-            k_pos, margins_pos = design_position(pair, [vel[m.direction][0] for m in pair])
-        except ValueError as exc:
-            error = exc
-            continue
-        return vel, k_pos, {m.direction: mm for m, mm in zip(pair, margins_pos, strict=True)}
-    raise error
-
-
-def step_overshoot_pct(L: np.ndarray, model, vel_gain: Gain, k_pos: float, n: int = 300) -> float:
-    """Overshoot of the linear position loop's unit step (time-domain simulation of the model)."""
+def step_overshoot_pct(model, vel_gain: Gain, k_pos: float, n: int = 300) -> float:
+    """Overshoot of the linear position loop's unit step (time-domain simulation of the model,
+    whole-sample delays only)."""
     a = math.exp(-TICK_S / model.tau_s)
     c = model.tau_s / TICK_S * (1.0 - a)
-    ki = vel_gain.K * TICK_S / vel_gain.Ti_s if vel_gain.Ti_s > 0 else 0.0
-    d = model.delay_ticks
+    ki = _ki(vel_gain)
+    d = model.delay_ticks + max(0, int(round(getattr(model, "lag_s", 0.0) / TICK_S)))
     u_hist = [0.0] * (d + 1)
     w = theta = th_f = w_f = integ = 0.0
     peak = 0.0
@@ -225,22 +201,55 @@ def step_overshoot_pct(L: np.ndarray, model, vel_gain: Gain, k_pos: float, n: in
     return max(0.0, (peak - 1.0) * 100.0)
 
 
-def design_position(models, vel_gains) -> tuple[float, list[Margins]]:
-    """The position P (one per axis: both directions' loops must pass) and its margins."""
+def position_ok(model, vel_gain: Gain, k_pos: float, rule: dict | None = None) -> Margins | None:
+    """The position loop's margins when it meets ``rule`` (default :data:`POS_RULE`), else None."""
+    rule = POS_RULE if rule is None else rule
+    m = margins(position_loop(model, vel_gain, k_pos))
+    if not _passes(m, rule) or step_overshoot_pct(model, vel_gain, k_pos) > rule["overshoot_pct"]:
+        return None
+    return m
+
+
+def design_position(models, vel_gains, rule: dict | None = None) -> tuple[float, list[Margins]]:
+    """The position P (one per axis: both directions' loops must pass) and its margins: the
+    largest on :data:`K_POS_GRID` below the first that fails."""
     best = None
     for k_pos in K_POS_GRID:
-        ms = []
-        ok = True
-        for model, vg in zip(models, vel_gains, strict=True):
-            L = position_loop(model, vg, float(k_pos))
-            m = margins(L)
-            if not _passes(m, POS_RULE) or step_overshoot_pct(L, model, vg, float(k_pos)) > POS_RULE["overshoot_pct"]:
-                ok = False
+        ms = [position_ok(model, vg, float(k_pos), rule) for model, vg in zip(models, vel_gains, strict=True)]
+        if any(m is None for m in ms):
+            if best is not None:
                 break
-            ms.append(m)
-        if ok:
-            best = (float(k_pos), ms)
+            continue
+        best = (float(k_pos), ms)
     if best is None:
-        raise ValueError(f"{models[0].axis}: no position gain meets PM >= {POS_RULE['pm_deg']:g} deg, "
-                         f"GM >= {POS_RULE['gm_db']:g} dB, Ms <= {POS_RULE['ms']:g}")
+        rule = POS_RULE if rule is None else rule
+        raise ValueError(f"{models[0].axis}: no position gain meets PM >= {rule['pm_deg']:g} deg, "
+                         f"GM >= {rule['gm_db']:g} dB, Ms <= {rule['ms']:g}")
     return best
+
+
+def design_axis(pair, objective: str = "stabilise"):
+    """Velocity PI per direction (:func:`design_velocity`) and one position P for the axis
+    (:func:`design_position`).  Returns ``({direction: (Gain, Margins)}, k_pos, {direction: Margins})``."""
+    vel = {m.direction: design_velocity(m, objective) for m in pair}
+    try:
+        k_pos, pos_m = design_position(pair, [vel[m.direction][0] for m in pair])
+    except ValueError:  # no P meets the model's rule: 0 (the search on the gimbal decides)
+        k_pos, pos_m = 0.0, [None] * len(pair)
+    return vel, k_pos, {m.direction: mm for m, mm in zip(pair, pos_m, strict=True)}
+
+
+def scaled(gain: Gain, factor: float) -> Gain:
+    """``gain`` with K and the integral gain K Ts/Ti both scaled by ``factor`` (Ti kept): the
+    back-off when a measured loop misses its targets."""
+    return Gain(round(gain.K * factor, 6), gain.Ti_s, gain.Td_s)
+
+
+def stabilisation_gain(model, vel_gain: Gain, k_pos: float, f_hz: float) -> float:
+    """``|C P (1 + K_pos / jw)|`` at ``f_hz``: the cascade's loop gain against a base
+    disturbance at that frequency (in ATT the velocity error is ``K_pos`` times the attitude
+    error less the camera rate, so the position P multiplies the velocity loop's gain)."""
+    w = 2 * math.pi * f_hz * TICK_S
+    z1 = np.exp(-1j * np.array([w]))
+    L = pi_response(vel_gain, z1) * plant_response(model, z1)
+    return float(np.abs(L * (1 + k_pos * TICK_S / (1 - z1)))[0])

@@ -39,11 +39,16 @@ class PlantModel:
     delay_ticks: int
     rms_error_rad: float  # of the angle fit
     levels: tuple[tuple[float, float], ...]  # (|duty|, steady |rate| rad/s)
+    #: extra delay (s; negative: lead) fitted to a measured loop response
+    #: (:func:`app.core.tuning.loopfit.refine_model`); 0 from the duty steps alone
+    lag_s: float = 0.0
+    #: where the model comes from: ``duty_step`` or ``duty_step+loop`` (refined on the measured loop)
+    source: str = "duty_step"
 
     def as_json(self) -> dict:
         d = asdict(self)
         d["levels"] = [list(x) for x in self.levels]
-        return d
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
 def segments(duty: np.ndarray) -> list[tuple[int, int, float]]:

@@ -1,0 +1,152 @@
+"""The velocity plant refined on a measured loop response (issue 11 part 3).
+
+The duty-step fit (:mod:`app.core.tuning.plant_id`) sees the large-signal plant over a
+second of open-loop motion; what the margins depend on is the plant near the velocity
+loop's crossover (5-15 Hz).  A ``loop`` test (:mod:`app.core.testkinds.loop`) measures
+``L = C P F`` at its lines with a known PI ``C`` and the known (3.8) filter ``F``, so the
+measured plant is ``P = L / (C F)``.  :func:`refine_model` fits the model's ``K``, ``tau``
+and an extra delay ``lag_s`` (negative: the plant leads the model) to it, by least squares
+on the complex logarithm (log gain and phase) over the lines of high coherence, weighted by
+the coherence.  The refined model keeps the duty-step dead zone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from app.core.tuning.design import pi_response, plant_response, vel_filter
+from protocol.types import TICK_S
+
+#: lines below this coherence do not enter the fit
+FIT_COHERENCE = 0.75
+#: time constants (s) and extra delays (s) tried
+TAU_GRID_S = np.geomspace(2e-3, 0.3, 50)
+LAG_GRID_S = np.arange(-0.012, 0.0305, 0.001)
+#: the fit needs at least this many lines at or below this frequency (Hz)
+MIN_LINES = 4
+MAX_FIT_HZ = 25.0
+
+
+def measured_plant(resp, gain):
+    """``(z1, P, coherence)`` of the plant at the measured lines of ``resp`` (a
+    :class:`app.core.tuning.frf.LoopResponse` measured with velocity PI ``gain``)."""
+    z1 = np.exp(-1j * 2 * np.pi * np.asarray(resp.freq_hz) * TICK_S)
+    return z1, np.asarray(resp.L) / (pi_response(gain, z1) * vel_filter(z1)), np.asarray(resp.coherence)
+
+
+def refine_model(model, resp, gain):
+    """``model`` with ``K``, ``tau`` and ``lag_s`` fitted to the loop measured with ``gain``
+    (``source`` = ``duty_step+loop``), or ``model`` itself when too few lines are usable."""
+    z1, P, coh = measured_plant(resp, gain)
+    f = np.asarray(resp.freq_hz)
+    keep = (coh >= FIT_COHERENCE) & (f <= MAX_FIT_HZ) & np.isfinite(P) & (np.abs(P) > 0)
+    if keep.sum() < MIN_LINES:
+        return model
+    z1, P, wgt = z1[keep], P[keep], coh[keep] ** 2
+    best = (math.inf, model.K_rad_s, model.tau_s, 0.0)
+    for tau in TAU_GRID_S:
+        unit = dataclasses.replace(model, K_rad_s=1.0, tau_s=float(tau), delay_ticks=0, lag_s=0.0)
+        g0 = plant_response(unit, z1)
+        for lag in LAG_GRID_S:
+            r = np.log(P / (g0 * np.exp(1j * np.angle(z1) * (lag / TICK_S))))
+            log_k = float(np.sum(wgt * r.real) / np.sum(wgt))
+            cost = float(np.sum(wgt * ((r.real - log_k) ** 2 + np.angle(np.exp(1j * r.imag)) ** 2)))
+            if cost < best[0]:
+                best = (cost, math.exp(log_k), float(tau), float(lag))
+    _, k, tau, lag = best
+    return dataclasses.replace(model, K_rad_s=float(k), tau_s=tau, delay_ticks=0, lag_s=round(lag, 4),
+                               source="duty_step+loop")
+
+
+def line_margins(freq_hz, L) -> tuple[float, float]:
+    """``(phase margin deg, Ms)`` of a loop known at lines ``freq_hz`` (ascending): Ms the largest
+    ``|1/(1+L)|`` at the lines, the phase margin at the first crossing of ``|L| = 1``, interpolated
+    on log frequency (inf when ``|L|`` stays on one side)."""
+    L = np.asarray(L, complex)
+    ms = float(np.max(1.0 / np.abs(1.0 + L))) if len(L) else math.nan
+    mag = np.log(np.abs(L))
+    cross = np.nonzero((mag[:-1] >= 0.0) & (mag[1:] < 0.0))[0]
+    if not cross.size:
+        return math.inf, ms
+    k = int(cross[0])
+    x = mag[k] / (mag[k] - mag[k + 1])
+    ph0, ph1 = np.angle(L[k]), np.angle(L[k]) + np.angle(L[k + 1] / L[k])
+    pm = math.degrees(ph0 + x * (ph1 - ph0)) + 180.0
+    return float((pm + 180.0) % 360.0 - 180.0), ms
+
+
+def predicted_lines(resp, gain_measured, gain_new):
+    """The loop with PI ``gain_new`` at the lines of ``resp`` (measured with ``gain_measured``):
+    ``L C_new / C_measured`` (the plant as measured, no model)."""
+    z1 = np.exp(-1j * 2 * np.pi * np.asarray(resp.freq_hz) * TICK_S)
+    return np.asarray(resp.L) * pi_response(gain_new, z1) / pi_response(gain_measured, z1)
+
+
+#: what the refined model must still meet once measured lines decide (a gross check between
+#: and beyond the lines: the first-order model misses part of the real loop near crossover)
+MODEL_GROSS_RULE = {"pm_deg": 30.0, "gm_db": 4.0, "ms": 2.0}
+
+
+def passing_candidates(model, measured, rule: dict | None = None):
+    """The velocity PIs meeting ``rule`` (default :data:`app.core.tuning.design.VEL_RULE`) on
+    every measured loop of ``measured`` (``[(LoopResponse, gain it was measured with)]``) as
+    predicted for the candidate (:func:`predicted_lines`) and :data:`MODEL_GROSS_RULE` on the
+    refined ``model`` (which sees between and beyond the lines).  Without measured lines the
+    model must meet ``rule``.  When none passes on the lines: the one candidate with the
+    lowest predicted Ms."""
+    from app.core.tuning.design import VEL_RULE, velocity_candidates
+
+    rule = VEL_RULE if rule is None else rule
+    out, worst = [], None
+    usable = [(r, g) for r, g in measured if len(r.freq_hz) >= 3]
+    for gain, m in velocity_candidates(model, MODEL_GROSS_RULE if usable else rule):
+        pm, ms = math.inf, 0.0
+        for resp, g0 in usable:
+            p, s_ = line_margins(resp.freq_hz, predicted_lines(resp, g0, gain))
+            pm, ms = min(pm, p), max(ms, s_)
+        if pm >= rule["pm_deg"] and ms <= rule["ms"]:
+            out.append((gain, m))
+        elif worst is None or ms < worst[0]:
+            worst = (ms, gain, m)
+    return out if out or worst is None else [(worst[1], worst[2])]
+
+
+#: the position P the velocity PI's score assumes (1/s); the P itself is found on the
+#: gimbal afterwards (:mod:`app.core.testkinds.hunt`)
+K_POS_SCORE = 60.0
+
+
+def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_stab_hz: float = 2.0):
+    """Velocity PI per direction and the axis's position P, chosen together on the measured lines.
+
+    Per direction the candidates are :func:`passing_candidates` (MIGO's constraints on the
+    measured lines, a gross check on the refined model).  ``stabilise``: the one whose
+    cascade, with a position P of :data:`K_POS_SCORE`, has the most loop gain at the axis's
+    stabilisation frequency ``f_stab_hz`` (:func:`app.core.tuning.design.stabilisation_gain`:
+    at 1-2 Hz that is mostly the integral gain, at 5 Hz also K); ``track``: the largest K.
+    The axis's P from the model's rule (:func:`app.core.tuning.design.design_position`) is
+    the floor of the search on the gimbal.  Returns ``({direction: (Gain, Margins)}, k_pos, {direction: Margins})`` like
+    :func:`app.core.tuning.design.design_axis`."""
+    from app.core.tuning.design import _ki, design_position, stabilisation_gain
+
+    vel = {}
+    for model in pair:
+        meas = measured.get(model.direction, [])
+        cands = passing_candidates(model, meas)
+        if not cands:
+            from app.core.tuning.design import design_velocity
+
+            design_velocity(model, objective)  # raises with the rule in the message
+        if objective == "track" or not meas:
+            key = (lambda c: (_ki(c[0]), c[0].K)) if objective == "stabilise" else (lambda c: (c[0].K, _ki(c[0])))
+            vel[model.direction] = max(cands, key=key)
+            continue
+        vel[model.direction] = max(cands, key=lambda c, m=model: stabilisation_gain(m, c[0], K_POS_SCORE, f_stab_hz))
+    try:
+        k_pos, pos_m = design_position(pair, [vel[m.direction][0] for m in pair])
+    except ValueError:
+        k_pos, pos_m = 0.0, [None, None]
+    return vel, k_pos, {m.direction: mm for m, mm in zip(pair, pos_m, strict=True)}
