@@ -2,7 +2,7 @@
 
 Tune starts :func:`app.core.tuning.autotune.run_tune` on the session's job lane (progress,
 Cancel; STOP pre-empts it with the motors off).  When it ends the dock shows the identified
-plant per axis and direction, the design margins (computed from that model), and the
+plant per axis and direction, the velocity-loop margins (measured on the gimbal), and the
 proposed set next to the present one with the differing terms highlighted.  The two
 verification runs are recorded sessions (the Runs panel's A/B pair).  Apply (RAM) and
 Save (flash) are enabled only when the verification passed.
