@@ -7,7 +7,9 @@ frames drawn in it.  Cases:
 
 * ``uart``: the window on ``uart:/dev/pts/N`` to a ``kardan sim --uart pty`` device in
   another process (a pty reports how many bytes wait, as a serial port does), 100 Hz
-  telemetry, the gimbal at rest (IDLE) -- the window's CPU alone;
+  telemetry, the gimbal at rest (IDLE) -- the window's CPU alone.  The device runs its
+  pacing thread once per tick (``plant.realtime.WAKE_S`` = one tick), so that it writes
+  every 10 ms as a gimbal on a UART does, for both trees;
 * ``sim``: the window on ``sim`` (the simulated gimbal runs inside the window's process),
   100 Hz telemetry, at rest.
 
@@ -106,9 +108,20 @@ def bench_env(tree: Path, config: str) -> dict[str, str]:
     return env
 
 
+# ``kardan sim --uart pty``, its pacing thread waking every tick (a no-op on trees without WAKE_S)
+DEVICE = r"""
+import runpy, sys
+import plant.realtime
+from protocol.types import TICK_S
+plant.realtime.WAKE_S = TICK_S
+sys.argv = ["kardan", "sim", "--uart", "pty"]
+runpy.run_module("app", run_name="__main__")
+"""
+
+
 def start_device(tree: Path, env: dict[str, str]) -> tuple[subprocess.Popen, str]:
     """``kardan sim --uart pty`` of ``tree``; returns the process and the link to it."""
-    proc = subprocess.Popen([sys.executable, "-m", "app", "sim", "--uart", "pty"], cwd=tree, env=env,
+    proc = subprocess.Popen([sys.executable, "-c", DEVICE], cwd=tree, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = proc.stdout.readline()
     m = re.search(r"uart: (\S+)", line)
@@ -187,7 +200,8 @@ def main() -> int:
         for tree in trees.values():
             prime(tree)
         print(f"window CPU, {SIZE[0]}x{SIZE[1]} under Xvfb, 100 Hz telemetry, gimbal at rest; "
-              f"{args.warmup:g} s warm-up, {args.seconds:g} s measured, {args.repeat} interleaved runs, medians")
+              f"{args.warmup:g} s warm-up, {args.seconds:g} s measured, {args.repeat} interleaved runs, medians; "
+              f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         results: dict[tuple[str, str], list[dict]] = {}
         for rep in range(args.repeat):
             for case in cases:
@@ -208,6 +222,7 @@ def main() -> int:
                 print(f"{case:<6}{'old @30':<8}{med['old'][2] * 30 / 10:>16.1f}{30.0:>8.1f}")
                 print(f"{case:<6}{'ratio':<8}{med['new'][0] / med['old'][0]:>16.2f}{'':>8}"
                       f"{med['new'][2] / med['old'][2]:>14.2f}")
+        print(f"load average at the end {os.getloadavg()[0]:.1f}")
     finally:
         if old is not None:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
