@@ -112,8 +112,7 @@ def bench_env(tree: Path, config: str) -> dict[str, str]:
 DEVICE = r"""
 import runpy, sys
 import plant.realtime
-from protocol.types import TICK_S
-plant.realtime.WAKE_S = TICK_S
+plant.realtime.WAKE_S = 0.01  # one control tick
 sys.argv = ["kardan", "sim", "--uart", "pty"]
 runpy.run_module("app", run_name="__main__")
 """
