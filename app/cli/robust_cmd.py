@@ -250,8 +250,12 @@ def _print_tune(doc: dict, out) -> None:
         cells = "  ".join(f"{m.rsplit('.', 1)[0]}={_num(v['value'])}" for m, v in w["worst"].items()
                           if m.endswith("residual_peak_deg"))
         print(f"  {name:<9} {w['violations']:>10} {_num(w['cost']):>8} {rate:>6}  {cells}")
-    scales = "  ".join(f"{a} vel x{s['vel']:g} pos x{s['pos']:g}" for a, s in doc["proposed"]["scales"].items())
-    print(f"proposed = nominal scaled: {scales}" + ("" if out.improved else " (no candidate beat the nominal set)"))
+    start = doc["proposed"]["start"]
+    scales = "  ".join(f"{a}: {start.get(a, 'nominal')} vel x{s['vel']:g} pos x{s['pos']:g}"
+                       for a, s in doc["proposed"]["scales"].items())
+    print(f"proposed = scaled {scales}" + ("" if out.improved else " (no candidate beat the nominal set)"))
+    if out.present_better:
+        print("the present set's worst case is better than every candidate's: keep it")
     for key in sorted(out.proposed):
         a, b = out.nominal[key], out.proposed[key]
         if a != b:

@@ -3,7 +3,8 @@ set of simulated plants is best.
 
 1. **Nominal set**: the tuner (:func:`app.core.tuning.autotune.run_tune`) on the base plant
    (a lock-step ``direct`` gimbal built from the base params, the sweep's seed).
-2. **Candidates**: per tuned axis two scale factors of the nominal set, ``vel`` (the
+2. **Candidates**: per tuned axis two scale factors of the *base* set (per axis the nominal
+   gains, or the present ones where those score better on the axis's own tests), ``vel`` (the
    velocity PI's K in both directions, Ti kept: the loop's crossover moves with K) and
    ``pos`` (the position P), searched coarse to fine: each stage scales every axis by the
    same factor pair around its present centre (:data:`STAGES`), so one sweep evaluation per
@@ -144,6 +145,8 @@ class RobustTuneOutcome:
     rows: dict[str, list[dict[str, Any]]]
     candidates: int = 0
     search: list[dict[str, Any]] = field(default_factory=list)
+    #: per axis the set the scale factors apply to: "nominal" or "present"
+    start: dict[str, str] = field(default_factory=dict)
     nominal_tune: dict[str, Any] = field(default_factory=dict)
     wall_s: float = 0.0
     workers: int = 0
@@ -167,8 +170,8 @@ class RobustTuneOutcome:
                           "then": "fewest cases failing a limit of the test file",
                           "cost": "largest value / limit over the cases of residual_peak_deg (stabilise) and "
                                   "overshoot_pct (steps)", "default_limits": DEFAULT_LIMITS},
-            "proposed": {"gains": gains(self.proposed), "scales": {a: {"vel": v, "pos": p}
-                                                                   for a, (v, p) in self.scales.items()},
+            "proposed": {"gains": gains(self.proposed), "start": self.start,
+                         "scales": {a: {"vel": v, "pos": p} for a, (v, p) in self.scales.items()},
                          "worst": self.scores["proposed"].as_json()},
             "nominal": {"gains": gains(self.nominal), "worst": self.scores["nominal"].as_json(),
                         "tune": self.nominal_tune},
@@ -239,25 +242,36 @@ def robust_tune(cases: list[dict[str, float]], *, specs, base_params, seed: int 
 
     rows = run([("present", present), ("nominal", nominal)])
     scores = {name: score_rows(r, specs, varied) for name, r in rows.items()}
-    evaluated: list[tuple[tuple[int, int, float], dict, dict, list]] = [
-        (scores["nominal"].key, nominal, {a: (1.0, 1.0) for a in axes}, rows["nominal"])]
-    centre, centre_rows = {a: (1.0, 1.0) for a in axes}, rows["nominal"]
-    search = []
+    all_nominal = {a: "nominal" for a in axes}
+    evaluated: list[tuple[tuple[int, int, float], dict, dict, list, dict]] = [
+        (scores["nominal"].key, nominal, {a: (1.0, 1.0) for a in axes}, rows["nominal"], all_nominal)]
+    # the family's base, per axis: the nominal gains, or the present ones where those are
+    # more robust on the axis's own tests (as the tuner keeps the present gains of an axis
+    # whose tuned gains lose its A/B)
+    start = {a: ("present" if score_rows(rows["present"], specs, varied, axis=a).key
+                 < score_rows(rows["nominal"], specs, varied, axis=a).key else "nominal") for a in axes}
+    base = {k: (present.get(k, g) if start.get(k.axis.lower()) == "present" else g) for k, g in nominal.items()}
     n = 0
+    centre, centre_rows = {a: (1.0, 1.0) for a in axes}, rows["nominal"]
+    if base != nominal:
+        centre_rows = run([("base", base)])["base"]
+        n += 1
+        evaluated.append((score_rows(centre_rows, specs, varied).key, base, dict(centre), centre_rows, start))
+    search = []
     for level, factors in enumerate(stages):
         named = []
         for fv in factors:
             for fp in factors:
                 if (fv, fp) != (1.0, 1.0):  # the centre itself is evaluated already
                     sc = {a: (centre[a][0] * fv, centre[a][1] * fp) for a in axes}
-                    named.append((f"s{level}-{fv:g}-{fp:g}", scaled_set(nominal, sc), sc))
+                    named.append((f"s{level}-{fv:g}-{fp:g}", scaled_set(base, sc), sc))
         got = run([(name, g) for name, g, _ in named])
         n += len(named)
         # each axis: the best pair on its own tests (the centre first: it keeps ties)
         best_axis = {a: (score_rows(centre_rows, specs, varied, axis=a).key, centre[a]) for a in axes}
         for name, g, sc in named:
             r = got[name]
-            evaluated.append((score_rows(r, specs, varied).key, g, sc, r))
+            evaluated.append((score_rows(r, specs, varied).key, g, sc, r, start))
             for a in axes:
                 k = score_rows(r, specs, varied, axis=a).key
                 if k < best_axis[a][0]:
@@ -268,11 +282,11 @@ def robust_tune(cases: list[dict[str, float]], *, specs, base_params, seed: int 
             r = centre_rows if combo == centre else same[0]
             key = score_rows(r, specs, varied).key
         else:
-            g = scaled_set(nominal, combo)
+            g = scaled_set(base, combo)
             r = run([("combined", g)])["combined"]
             n += 1
             key = score_rows(r, specs, varied).key
-            evaluated.append((key, g, combo, r))
+            evaluated.append((key, g, combo, r, start))
         extra = int(combo != centre and not same)
         search.append({"stage": level, "factors": list(factors), "candidates": len(named) + extra,
                        "per_axis": {a: {"vel": round(combo[a][0], 4), "pos": round(combo[a][1], 4),
@@ -284,13 +298,13 @@ def robust_tune(cases: list[dict[str, float]], *, specs, base_params, seed: int 
         say(f"stage {level + 1}/{len(stages)}: combined set {key[0]} violations, {key[1]} failed cases, "
             f"cost {_num(key[2])}")
     best = min(evaluated, key=lambda e: e[0])  # first of equals: the nominal set wins ties
-    _key, proposed, scales, prow = best
+    _key, proposed, scales, prow, start = best
     rows["proposed"] = prow
     scores["proposed"] = score_rows(prow, specs, varied)
     workers = runner.n_workers if runner is not None else 0
     return RobustTuneOutcome(cases, varied, axes, nominal, present, proposed,
                              {a: (round(v, 4), round(p, 4)) for a, (v, p) in scales.items()}, scores, rows,
-                             candidates=n, search=search, nominal_tune=tune_summary,
+                             candidates=n, search=search, start=start, nominal_tune=tune_summary,
                              wall_s=time.perf_counter() - t0, workers=workers)
 
 

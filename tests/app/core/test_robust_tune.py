@@ -96,10 +96,12 @@ def test_robust_set_is_no_worse_than_the_nominal_set_and_its_numbers_are_evaluat
     assert proposed.key <= nominal.key
     assert proposed.violations == 0
     assert out.candidates >= 16 and [s["stage"] for s in out.search] == [0, 1]
-    # yaw and roll untouched; pitch loop gains scaled by the reported factors
+    # yaw and roll untouched; pitch loop gains: the base set's (nominal or present) scaled by the factors
     v, p = out.scales["pitch"]
+    assert out.start["pitch"] in ("nominal", "present")
+    base_set = out.present if out.start["pitch"] == "present" else out.nominal
     for key, g in out.proposed.items():
-        n = out.nominal[key]
+        n = out.nominal[key] if key.axis != "PITCH" else base_set[key]
         if key.axis != "PITCH":
             assert g == n
         else:
@@ -115,6 +117,7 @@ def test_robust_set_is_no_worse_than_the_nominal_set_and_its_numbers_are_evaluat
     assert doc["proposed"]["worst"]["cost"] <= doc["nominal"]["worst"]["cost"] or proposed.violations < \
         nominal.violations
     assert doc["proposed"]["scales"] == {"pitch": {"vel": v, "pos": p}}
+    assert doc["proposed"]["start"] == out.start
 
 
 def test_evaluate_sets_on_a_cluster_gives_the_rows_of_evaluate(pitch_specs):
