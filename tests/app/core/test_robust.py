@@ -195,6 +195,8 @@ def test_the_factory_gain_file_holds_the_firmwares_factory_set():
     assert factory == factory_gains()
     assert factory[GainKey("VEL", "PITCH", "P")] == Gain(*FACTORY_VEL["pitch_pos"], 0.0)
     assert factory != seed_hardware_gains()
+    robust = load_gain_set(root / "assets/gains/robust-payload.toml")  # kardan tune --robust's proposal
+    assert set(robust) == set(factory) and robust[GainKey("VEL", "PITCH", "P")] == Gain(0.4, 0.05, 0.0)
 
 
 @pytest.mark.parametrize("fixed_point", [False, True])
