@@ -37,7 +37,7 @@ MAX_STEP_RAD = 0.35
 class HuntKind(TestKind):
     name = "hunt"
     summary = "position-loop hunting at rest after a small step, all axes at once"
-    param_keys = {"axes": ("yaw", "roll", "pitch"), "step_rad": 10.0 / DEG, "hold_s": 1.2}
+    param_keys = {"axes": ("yaw", "roll", "pitch"), "step_rad": 10.0 / DEG, "hold_s": 1.5}
     summary_keys = ("hunting",)
 
     def validate(self, spec: TestSpec) -> None:

@@ -57,7 +57,7 @@ MEASURE_LEGS = 3
 VERIFY_S = 68.0
 #: device time kept after the loop measurements: the hunting probes, two seed runs and a
 #: partial third one (s)
-RESERVE_S = 4 * 3.7 + 2 * VERIFY_S + 45.0
+RESERVE_S = 4 * 4.6 + 2 * VERIFY_S + 45.0
 
 
 @dataclass
@@ -259,14 +259,14 @@ class _Measure:
         resp = result.series["responses"]
         by_dir = {("P" if k == "+" else "N"): v for k, v in resp.items()}
         self.out.loops.append({"stage": stage, "axis": axis, "device_ticks": LOOP.device_ticks(spec),
-                               "gains": {d: [g.K, g.Ti_s] for d, g in gains.items()},
+                               "gains": {d: [g.K, g.Ti_s, g.Td_s] for d, g in gains.items()},
                                "directions": {d: loop_metrics(r) for d, r in by_dir.items()}})
         return by_dir
 
 
 #: position gains the hunting search tries (1/s), and the probe's device time (s)
 K_POS_LEVELS = (16.0, 20.0, 25.0, 32.0, 40.0, 50.0, 63.0, 80.0, 100.0, 125.0, 160.0)
-HUNT_PROBE_S = 3.7
+HUNT_PROBE_S = 4.6
 
 
 def scaled_response(resp, factor: float):
@@ -344,7 +344,9 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
         refined = [refine_model(m, first[m.direction], vel0[m.direction][0]) if m.direction in first else m
                    for m in pair]
         measured = {d: [(first[d], vel0[d][0])] for d in first}
-        vel, _, _ = design_axis_measured(refined, measured, objective, STAB_HZ[axis])
+        # the derivative's bound comes from the duty-step time constant (the loop fit trades tau for lag)
+        vel, _, _ = design_axis_measured(refined, measured, objective, STAB_HZ[axis],
+                                         td_max_s={m.direction: m.tau_s / 4 for m in pair})
         gains = {d: g for d, (g, _) in vel.items()}
         final = measure(axis, gains, MEASURE_LEGS, "proposed")
         # a direction that misses its targets: K and K Ts/Ti scaled down together, the factor

@@ -7,7 +7,8 @@ The loop the firmware runs (docs/firmware.md), sampled at Ts = 10 ms, as a discr
   measured, a fitted extra delay ``lag_s`` (:mod:`app.core.tuning.loopfit`); the encoder's
   raw rate (3.6) is the *mean* rate over the last sample (a backward difference of the angle);
 * velocity filter (3.8): ``w = 3/4 w + 1/4 w_raw``; angle filter (3.7): ``1/2, 1/2``;
-* velocity PI, Algorithm 3.1 with Td = 0: ``C(z) = K + K Ts/Ti / (1 - z^-1)``;
+* velocity PI(D), Algorithm 3.1: ``C(z) = K + K Ts/Ti / (1 - z^-1) + K Td/Ts (1 - z^-1)``
+  (Td 0, 2 or 4 ms: :data:`TD_GRID_S`);
 * position P on the filtered angle around the closed velocity loop.
 
 Rule for the velocity PI (MIGO, Åström and Hägglund: M-constrained integral gain
@@ -69,7 +70,9 @@ def plant_response(model, z1: np.ndarray = Z1) -> np.ndarray:
 
 
 def pi_response(gain: Gain, z1: np.ndarray = Z1) -> np.ndarray:
-    return gain.K + _ki(gain) / (1 - z1)
+    """Algorithm 3.1 at ``z1``: ``K + K Ts/Ti / (1 - z^-1) + K Td/Ts (1 - z^-1)`` (derivative on
+    the error)."""
+    return gain.K + _ki(gain) / (1 - z1) + gain.K * gain.Td_s / TICK_S * (1 - z1)
 
 
 def vel_filter(z1: np.ndarray = Z1) -> np.ndarray:
@@ -130,23 +133,31 @@ def flicker_bound(model) -> float:
 #: takes up a friction step (a reversal, a gravity change) within a fraction of a second
 LOOP_GAIN_GRID = np.geomspace(0.05, 6.0, 44)
 TI_GRID_S = np.geomspace(0.008, 0.15, 30)
+#: derivative times tried (s): a little phase lead at the crossover lets K rise at the same Ms
+TD_GRID_S = (0.0, 0.002, 0.004)
 
 
-def velocity_candidates(model, rule: dict | None = None) -> list[tuple[Gain, Margins]]:
-    """Every velocity PI on the grid whose loop meets ``rule`` (default :data:`VEL_RULE`) and
-    the flicker bound."""
+def velocity_candidates(model, rule: dict | None = None, td_max_s: float | None = None) -> list[tuple[Gain, Margins]]:
+    """Every velocity PI(D) on the grid whose loop meets ``rule`` (default :data:`VEL_RULE`) and
+    the flicker bound, with Td at most ``td_max_s`` (default a quarter of the model's time
+    constant: the derivative makes up for the lag of the mechanical pole; on a joint whose pole
+    is far faster than the sample, pitch, it only adds gain to the noise, and in ATT it made
+    the 5 Hz residual three times larger)."""
     rule = VEL_RULE if rule is None else rule
+    td_max_s = model.tau_s / 4 if td_max_s is None else td_max_s
     out = []
     plant = plant_response(model) * VEL_FILTER
     for g in LOOP_GAIN_GRID:
         K = float(g / model.K_rad_s)
-        if K * FLICKER_RAD_S > flicker_bound(model):
-            continue
-        for Ti in TI_GRID_S:
-            gain = Gain(round(K, 6), round(float(Ti), 6), 0.0)
-            m = margins(pi_response(gain) * plant)
-            if _passes(m, rule):
-                out.append((gain, m))
+        for Td in (t for t in TD_GRID_S if t <= td_max_s + 1e-9):
+            # one count of flicker passes K, and twice K Td/Ts through the derivative
+            if K * (1 + 2 * Td / TICK_S) * FLICKER_RAD_S > flicker_bound(model):
+                continue
+            for Ti in TI_GRID_S:
+                gain = Gain(round(K, 6), round(float(Ti), 6), Td)
+                m = margins(pi_response(gain) * plant)
+                if _passes(m, rule):
+                    out.append((gain, m))
     return out
 
 

@@ -90,7 +90,7 @@ def predicted_lines(resp, gain_measured, gain_new):
 MODEL_GROSS_RULE = {"pm_deg": 30.0, "gm_db": 4.0, "ms": 2.0}
 
 
-def passing_candidates(model, measured, rule: dict | None = None):
+def passing_candidates(model, measured, rule: dict | None = None, td_max_s: float | None = None):
     """The velocity PIs meeting ``rule`` (default :data:`app.core.tuning.design.VEL_RULE`) on
     every measured loop of ``measured`` (``[(LoopResponse, gain it was measured with)]``) as
     predicted for the candidate (:func:`predicted_lines`) and :data:`MODEL_GROSS_RULE` on the
@@ -102,7 +102,7 @@ def passing_candidates(model, measured, rule: dict | None = None):
     rule = VEL_RULE if rule is None else rule
     out, worst = [], None
     usable = [(r, g) for r, g in measured if len(r.freq_hz) >= 3]
-    for gain, m in velocity_candidates(model, MODEL_GROSS_RULE if usable else rule):
+    for gain, m in velocity_candidates(model, MODEL_GROSS_RULE if usable else rule, td_max_s):
         pm, ms = math.inf, 0.0
         for resp, g0 in usable:
             p, s_ = line_margins(resp.freq_hz, predicted_lines(resp, g0, gain))
@@ -119,7 +119,8 @@ def passing_candidates(model, measured, rule: dict | None = None):
 K_POS_SCORE = 60.0
 
 
-def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_stab_hz: float = 2.0):
+def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_stab_hz: float = 2.0,
+                         td_max_s: dict | None = None):
     """Velocity PI per direction and the axis's position P, chosen together on the measured lines.
 
     Per direction the candidates are :func:`passing_candidates` (MIGO's constraints on the
@@ -135,7 +136,7 @@ def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_s
     vel = {}
     for model in pair:
         meas = measured.get(model.direction, [])
-        cands = passing_candidates(model, meas)
+        cands = passing_candidates(model, meas, td_max_s=(td_max_s or {}).get(model.direction))
         if not cands:
             from app.core.tuning.design import design_velocity
 

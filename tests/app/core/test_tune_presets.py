@@ -123,14 +123,19 @@ def test_position_gain_is_the_largest_that_does_not_hunt(tunes, name):
             assert all(h > k_pos for h in hunting)
 
 
-def test_default_and_unseen_presets_improve_at_least_one_axis(tunes):
-    """A verified tune on the default preset and on the 4S and friction presets tunes at least
-    one axis and beats the hardware set's residual there (the 200 g payload's pitch is not
-    identified well enough to win: see docs/tuning.md)."""
-    for name in ("default", "4S 14.8 V", "other friction"):
+def test_default_and_unseen_presets_beat_the_hardware_set_by_30_percent_on_an_axis(tunes):
+    """Section 3: no stabilisation residual worse than the hardware set's, at least 30 %
+    smaller on one axis: verified on the default, 4S and friction presets.  On the 200 g
+    payload the tuned axes win too, but the verification fails on the kept yaw axis: the
+    hardware yaw set itself limit-cycles there (docs/tuning.md)."""
+    for name in PRESETS:
         out, _ = tunes[name]
-        assert out.passed, name
-        changes = [row["residual_change_pct"] for row in out.verify["tests"]
-                   if row["kind"] == "stabilise" and row["axis"] not in out.kept_present]
-        assert changes and min(changes) < 0.0, (name, changes)
-        assert all(math.isfinite(c) for c in changes)
+        changes = {row["axis"]: row["residual_change_pct"] for row in out.verify["tests"]
+                   if row["kind"] == "stabilise" and row["axis"] not in out.kept_present}
+        assert changes and min(changes.values()) <= -30.0, (name, changes)
+        assert all(math.isfinite(c) and c <= 2.0 for c in changes.values()), (name, changes)
+        if name != "200 g camera":
+            assert out.passed, name
+    payload, _ = tunes["200 g camera"]
+    yaw = [row for row in payload.verify["tests"] if row["axis"] == "yaw" and row["failures"]]
+    assert payload.passed is False and yaw and yaw[0]["limit_cycle"]["present"] is True
