@@ -58,15 +58,18 @@ TARGETS: dict[str, tuple[list[str], list[str]]] = {
     "gains": (["app/core/gains.py"],
               ["tests/app/core/test_gains_*.py", "tests/app/core/test_session.py",
                "tests/app/qt/test_qt_gains.py"]),
-    "recorder": (["app/core/recording.py", "app/core/kdlog.py"],
-                 ["tests/app/core/test_recording.py", "tests/app/core/test_replay.py"]),
+    "recorder": (["app/core/recording.py", "app/core/kdlog.py", "app/core/session_telemetry.py"],
+                 ["tests/app/core/test_recording.py", "tests/app/core/test_replay.py",
+                  "tests/app/core/test_export.py"]),
 }
 
 #: pytest options of every mutant run: file order (a mutant's verdict must not depend on a
 #: shuffle), stop at the first failure (a killed mutant needs no more tests), no pytest-timeout
 #: (mutmut times each mutant itself; the first run in a fresh copy JIT-compiles the plant's
 #: numba kernels, minutes on a loaded machine)
-PYTEST_ARGS = ["-p", "no:randomly", "-p", "no:cacheprovider", "--timeout=0", "-x", "-q"]
+PYTEST_ARGS = ["-p", "no:randomly", "-p", "no:cacheprovider", "--timeout=0", "-x", "-q",
+               # 20 s of a real-time UDP gimbal (the server's stream scheduling, not the protocol)
+               "--deselect=tests/protocol/test_mav_hardening.py::test_torn_frame_of_one_peer_does_not_hold_back_another"]
 #: what tests read besides the code (parameter presets, test files, gain sets, docs)
 ALSO_COPY = ["assets", "docs", "README.md", "bench", "scripts"]
 NAME_RE = re.compile(r"^(?P<module>.+?)\.x[_ǁ]")

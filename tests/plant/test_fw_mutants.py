@@ -1,0 +1,241 @@
+"""Firmware behaviour that mutation testing (scripts/mutation.py, target ``firmware``) found
+untested: the Python API's rejections, power-up state, $DEFAULTS/$LOAD reaching every PID,
+duty rounding, the JVEL/RATE references and mode entry without a setpoint.
+
+The firmware runs on synthetic sensor readings (joints held still at chosen angles), so
+every expected number is computed here from the spec and the seed's Algorithm 3.1.
+"""
+
+import math
+
+import pytest
+
+from plant.device import SimulatedGimbal
+from plant.firmware import Firmware, NvStore
+from plant.simulator import SensorReading
+from protocol.errors import CommandRejected
+from protocol.types import Gain, GainKey, all_gain_keys
+from tests.plant.test_fw_commands import ask
+
+COUNTS = 1024  # 10-bit encoders, theta = 2 pi n / 1024 - pi (ERRATA "encoder mapping")
+
+
+def still(theta=(0.0, 0.0, 0.0)) -> SensorReading:
+    """A reading of a gimbal at rest at joint angles ``theta`` (nearest encoder count)."""
+    n = tuple(round((t + math.pi) * COUNTS / (2 * math.pi)) % COUNTS for t in theta)
+    return SensorReading(0.0, n, (0, 0, 0), (0.0, 0.0, -9.81), 0.0)
+
+
+def run(fw: Firmware, ticks: int, theta=(0.0, 0.0, 0.0)) -> list[tuple[int, int, int]]:
+    r = still(theta)
+    return [fw.tick(r) for _ in range(ticks)]
+
+
+class FakeSim:
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, float, float]] = []
+
+    def set_base_motion(self, axis, amp, hz) -> None:
+        self.calls.append((axis, amp, hz))
+
+    def base_moving(self) -> bool:
+        return False
+
+
+def rejected(call) -> CommandRejected:
+    with pytest.raises(CommandRejected) as exc:
+        call()
+    return exc.value
+
+
+# -- power-up -------------------------------------------------------------------------------------
+def test_power_up_state_before_the_first_tick():
+    fw = Firmware()
+    assert fw.mode == "IDLE" and not fw.motors_on
+    assert fw.motor_permille == [0, 0, 0]
+    assert fw.references == ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert fw.trate_hz == 50  # uart-v1.md: power-up default 50 Hz
+    assert fw.tick_count == 0 and fw.rx_bad == 0 and fw.tx_drop == 0
+
+
+# -- the Python API rejects with the UART's command name and NAK code, and says why -------------
+def _api_cases(fw: Firmware, sim_fw: Firmware):
+    return [
+        (lambda: fw.set_mode("FLY"), "MODE", "FIELDS"),
+        (lambda: fw.set_setpoint("IDLE", (0, 0, 0)), "SP", "FIELDS"),
+        (lambda: fw.set_setpoint("JPOS", ("x", 0, 0)), "SP", "FIELDS"),
+        (lambda: fw.set_setpoint("JPOS", (0, 0)), "SP", "FIELDS"),
+        (lambda: fw.set_setpoint("JPOS", (0, math.nan, 0)), "SP", "FIELDS"),
+        (lambda: fw.set_setpoint("DUTY", (0, 1001, 0)), "SP", "RANGE"),
+        (lambda: fw.set_setpoint("ATT", (0, 1.2, 0)), "SP", "RANGE"),   # roll limit 0.9 rad
+        (lambda: fw.set_gain(GainKey("VEL", "YAW", "P"), Gain(1001.0, 0.0, 0.0)), "GAIN", "RANGE"),
+        (lambda: fw.set_telemetry_rate(3.5), "TRATE", "FIELDS"),
+        (lambda: fw.set_telemetry_rate(True), "TRATE", "FIELDS"),
+        (lambda: fw.set_telemetry_rate(101), "TRATE", "RANGE"),
+        (lambda: fw.get_limits("TILT"), "LIM?", "FIELDS"),
+        (lambda: fw.sim_base("PITCH", 0.1, 1.0), "SIM", "UNSUPPORTED"),
+        (lambda: sim_fw.sim_base("TILT", 0.1, 1.0), "SIM", "FIELDS"),
+        (lambda: sim_fw.sim_base("PITCH", 1.5, 1.0), "SIM", "RANGE"),
+        (lambda: sim_fw.sim_base("PITCH", 0.0, 0.0), "SIM", "RANGE"),
+    ]
+
+
+def test_api_rejections_name_the_command_and_code_and_give_a_reason():
+    fw, sim_fw = Firmware(), Firmware(sim=FakeSim())
+    run(fw, 2)
+    for call, command, code in _api_cases(fw, sim_fw):
+        exc = rejected(call)
+        assert (exc.command, exc.code) == (command, code), (command, code, exc)
+        assert isinstance(exc.detail, str) and len(exc.detail) > 3, (command, exc.detail)
+    assert fw.mode == "IDLE"  # a rejected command changes nothing
+    assert sim_fw.sim.calls == []
+    fw.set_mode("JPOS")
+    exc = rejected(fw.calibrate)
+    assert (exc.command, exc.code) == ("CAL", "MODE") and "IDLE" in exc.detail
+    exc = rejected(lambda: fw.set_gain(GainKey("POS", "ROLL", "N"), Gain(1.0, 0.0, 10.5)))
+    assert "Td" in exc.detail or "10.5" in exc.detail  # the reason names the term out of range
+
+
+def test_every_command_but_stop_is_busy_during_calibration_with_its_own_name():
+    fw = Firmware(sim=FakeSim())
+    run(fw, 2)
+    fw.calibrate()
+    key = GainKey("VEL", "ROLL", "P")
+    for call, command in [
+        (lambda: fw.set_mode("JPOS"), "MODE"), (lambda: fw.set_setpoint("JPOS", (0, 0, 0)), "SP"),
+        (lambda: fw.get_gain(key), "GAIN?"), (lambda: fw.set_gain(key, Gain(1.0, 0.0, 0.0)), "GAIN"),
+        (fw.save_gains, "SAVE"), (fw.load_gains, "LOAD"), (fw.default_gains, "DEFAULTS"),
+        (lambda: fw.set_telemetry_rate(10), "TRATE"), (fw.calibrate, "CAL"),
+        (lambda: fw.get_limits("YAW"), "LIM?"), (lambda: fw.sim_base("YAW", 0.1, 1.0), "SIM"),
+    ]:
+        exc = rejected(call)
+        assert (exc.command, exc.code) == (command, "BUSY")
+    fw.stop()  # STOP is allowed; calibration goes on
+    assert fw.calibrating
+
+
+def test_sim_base_passes_amplitude_and_frequency_and_a_stop_as_zero():
+    fw = Firmware(sim=FakeSim())
+    fw.sim_base("roll", 0.2, 1.5)
+    fw.sim_base("ROLL", 0.0, 1.5)
+    assert fw.sim.calls == [("ROLL", 0.2, 1.5), ("ROLL", 0.0, 0.0)]
+
+
+def test_save_load_defaults_are_acked_by_name_over_the_uart():
+    dev = SimulatedGimbal(seed=3)
+    assert ask(dev, "SAVE") == [("ACK", ("SAVE",))]
+    assert ask(dev, "LOAD") == [("ACK", ("LOAD",))]
+    assert ask(dev, "DEFAULTS") == [("ACK", ("DEFAULTS",))]
+
+
+# -- $DEFAULTS and $LOAD reach every PID, both loops, both directions ------------------------------
+def _odd_gains() -> dict[GainKey, Gain]:
+    out = {}
+    for i, key in enumerate(all_gain_keys()):
+        out[key] = Gain(0.3 + 0.7 * i if key.loop == "VEL" else 5.0 + 3.0 * i, 0.02 + 0.01 * i, 0.0)
+    return out
+
+
+def _response(fw: Firmware) -> list:
+    """Duty and velocity reference through a JPOS step each way (P and N sets of both loops)."""
+    out = []
+    run(fw, 3)
+    for sp in ((0.004, -0.004, 0.004), (-0.004, 0.004, -0.004)):
+        fw.set_setpoint("JPOS", sp)
+        for _ in range(8):
+            out.append((run(fw, 1)[0], tuple(fw.omega_ref_rad_s)))
+    return out
+
+
+def test_defaults_restore_the_factory_pids_not_only_the_table():
+    reference = _response(Firmware())
+    fw = Firmware()
+    for key, gain in _odd_gains().items():
+        fw.set_gain(key, gain)
+    changed = _response(Firmware(nv_store=_store(_odd_gains())))
+    assert changed != reference  # the scenario sees the gains
+    fw.default_gains()
+    fw.set_mode("IDLE")
+    assert _response(fw) == reference
+
+
+def _store(gains) -> NvStore:
+    nv = NvStore()
+    nv.write(gains)
+    return nv
+
+
+def test_load_restores_the_stored_pids():
+    stored = _odd_gains()
+    powered_up = _response(Firmware(nv_store=_store(stored)))  # power-up reads the stored set
+    fw = Firmware(nv_store=_store(stored))
+    fw.default_gains()
+    assert _response(Firmware()) != powered_up
+    fw.load_gains()
+    fw.set_mode("IDLE")
+    assert fw.all_gains() == stored
+    assert _response(fw) == powered_up
+
+
+# -- the duty is the rounded permille of the velocity PID output -------------------------------------
+@pytest.mark.parametrize("fixed_point", [False, True])
+def test_duty_is_the_rounded_permille_of_the_pid_output(fixed_point):
+    fw = Firmware(fixed_point=fixed_point)
+    for key in all_gain_keys():  # P-only loops: duty = 1000 * K_vel * K_pos * error
+        fw.set_gain(key, Gain(1.0 if key.loop == "POS" else 0.1, 0.0, 0.0))
+    run(fw, 2)
+    fw.set_setpoint("JPOS", (0.0512, -0.0512, 0.0568))  # 5.12, -5.12, 5.68 permille
+    (duty,) = run(fw, 1)
+    assert duty == (5, -5, 6)
+
+
+# -- JVEL and RATE references ---------------------------------------------------------------------
+def test_jvel_reference_integrates_the_setpoint_and_stays_within_the_limits():
+    fw = Firmware()
+    run(fw, 2)
+    fw.set_setpoint("JVEL", (0.5, -0.5, 20.0))   # pitch clamped to the 10 rad/s maximum
+    run(fw, 10)
+    theta_r, omega_r = fw.references
+    assert theta_r[0] == pytest.approx(0.05) and theta_r[1] == pytest.approx(-0.05)
+    assert theta_r[2] == pytest.approx(1.0)       # 10 x 0.1 rad, at the pitch limit 1.0 rad
+    assert omega_r[:2] == pytest.approx((0.5, -0.5))
+    fw.set_setpoint("JVEL", (0.0, -10.0, 0.0))
+    run(fw, 20)
+    assert fw.references[0][1] == pytest.approx(-0.9)  # the roll limit, not beyond
+    assert fw.references[0][0] == pytest.approx(0.05)
+
+
+def test_rate_joint_rate_reference_is_clamped_both_ways():
+    fw = Firmware()
+    theta = (0.0, 0.8, 0.0)
+    run(fw, 3, theta)
+    roll = fw.joint_angles_rad[1]
+    fw.set_setpoint("RATE", (10.0, 0.0, 0.0))
+    run(fw, 1, theta)
+    # J^-1 at roll 0.8: yaw rate 10 / cos(roll) = 14.4 -> 10; pitch -tan(roll) 10 = -10.3 -> -10
+    assert math.tan(roll) * 10.0 > 10.0
+    assert fw.omega_ref_rad_s == pytest.approx([10.0, 0.0, -10.0])
+    fw.set_setpoint("RATE", (-10.0, 0.0, 0.0))
+    run(fw, 1, theta)
+    assert fw.omega_ref_rad_s == pytest.approx([-10.0, 0.0, 10.0])
+
+
+@pytest.mark.parametrize("mode", ["JVEL", "RATE"])
+def test_rate_modes_entered_without_a_setpoint_hold_with_the_position_loop(mode):
+    fw = Firmware()
+    run(fw, 3)
+    fw.set_mode(mode)
+    moved = (0.06, 0.0, 0.0)  # pushed away by hand: the position loop pushes back
+    run(fw, 30, moved)
+    theta = fw.joint_angles_rad[0]
+    assert theta > 0.05
+    assert fw.theta_ref_rad == pytest.approx([0.0, 0.0, 0.0])
+    assert fw.omega_ref_rad_s[0] == pytest.approx(-40.0 * theta)  # factory POS K = 40
+
+
+def test_duty_mode_entered_without_a_setpoint_outputs_zero():
+    fw = Firmware()
+    run(fw, 2)
+    fw.set_mode("DUTY")
+    assert run(fw, 3) == [(0, 0, 0)] * 3
+    assert fw.motors_on
