@@ -12,8 +12,9 @@ import pytest
 
 from plant.device import SimulatedGimbal
 from plant.firmware import Firmware, NvStore
+from plant.fw_gains import seed_simulation_gains
 from plant.simulator import SensorReading
-from protocol.errors import CommandRejected
+from protocol.errors import CommandRejected, StorageFailed
 from protocol.types import Gain, GainKey, all_gain_keys
 from tests.plant.test_fw_commands import ask
 
@@ -177,16 +178,51 @@ def test_load_restores_the_stored_pids():
     assert _response(fw) == powered_up
 
 
-# -- the duty is the rounded permille of the velocity PID output -------------------------------------
+# -- the duty is the rounded permille of the velocity PID output; P/N sets; the limit barrier ------
+def _p_only(fw: Firmware, pos=(1.0, 1.0), vel=(0.1, 0.1)) -> None:
+    """P-only loops (Ti = Td = 0), gains (P set, N set) per loop: duty = 1000 K_vel K_pos e."""
+    for key in all_gain_keys():
+        k_p, k_n = pos if key.loop == "POS" else vel
+        fw.set_gain(key, Gain(k_p if key.direction == "P" else k_n, 0.0, 0.0))
+
+
 @pytest.mark.parametrize("fixed_point", [False, True])
-def test_duty_is_the_rounded_permille_of_the_pid_output(fixed_point):
+@pytest.mark.parametrize("vel,setpoint,duty", [
+    (0.1, (0.0512, -0.0512, 0.0568), (5, -5, 6)),          # 5.12, -5.12, 5.68 permille
+    (1.0, (0.5004, -0.2006, 0.3006), (500, -201, 301)),     # 500.4 (x 1001 would be 500.9)
+])
+def test_duty_is_the_rounded_permille_of_the_pid_output(fixed_point, vel, setpoint, duty):
     fw = Firmware(fixed_point=fixed_point)
-    for key in all_gain_keys():  # P-only loops: duty = 1000 * K_vel * K_pos * error
-        fw.set_gain(key, Gain(1.0 if key.loop == "POS" else 0.1, 0.0, 0.0))
+    _p_only(fw, vel=(vel, vel))
     run(fw, 2)
-    fw.set_setpoint("JPOS", (0.0512, -0.0512, 0.0568))  # 5.12, -5.12, 5.68 permille
-    (duty,) = run(fw, 1)
-    assert duty == (5, -5, 6)
+    fw.set_setpoint("JPOS", setpoint)
+    assert run(fw, 1) == [duty]
+
+
+@pytest.mark.parametrize("fixed_point", [False, True])
+def test_each_loop_picks_its_gain_set_by_the_sign(fixed_point):
+    fw = Firmware(fixed_point=fixed_point)
+    _p_only(fw, pos=(1.0, 2.0), vel=(0.1, 0.3))
+    run(fw, 2)
+    fw.set_setpoint("JPOS", (0.05, -0.05, 0.02))
+    # + error: P sets, 0.1 x 1 x 0.05; - error: N sets, 0.3 x 2 x -0.05 (uart-v1.md: P for >= 0)
+    assert run(fw, 1) == [(5, -30, 2)]
+    assert fw.omega_ref_rad_s == pytest.approx([0.05, -0.1, 0.02], abs=1e-4)  # IQ24 encoder offset 9e-6 rad
+
+
+@pytest.mark.parametrize("fixed_point", [False, True])
+def test_velocity_reference_is_held_back_near_the_joint_limits(fixed_point):
+    fw = Firmware(fixed_point=fixed_point)
+    _p_only(fw, pos=(100.0, 100.0))
+    theta = (3.0, -0.85, 0.0)             # yaw 0.1 rad below +3.1, roll 0.05 above -0.9
+    run(fw, 20, theta)
+    th = fw.joint_angles_rad
+    fw.set_setpoint("JPOS", (3.1, -0.9, th[2]))  # pitch: no error (its IQ24 angle is not exactly 0)
+    run(fw, 1, theta)
+    # no faster than 40 1/s x the distance left to the limit (docs/firmware.md)
+    top, bottom = 40.0 * (3.1 - th[0]), 40.0 * (-0.9 - th[1])
+    assert 100.0 * (3.1 - th[0]) > top and 100.0 * (-0.9 - th[1]) < bottom
+    assert fw.omega_ref_rad_s == pytest.approx([top, bottom, 0.0], abs=1e-5)
 
 
 # -- JVEL and RATE references ---------------------------------------------------------------------
@@ -239,3 +275,29 @@ def test_duty_mode_entered_without_a_setpoint_outputs_zero():
     fw.set_mode("DUTY")
     assert run(fw, 3) == [(0, 0, 0)] * 3
     assert fw.motors_on
+
+
+# -- the gain sets and the flash ------------------------------------------------------------------
+def test_seed_simulation_gains_are_the_table_3_1_simulation_column():
+    table = {("YAW", "P"): (1.5, 0.007), ("YAW", "N"): (1.8, 0.008), ("ROLL", "P"): (0.8, 0.02),
+             ("ROLL", "N"): (0.5, 0.02), ("PITCH", "P"): (0.08, 0.005), ("PITCH", "N"): (0.07, 0.005)}
+    gains = seed_simulation_gains()
+    assert len(gains) == 12
+    for (axis, d), (k, ti) in table.items():
+        assert gains[GainKey("VEL", axis, d)] == Gain(k, ti, 0.0)
+        assert gains[GainKey("POS", axis, d)] == Gain(40.0, 0.0, 0.0)
+
+
+def test_nv_file_errors_name_the_file_and_the_reason(tmp_path):
+    with pytest.raises(ValueError, match=f"non-volatile memory file {tmp_path}: is a directory"):
+        NvStore(tmp_path)
+    path = tmp_path / "sub" / "nv.json"
+    with pytest.raises(ValueError, match="directory .*sub does not exist"):
+        NvStore(path)
+    (tmp_path / "sub").mkdir()
+    nv = NvStore(path)
+    (tmp_path / "sub").rmdir()  # the flash's directory vanished after power-up
+    with pytest.raises(StorageFailed) as exc:
+        nv.write(Firmware().all_gains())
+    assert exc.value.command == "SAVE" and exc.value.code == "UNSUPPORTED"
+    assert exc.value.detail == f"cannot write {path}: No such file or directory"
