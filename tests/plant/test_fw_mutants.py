@@ -61,38 +61,41 @@ def test_power_up_state_before_the_first_tick():
 
 # -- the Python API rejects with the UART's command name and NAK code, and says why -------------
 def _api_cases(fw: Firmware, sim_fw: Firmware):
+    """(call, command, NAK code, the reason a user reads: the MAVLink server and logs show it)."""
     return [
-        (lambda: fw.set_mode("FLY"), "MODE", "FIELDS"),
-        (lambda: fw.set_setpoint("IDLE", (0, 0, 0)), "SP", "FIELDS"),
-        (lambda: fw.set_setpoint("JPOS", ("x", 0, 0)), "SP", "FIELDS"),
-        (lambda: fw.set_setpoint("JPOS", (0, 0)), "SP", "FIELDS"),
-        (lambda: fw.set_setpoint("JPOS", (0, math.nan, 0)), "SP", "FIELDS"),
-        (lambda: fw.set_setpoint("DUTY", (0, 1001, 0)), "SP", "RANGE"),
-        (lambda: fw.set_setpoint("ATT", (0, 1.2, 0)), "SP", "RANGE"),   # roll limit 0.9 rad
-        (lambda: fw.set_gain(GainKey("VEL", "YAW", "P"), Gain(1001.0, 0.0, 0.0)), "GAIN", "RANGE"),
-        (lambda: fw.set_telemetry_rate(3.5), "TRATE", "FIELDS"),
-        (lambda: fw.set_telemetry_rate(True), "TRATE", "FIELDS"),
-        (lambda: fw.set_telemetry_rate(101), "TRATE", "RANGE"),
-        (lambda: fw.get_limits("TILT"), "LIM?", "FIELDS"),
-        (lambda: fw.sim_base("PITCH", 0.1, 1.0), "SIM", "UNSUPPORTED"),
-        (lambda: sim_fw.sim_base("TILT", 0.1, 1.0), "SIM", "FIELDS"),
-        (lambda: sim_fw.sim_base("PITCH", 1.5, 1.0), "SIM", "RANGE"),
-        (lambda: sim_fw.sim_base("PITCH", 0.0, 0.0), "SIM", "RANGE"),
+        (lambda: fw.set_mode("FLY"), "MODE", "FIELDS", "unknown mode FLY"),
+        (lambda: fw.set_setpoint("IDLE", (0, 0, 0)), "SP", "FIELDS", "no setpoint for mode IDLE"),
+        (lambda: fw.set_setpoint("JPOS", ("x", 0, 0)), "SP", "FIELDS", "values must be numbers"),
+        (lambda: fw.set_setpoint("JPOS", (0, 0)), "SP", "FIELDS", "three finite values needed"),
+        (lambda: fw.set_setpoint("JPOS", (0, math.nan, 0)), "SP", "FIELDS", "three finite values needed"),
+        (lambda: fw.set_setpoint("DUTY", (0, 1001, 0)), "SP", "RANGE", "duty outside -1000..1000 permille"),
+        (lambda: fw.set_setpoint("ATT", (0, 1.2, 0)), "SP", "RANGE",   # roll limit 0.9 rad
+         "ROLL would need 1.2000 rad, limits -0.9..0.9"),
+        (lambda: fw.set_gain(GainKey("VEL", "YAW", "P"), Gain(1001.0, 0.0, 0.0)), "GAIN", "RANGE", None),
+        (lambda: fw.set_telemetry_rate(3.5), "TRATE", "FIELDS", "integer Hz needed"),
+        (lambda: fw.set_telemetry_rate(True), "TRATE", "FIELDS", "integer Hz needed"),
+        (lambda: fw.set_telemetry_rate(101), "TRATE", "RANGE", "0..100 Hz"),
+        (lambda: fw.get_limits("TILT"), "LIM?", "FIELDS", "unknown axis TILT"),
+        (lambda: fw.sim_base("PITCH", 0.1, 1.0), "SIM", "UNSUPPORTED", "not a simulator"),
+        (lambda: sim_fw.sim_base("TILT", 0.1, 1.0), "SIM", "FIELDS", "unknown axis TILT"),
+        (lambda: sim_fw.sim_base("PITCH", 1.5, 1.0), "SIM", "RANGE", "0 <= amp <= 1 rad, 0 < hz <= 10"),
+        (lambda: sim_fw.sim_base("PITCH", 0.0, 0.0), "SIM", "RANGE", "0 <= amp <= 1 rad, 0 < hz <= 10"),
     ]
 
 
 def test_api_rejections_name_the_command_and_code_and_give_a_reason():
     fw, sim_fw = Firmware(), Firmware(sim=FakeSim())
     run(fw, 2)
-    for call, command, code in _api_cases(fw, sim_fw):
+    for call, command, code, detail in _api_cases(fw, sim_fw):
         exc = rejected(call)
         assert (exc.command, exc.code) == (command, code), (command, code, exc)
         assert isinstance(exc.detail, str) and len(exc.detail) > 3, (command, exc.detail)
+        assert detail is None or exc.detail == detail
     assert fw.mode == "IDLE"  # a rejected command changes nothing
     assert sim_fw.sim.calls == []
     fw.set_mode("JPOS")
     exc = rejected(fw.calibrate)
-    assert (exc.command, exc.code) == ("CAL", "MODE") and "IDLE" in exc.detail
+    assert (exc.command, exc.code, exc.detail) == ("CAL", "MODE", "needs IDLE and a still base")
     exc = rejected(lambda: fw.set_gain(GainKey("POS", "ROLL", "N"), Gain(1.0, 0.0, 10.5)))
     assert "Td" in exc.detail or "10.5" in exc.detail  # the reason names the term out of range
 
@@ -110,7 +113,7 @@ def test_every_command_but_stop_is_busy_during_calibration_with_its_own_name():
         (lambda: fw.get_limits("YAW"), "LIM?"), (lambda: fw.sim_base("YAW", 0.1, 1.0), "SIM"),
     ]:
         exc = rejected(call)
-        assert (exc.command, exc.code) == (command, "BUSY")
+        assert (exc.command, exc.code, exc.detail) == (command, "BUSY", "calibration running")
     fw.stop()  # STOP is allowed; calibration goes on
     assert fw.calibrating
 
