@@ -8,7 +8,9 @@ every expected number is computed here from the spec and the seed's Algorithm 3.
 
 import math
 
+import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from plant.device import SimulatedGimbal
 from plant.firmware import Firmware, NvStore
@@ -244,8 +246,9 @@ def test_jvel_reference_integrates_the_setpoint_and_stays_within_the_limits():
     assert fw.references[0][0] == pytest.approx(0.05)
 
 
-def test_rate_joint_rate_reference_is_clamped_both_ways():
-    fw = Firmware()
+@pytest.mark.parametrize("fixed_point", [False, True])
+def test_rate_joint_rate_reference_is_clamped_both_ways(fixed_point):
+    fw = Firmware(fixed_point=fixed_point)
     theta = (0.0, 0.8, 0.0)
     run(fw, 3, theta)
     roll = fw.joint_angles_rad[1]
@@ -253,23 +256,27 @@ def test_rate_joint_rate_reference_is_clamped_both_ways():
     run(fw, 1, theta)
     # J^-1 at roll 0.8: yaw rate 10 / cos(roll) = 14.4 -> 10; pitch -tan(roll) 10 = -10.3 -> -10
     assert math.tan(roll) * 10.0 > 10.0
-    assert fw.omega_ref_rad_s == pytest.approx([10.0, 0.0, -10.0])
+    assert fw.omega_ref_rad_s == pytest.approx([10.0, 0.0, -10.0], abs=1e-3)  # IQ24: pitch 9e-6 rad off 0
     fw.set_setpoint("RATE", (-10.0, 0.0, 0.0))
     run(fw, 1, theta)
-    assert fw.omega_ref_rad_s == pytest.approx([-10.0, 0.0, 10.0])
+    assert fw.omega_ref_rad_s == pytest.approx([-10.0, 0.0, 10.0], abs=1e-3)
 
 
+@pytest.mark.parametrize("fixed_point", [False, True])
 @pytest.mark.parametrize("mode", ["JVEL", "RATE"])
-def test_rate_modes_entered_without_a_setpoint_hold_with_the_position_loop(mode):
-    fw = Firmware()
+def test_rate_modes_entered_without_a_setpoint_hold_with_the_position_loop(mode, fixed_point):
+    fw = Firmware(fixed_point=fixed_point)
     run(fw, 3)
     fw.set_mode(mode)
     moved = (0.06, 0.0, 0.0)  # pushed away by hand: the position loop pushes back
     run(fw, 30, moved)
     theta = fw.joint_angles_rad[0]
     assert theta > 0.05
-    assert fw.theta_ref_rad == pytest.approx([0.0, 0.0, 0.0])
-    assert fw.omega_ref_rad_s[0] == pytest.approx(-40.0 * theta)  # factory POS K = 40
+    assert fw.theta_ref_rad == pytest.approx([0.0, 0.0, 0.0], abs=1e-5)
+    hold = fw.theta_ref_rad[0]
+    assert fw.omega_ref_rad_s[0] == pytest.approx(-40.0 * (theta - hold))  # factory POS K = 40
+    run(fw, 40, moved)  # the same after the 0.5 s expiry
+    assert fw.omega_ref_rad_s[0] == pytest.approx(-40.0 * (fw.joint_angles_rad[0] - hold))
 
 
 def test_duty_mode_entered_without_a_setpoint_outputs_zero():
@@ -304,3 +311,102 @@ def test_nv_file_errors_name_the_file_and_the_reason(tmp_path):
         nv.write(Firmware().all_gains())
     assert exc.value.command == "SAVE" and exc.value.code == "UNSUPPORTED"
     assert exc.value.detail == f"cannot write {path}: No such file or directory"
+
+
+# -- ATT: the joint reference follows the base within the limits; the gyro feed-forward ----------
+GYRO_LSB_RAD_S = math.radians(2000.0) / 32768  # sign + 15 bits at +/-2000 deg/s
+
+
+def _reading(theta, gyro_rad_s) -> SensorReading:
+    r = still(theta)
+    return r._replace(gyro_lsb=tuple(round(g / GYRO_LSB_RAD_S) for g in gyro_rad_s))
+
+
+@pytest.mark.parametrize("fixed_point", [False, True])
+@pytest.mark.parametrize("roll_d,camera_roll_rate,limit", [(0.85, -10.0, 0.9), (-0.85, 10.0, -0.9)])
+def test_att_reference_is_clamped_to_the_joint_limits_when_the_base_moves(fixed_point, roll_d, camera_roll_rate,
+                                                                          limit):
+    fw = Firmware(fixed_point=fixed_point)
+    run(fw, 2)
+    for yaw in (1.2, -1.2):  # beyond the roll and pitch limits, inside yaw's
+        fw.set_setpoint("ATT", (yaw, 0.0, 0.0))
+        run(fw, 1)
+        assert fw.theta_ref_rad[0] == pytest.approx(yaw, abs=1e-3)
+    fw.set_setpoint("ATT", (0.0, roll_d, 0.0))
+    run(fw, 1)
+    assert fw.theta_ref_rad[1] == pytest.approx(roll_d, abs=1e-3)
+    fw.tick(_reading((0.0, 0.0, 0.0), (0.0, camera_roll_rate, 0.0)))  # the camera rolled 0.1 rad away
+    assert abs(fw.attitude_rad[1]) > 0.09
+    assert fw.theta_ref_rad[1] == limit  # the joint solution is beyond the limit: clamped (clar. 16)
+
+
+@pytest.mark.parametrize("fixed_point", [False, True])
+def test_att_feed_forward_cancels_the_measured_camera_rate(fixed_point):
+    """With the position loop off (K = 0) the ATT velocity reference is the feed-forward
+    Omega - J^-1(theta) Phi_f: the joint rates that undo the camera rate the gyro measures."""
+    fw = Firmware(fixed_point=fixed_point)
+    for key in all_gain_keys():
+        if key.loop == "POS":
+            fw.set_gain(key, Gain(0.0, 0.0, 0.0))
+    theta, phi = (0.0, 0.3, -0.4), (0.5, -0.3, 0.2)   # camera rates yaw (z3), roll (x3), pitch (y3)
+    run(fw, 5, theta)
+    fw.set_mode("ATT")
+    for _ in range(40):
+        fw.tick(_reading(theta, phi))
+    th = fw.joint_angles_rad
+    measured = fw.gyro_rad_s
+    w = np.array(fw.omega_ref_rad_s)
+    # J(theta): body rates of frame 3 per unit joint rate, by central differences of Rz Rx Ry
+    h = 1e-6
+    r0 = Rotation.from_euler("ZXY", th).as_matrix()
+    cols = []
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        dr = (Rotation.from_euler("ZXY", np.add(th, d)).as_matrix()
+              - Rotation.from_euler("ZXY", np.subtract(th, d)).as_matrix()) / (2 * h)
+        s = r0.T @ dr
+        cols.append((s[1, 0], s[2, 1], s[0, 2]))  # (z, x, y) = (yaw, roll, pitch)
+    jac = np.array(cols).T
+    assert jac @ (-w) == pytest.approx(measured, abs=1e-4)
+    assert np.abs(w).min() > 0.05
+
+
+@pytest.mark.parametrize("fixed_point", [False, True])
+def test_a_zero_joint_rate_reference_uses_the_positive_velocity_gains(fixed_point):
+    fw = Firmware(fixed_point=fixed_point)
+    _p_only(fw, vel=(0.5, 1.0))
+    run(fw, 3)
+    fw.set_setpoint("JVEL", (0.0, 0.0, 0.0))
+    n = 512
+    for _ in range(6):  # yaw turns one count a tick: omega about +0.6 rad/s, omega_r exactly 0
+        n += 1
+        duty = fw.tick(SensorReading(0.0, (n, 512, 512), (0, 0, 0), (0.0, 0.0, -9.81), 0.0))
+    om = fw.joint_rates_rad_s[0]
+    assert om > 0.3 and fw.omega_ref_rad_s[0] == 0.0
+    assert duty[0] == pytest.approx(-500.0 * om, abs=1.0)  # the P set, K 0.5 (the N set would give -1000 om)
+
+
+# -- mode entry and STOP ----------------------------------------------------------------------------
+def test_entering_duty_clears_the_rate_reference():
+    fw = Firmware()
+    run(fw, 2)
+    fw.set_setpoint("JPOS", (0.1, -0.1, 0.1))
+    run(fw, 3)
+    assert min(abs(w) for w in fw.omega_ref_rad_s) > 0.1
+    fw.set_setpoint("DUTY", (100, 0, 0))
+    run(fw, 2)
+    assert fw.omega_ref_rad_s == [0.0, 0.0, 0.0]
+    assert fw.motor_permille == [100, 0, 0]
+
+
+def test_stop_turns_the_motors_off_at_once_not_at_the_next_tick():
+    fw = Firmware()
+    run(fw, 2)
+    fw.set_setpoint("DUTY", (500, -500, 200))
+    run(fw, 2)
+    fw.set_mode("JPOS")  # another mode keeps its last output until its first tick
+    fw.set_setpoint("DUTY", (500, -500, 200))
+    run(fw, 1)
+    fw.stop()
+    assert fw.motor_permille == [0, 0, 0] and fw.mode == "IDLE"
