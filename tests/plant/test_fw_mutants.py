@@ -410,3 +410,10 @@ def test_stop_turns_the_motors_off_at_once_not_at_the_next_tick():
     run(fw, 1)
     fw.stop()
     assert fw.motor_permille == [0, 0, 0] and fw.mode == "IDLE"
+
+
+def test_duty_of_full_scale_is_accepted():
+    fw = Firmware()
+    run(fw, 2)
+    fw.set_setpoint("DUTY", (1000, -1000, 0))  # uart-v1.md: -1000..1000 permille, both ends included
+    assert run(fw, 1) == [(1000, -1000, 0)]
