@@ -15,9 +15,11 @@ from scipy.spatial.transform import Rotation
 from plant.device import SimulatedGimbal
 from plant.firmware import Firmware, NvStore
 from plant.fw_gains import seed_simulation_gains
+from plant.fw_uart import FirmwareUart
 from plant.simulator import SensorReading
 from protocol.errors import CommandRejected, StorageFailed
 from protocol.types import Gain, GainKey, all_gain_keys
+from protocol.uart.codec import encode_frame
 from tests.plant.test_fw_commands import ask
 
 COUNTS = 1024  # 10-bit encoders, theta = 2 pi n / 1024 - pi (ERRATA "encoder mapping")
@@ -417,3 +419,13 @@ def test_duty_of_full_scale_is_accepted():
     run(fw, 2)
     fw.set_setpoint("DUTY", (1000, -1000, 0))  # uart-v1.md: -1000..1000 permille, both ends included
     assert run(fw, 1) == [(1000, -1000, 0)]
+
+
+def test_status_sentence_fields():
+    fw = Firmware(vbat_v=16.8)
+    uart = FirmwareUart(fw)
+    run(fw, 100)
+    assert uart.encode_s() == encode_frame("S", ("100", "IDLE", "0", "16800", "0", "0"))
+    fw.set_mode("JPOS")
+    fw.rx_bad, fw.tx_drop = 2**32 + 5, 7  # cumulative, unsigned 32-bit, wrapping (clarification 10)
+    assert uart.encode_s() == encode_frame("S", ("100", "JPOS", "1", "16800", "5", "7"))
