@@ -429,3 +429,20 @@ def test_status_sentence_fields():
     fw.set_mode("JPOS")
     fw.rx_bad, fw.tx_drop = 2**32 + 5, 7  # cumulative, unsigned 32-bit, wrapping (clarification 10)
     assert uart.encode_s() == encode_frame("S", ("100", "JPOS", "1", "16800", "5", "7"))
+
+
+def test_encoder_filters_have_the_seeds_weights_by_default():
+    """(3.7) theta = theta/2 + theta_raw/2, (3.8) omega = 3/4 omega + 1/4 omega_raw."""
+    fw = Firmware()
+    fw.tick(SensorReading(0.0, (512, 512, 512), (0, 0, 0), (0.0, 0.0, -9.81), 0.0))
+    fw.tick(SensorReading(0.0, (522, 512, 512), (0, 0, 0), (0.0, 0.0, -9.81), 0.0))
+    step = 10 * 2 * math.pi / 1024
+    assert fw.joint_angles_rad[0] == pytest.approx(step / 2)
+    assert fw.joint_rates_rad_s[0] == pytest.approx(step * 100 / 4)
+
+
+def test_the_filtered_gyro_starts_at_zero():
+    fw = Firmware()
+    fw.set_setpoint("RATE", (0.0, 0.0, 0.0))
+    run(fw, 1)
+    assert fw.omega_ref_rad_s == [0.0, 0.0, 0.0]
