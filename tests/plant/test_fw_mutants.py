@@ -20,6 +20,7 @@ from plant.simulator import SensorReading
 from protocol.errors import CommandRejected, StorageFailed
 from protocol.types import Gain, GainKey, all_gain_keys
 from protocol.uart.codec import encode_frame
+from protocol.uart.framing import FrameDecoder
 from tests.plant.test_fw_commands import ask
 
 COUNTS = 1024  # 10-bit encoders, theta = 2 pi n / 1024 - pi (ERRATA "encoder mapping")
@@ -446,3 +447,39 @@ def test_the_filtered_gyro_starts_at_zero():
     fw.set_setpoint("RATE", (0.0, 0.0, 0.0))
     run(fw, 1)
     assert fw.omega_ref_rad_s == [0.0, 0.0, 0.0]
+
+
+def test_the_flash_keeps_every_term_of_every_gain(tmp_path):
+    gains = {key: Gain(1.0 + i, 0.01 * i, 0.001 * (i + 1)) for i, key in enumerate(all_gain_keys())}
+    NvStore(tmp_path / "nv.json").write(gains)
+    assert NvStore(tmp_path / "nv.json").read() == gains
+
+
+# -- the UART layer's order of checks (plant/fw_uart.py): BUSY and UNSUPPORTED before the grammar ----
+def test_busy_comes_before_the_grammar_and_covers_sim_truth():
+    dev = SimulatedGimbal(seed=3)
+    assert ask(dev, "CAL") == []
+    assert ask(dev, "MODE", "FLY") == [("NAK", ("MODE", "BUSY"))]
+    assert ask(dev, "SIM", "TRUTH", "0") == [("NAK", ("SIM", "BUSY"))]
+    assert dev.firmware.sim.truth_enabled
+
+
+def test_sim_on_hardware_is_unsupported_whatever_its_fields():
+    uart = FirmwareUart(Firmware())
+    for fields in (("BASE", "PITCH", "5", "1"), ("TRUTH", "1"), ("SHAKE",)):
+        (frame,) = FrameDecoder().feed(encode_frame("SIM", fields))
+        assert uart.handle(frame) == encode_frame("NAK", ("SIM", "UNSUPPORTED"))
+
+
+def test_every_handler_failure_is_counted(monkeypatch):
+    fw = Firmware()
+    uart = FirmwareUart(fw)
+
+    def broken(*_a):
+        raise RuntimeError("bug")
+
+    monkeypatch.setattr(fw, "get_limits", broken)
+    (frame,) = FrameDecoder().feed(encode_frame("LIM?", ("YAW",)))
+    for n in (1, 2, 3):
+        assert uart.handle(frame) == encode_frame("NAK", ("LIM?", "UNSUPPORTED"))
+        assert uart.errors == n
