@@ -4,6 +4,7 @@
     .venv/bin/python scripts/mutation.py                    # every target, one mutmut session
     .venv/bin/python scripts/mutation.py gains controller   # some targets
     .venv/bin/python scripts/mutation.py --list             # targets, their modules and tests
+    .venv/bin/python scripts/mutation.py firmware --retest  # after adding tests: re-run the survivors
 
 The targets are mutated in a scratch copy of the work tree (the files git tracks plus
 untracked ones it does not ignore, as they were on disk at the start), whose pyproject.toml
@@ -15,7 +16,10 @@ a shared machine stays usable.
 
 Results go to ``--out`` (default ``build/mutation``): ``summary.md`` with the kill rate per
 module (killed + timeout over all mutants; "no tests" counts as not killed) and
-``<target>-survivors.txt`` with the diff of every mutant that survived.
+``<target>-survivors.txt`` with the diff of every mutant that survived.  ``--retest`` copies
+the current ``tests/`` into the scratch copy of the last run and lets mutmut re-run, against
+the changed test files, the survivors of the functions those files reach (mutmut's
+incremental mode); the other verdicts are kept.
 """
 
 from __future__ import annotations
@@ -286,6 +290,23 @@ def write_summary(out: Path, runs: list[dict]) -> None:
     (out / "summary.json").write_text(json.dumps(runs, indent=2) + "\n")
 
 
+def retest(names: list[str], work: Path, out: Path, jobs: int, files: list[str]) -> list[dict]:
+    """Refresh ``tests/`` in the scratch copy ``work`` and re-run the survivors mutmut resets."""
+    for f in files:
+        if f.startswith("tests/"):
+            for dst in (work / f, work / "mutants" / f):
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                if not dst.exists() or dst.read_bytes() != (ROOT / f).read_bytes():
+                    shutil.copy2(ROOT / f, dst)
+    chosen, population = {}, {}
+    if (out / "sample.json").exists():
+        saved = json.loads((out / "sample.json").read_text())
+        chosen, population = saved["chosen"], saved["population"]
+    picked = [m for n in names for m in chosen.get(n, [])]
+    mutmut(work, "run", "--max-children", str(jobs), *picked, log=out / "retest.log")
+    return collect(names, work, out, files, chosen, population)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("targets", nargs="*", help=f"targets (default: all): {', '.join(TARGETS)}")
@@ -296,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of --sample (default 0)")
     ap.add_argument("--report-only", action="store_true",
                     help="summarise the mutants already run in --work (a run stopped early) and exit")
+    ap.add_argument("--retest", action="store_true",
+                    help="copy the current tests into --work's last run and re-run the survivors they reach")
     ap.add_argument("--out", type=Path, default=ROOT / "build" / "mutation", help="result folder")
     ap.add_argument("--work", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "kardan-mutation",
                     help="scratch folder for the mutated copies")
@@ -329,6 +352,11 @@ def main(argv: list[str] | None = None) -> int:
                 return owner.get(module_file(m.group("module"), files)) if m else None
             chosen, population = pick(names, args.work / "run", target_of, args.sample, args.seed)
         runs = collect(names, args.work / "run", args.out, files, chosen, population)
+        write_summary(args.out, runs)
+        print(f"summary: {args.out / 'summary.md'}")
+        return 0
+    if args.retest:
+        runs = retest(args.targets or list(TARGETS), args.work / "run", args.out, args.jobs, files)
         write_summary(args.out, runs)
         print(f"summary: {args.out / 'summary.md'}")
         return 0
