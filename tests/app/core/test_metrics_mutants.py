@@ -1,0 +1,55 @@
+"""Metrics behaviour that mutation testing (scripts/mutation.py, target ``metrics``) found
+untested.  Expected values are computed here from the definitions in docs/test-metrics.md."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from app.core import metrics as m
+
+
+def test_undo_ema_recovers_the_input_of_the_encoder_filter():
+    rng = np.random.default_rng(15)
+    x = rng.normal(size=(50, 3))
+    w = 0.25
+    y = np.empty_like(x)
+    y[0] = x[0]
+    for k in range(1, len(x)):
+        y[k] = (1 - w) * y[k - 1] + w * x[k]
+    assert m.undo_ema(y, w) == pytest.approx(x)
+
+
+def test_sine_fit_without_trend_reports_no_trend():
+    t = np.arange(0.0, 2.0, 0.01)
+    y = 0.3 * np.sin(2 * math.pi * 2.0 * t + 0.4) + 0.1
+    fit = m.fit_sine(t, y, 2.0, trend=False)
+    assert fit.trend_per_s == 0.0
+    assert (fit.amplitude, fit.phase_rad, fit.offset) == pytest.approx((0.3, 0.4, 0.1))
+    assert fit.rms_residual == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("base_phase,camera_phase", [(-2.5, 2.5), (2.5, -2.5), (0.2, 0.5)])
+def test_stabilise_metrics_phase_is_wrapped_to_plus_minus_pi(base_phase, camera_phase):
+    t = np.arange(0.0, 2.0, 0.01)
+    f = 2.0
+    base = 0.2 * np.sin(2 * math.pi * f * t + base_phase)
+    camera = 0.01 * np.sin(2 * math.pi * f * t + camera_phase)
+    r = m.stabilise_metrics(t, base, camera, f)
+    lead = camera_phase - base_phase
+    wrapped = math.atan2(math.sin(lead), math.cos(lead))
+    assert r.phase_rad == pytest.approx(wrapped)
+    assert -math.pi <= r.phase_rad <= math.pi
+    assert r.freq_hz == f
+    assert r.attenuation_db == pytest.approx(20 * math.log10(20.0))
+
+
+def test_stabilise_residual_is_measured_from_the_held_attitude():
+    t = np.arange(0.0, 1.0, 0.01)
+    base = 0.2 * np.sin(2 * math.pi * 1.0 * t)
+    camera = 0.5 + 0.01 * np.sin(2 * math.pi * 1.0 * t)
+    r = m.stabilise_metrics(t, base, camera, 1.0, camera_ref=0.5)
+    assert r.residual_peak == pytest.approx(0.01, rel=1e-3)
+    assert r.residual_rms == pytest.approx(0.01 / math.sqrt(2), rel=1e-3)
