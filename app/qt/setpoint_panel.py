@@ -4,6 +4,13 @@ Display units: deg (JPOS, ATT), deg/s (JVEL, RATE), permille (DUTY); the session
 SI.  JVEL and RATE setpoints expire on the device 0.5 s after the last one, so the pad
 re-sends every 100 ms while a key or button is held and sends zero on release, like the
 seed's hand controller.
+
+The mode box follows the device: the device's status (``$S``, about once a second) carries
+its mode, and when that changes from outside this panel (a Tests-dock run, another client,
+the CLI, a STOP) the box shows it without sending anything.  A status still saying the old
+mode just after a choice made here does not undo the choice; a choice the device never took
+(refused, or dropped as superseded) gives way to the device's mode after
+:data:`DISAGREE_STATUSES` statuses.
 """
 
 from __future__ import annotations
@@ -29,6 +36,9 @@ from protocol.types import AXES, DEFAULT_JOINT_LIMITS_RAD, MODES
 DEG = 180.0 / math.pi
 RESEND_MS = 100  # well inside the device's 0.5 s setpoint expiry (device time)
 RATE_MAX_DEG_S = 180.0
+#: statuses in a row whose mode differs from the box before the box takes the device's mode
+#: (a status sent just before a chosen MODE reached the device still says the old one)
+DISAGREE_STATUSES = 3
 
 # mode -> (unit, per-axis display range, SI per display unit)
 MODE_UNITS = {
@@ -136,6 +146,9 @@ class SetpointPanel(QWidget):
         self.session = session
         self.store = store
         self.sent: list[tuple] = []  # what this panel asked for, newest last (for tests/inspection)
+        self.device_mode_name: str | None = None  # the mode of the newest device status
+        self._requested: list[str] = []  # modes chosen here that no status has confirmed yet
+        self._disagree = 0  # statuses in a row whose mode differs from the box
         self._build()
         self._resend = QTimer(self)
         self._resend.setInterval(RESEND_MS)
@@ -257,6 +270,8 @@ class SetpointPanel(QWidget):
         self._prefill(mode)
         self.session.set_mode(mode)
         self.sent.append(("MODE", mode))
+        self._requested = [*self._requested[-3:], mode]
+        self._disagree = 0
 
     def _prefill(self, mode: str) -> None:
         """Start position modes from the present pose, so Send without edits holds still."""
@@ -312,15 +327,38 @@ class SetpointPanel(QWidget):
 
     def stopped(self) -> None:
         """After STOP: forget held keys and show IDLE without sending another MODE."""
+        self._requested.clear()
+        self.show_mode("IDLE")
+
+    def show_mode(self, mode: str) -> None:
+        """Put ``mode`` in the box without sending it (no MODE, no setpoint): held pad keys are
+        forgotten and their re-sending stops, the units follow, JPOS / ATT values start from
+        the present pose."""
         self._resend.stop()
         self.pad.held.clear()
         self.mode_box.blockSignals(True)
-        self.mode_box.setCurrentText("IDLE")
+        self.mode_box.setCurrentText(mode)
         self.mode_box.blockSignals(False)
-        self._set_units("IDLE")
+        self._set_units(mode)
+        self._prefill(mode)
 
     def show_device_mode(self, mode: str, motors_on: bool) -> None:
+        """One device status: shown beside the box, and the box follows a mode change made
+        outside this panel (see the module docstring)."""
         self.device_mode.setText(f"device: {mode}, motors {'on' if motors_on else 'off'}")
+        previous, self.device_mode_name = self.device_mode_name, mode
+        self._disagree = self._disagree + 1 if mode != self.mode else 0
+        follow = self._disagree >= DISAGREE_STATUSES
+        changed = mode != previous  # the device changed mode (or this is its first status)
+        if changed and mode in self._requested:  # it took a mode chosen here; a later choice may be on its way
+            del self._requested[: self._requested.index(mode) + 1]
+            follow = follow or not self._requested
+        elif changed and (previous is not None or not self._requested):
+            self._requested.clear()  # changed from outside: a choice still pending was overridden
+            follow = True
+        if follow and mode != self.mode and self.mode_box.findText(mode) >= 0:
+            self.show_mode(mode)
+            self._disagree = 0
 
     def apply_capabilities(self, caps: dict) -> None:
         reason = caps.get("CAL")

@@ -8,6 +8,13 @@ three overlaid) and the length N (2-60 s) and redraws from the panel's
 :class:`app.core.telemetry_store.TelemetryStore` on its own timer while visible.
 The PSD is :func:`app.core.analysis.spectra.welch_masked` (Hann, 0.64 s segments, 50 %
 overlap), on the samples resampled onto the tick grid.
+
+The simulator-truth signals (θ true, α true, base true, ω true) are listed after a separator
+and enabled only while the link delivers truth, by the rule the plot panel applies to its
+truth traces (:meth:`app.core.telemetry_store.TelemetryStore.has_truth`: truth within 1 s
+of the newest telemetry).  A truth signal chosen on ``sim`` stays chosen when the truth
+stops (a hardware link after it): nothing is drawn and the view says why, until truth
+arrives again.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from PySide6.QtCore import QTimer
 from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QPushButton, QSpinBox, QSplitter, QVBoxLayout, QWidget
 
 from app.core.analysis.spectra import SpectrumOptions, find_peaks, welch_masked
+from app.qt.plot_panel import NO_TRUTH_TIP, TRUTH_TIP
 from protocol.types import AXES
 
 AXIS_PENS = {"YAW": "#4da6ff", "ROLL": "#33cc66", "PITCH": "#ff9933"}
@@ -54,14 +62,20 @@ class SpectrumView(QWidget):
         super().__init__(parent)
         self.store = store
         self.signals = {s.name: s for s in signals}
+        self.truth_available: bool | None = None  # truth signals enabled (None: not decided yet)
         self.peaks: dict[str, list[dict]] = {}  # axis -> largest peaks of the last redraw
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
         bar = QHBoxLayout()
         self.signal_combo = QComboBox()
+        previous = None
         for s in signals:
+            if s.stream == "truth" and previous != "truth":
+                self.signal_combo.insertSeparator(self.signal_combo.count())
             self.signal_combo.addItem(s.label, s.name)
+            previous = s.stream
         self.signal_combo.setCurrentIndex(max(0, self.signal_combo.findData("gyro")))
+        self._offer_truth()
         self.axis_combo = QComboBox()
         self.axis_combo.addItems(["all axes", *[a.lower() for a in AXES]])
         self.seconds_spin = QSpinBox()
@@ -95,8 +109,22 @@ class SpectrumView(QWidget):
         if self.isVisible():
             self.redraw()
 
+    def _offer_truth(self) -> None:
+        """Enable the truth signals while the link delivers truth (the plot panel's rule)."""
+        available = self.store.has_truth()
+        if available == self.truth_available:
+            return
+        self.truth_available = available
+        model = self.signal_combo.model()
+        for i in range(self.signal_combo.count()):
+            sig = self.signals.get(self.signal_combo.itemData(i))
+            if sig is not None and sig.stream == "truth":
+                model.item(i).setEnabled(available)
+                model.item(i).setToolTip(TRUTH_TIP if available else NO_TRUTH_TIP)
+
     def redraw(self) -> None:
         """Recompute and draw the PSD of the chosen signal over the last N seconds."""
+        self._offer_truth()
         sig = self.signals[self.signal_combo.currentData()]
         self.plot.clear()
         self.peaks = {}
@@ -105,6 +133,9 @@ class SpectrumView(QWidget):
         self.plot.setLabel("left", f"{sig.label} PSD [{unit}^2/Hz]")
         if last is None:
             self.peak_label.setText("no telemetry yet")
+            return
+        if sig.stream == "truth" and not self.truth_available:
+            self.peak_label.setText(NO_TRUTH_TIP)
             return
         snap = self.store.snapshot(last - self.seconds_spin.value(), last)
         choice = self.axis_combo.currentIndex()

@@ -99,3 +99,54 @@ def test_live_psd_needs_a_segment():
     assert live_psd(np.arange(10) * 0.01, np.zeros(10)) is None
     f, p, fs = live_psd(np.arange(500) * 0.02, np.sin(2 * math.pi * 5 * np.arange(500) * 0.02))
     assert fs == pytest.approx(50.0) and f[np.argmax(p)] == pytest.approx(5.0, abs=0.8)
+
+
+def _fill_truth(store: TelemetryStore, start: int, n: int, freq_hz: float) -> None:
+    """Telemetry plus, per tick, a truth sample whose true camera pitch swings at ``freq_hz``."""
+    from protocol.types import TruthSample
+
+    for k in range(start, start + n):
+        a = math.radians(5) * math.sin(2 * math.pi * freq_hz * k / 100)
+        store.append_telemetry(TelemetrySample(k, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                                               (0.0, 0.0, 0.0), (0, 0, 0)))
+        store.append_truth(TruthSample(k, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, a), (0.0, 0.0, 0.0)))
+
+
+def _truth_items(view):
+    from app.qt.plot_panel import TRUTH_SIGNALS
+
+    model = view.signal_combo.model()
+    items = [model.item(view.signal_combo.findData(name)) for name in TRUTH_SIGNALS]
+    assert len(items) == 4
+    return items
+
+
+def test_live_spectrum_offers_truth_only_while_the_link_delivers_it(qtbot):
+    from app.qt.plot_panel import NO_TRUTH_TIP, PlotPanel
+    from app.qt.spectrum_view import attach_spectrum
+
+    store = TelemetryStore()
+    panel = PlotPanel(store, redraw_ms=0)
+    qtbot.addWidget(panel)
+    view = attach_spectrum(panel)
+    panel.show()
+    panel.spectrum_button.setChecked(True)
+    _fill(store, 10.0, 7.5)  # a real device: telemetry, no truth
+    view.redraw()
+    assert all(not item.isEnabled() and "only the simulated gimbal" in item.toolTip() for item in _truth_items(view))
+    assert view.signal_combo.model().item(view.signal_combo.findData("gyro")).isEnabled()
+    _fill_truth(store, 1000, 1000, 3.0)  # now sim: truth with every sample
+    view.redraw()
+    assert all(item.isEnabled() for item in _truth_items(view))
+    view.signal_combo.setCurrentIndex(view.signal_combo.findData("true_attitude"))
+    view.axis_combo.setCurrentText("pitch")
+    view.redraw()
+    assert view.peaks["pitch"][0]["freq_hz"] == pytest.approx(3.0, abs=0.3)
+    # a hardware link after sim: telemetry goes on, the truth stops (its last sample > 1 s old)
+    for k in range(2000, 2200):
+        store.append_telemetry(TelemetrySample(k, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                                               (0, 0, 0)))
+    view.redraw()
+    assert all(not item.isEnabled() for item in _truth_items(view))
+    assert view.peaks == {} and view.peak_label.text() == NO_TRUTH_TIP  # says why, not "too few samples"
+    assert view.plot.getPlotItem().listDataItems() == []

@@ -126,3 +126,119 @@ def test_calibrate_button(qtbot, panel):
     qtbot.waitUntil(lambda: calls == ["CAL"], timeout=3000)
     p.apply_capabilities({"CAL": "not over MAVLink"})
     assert not p.cal_button.isEnabled() and p.cal_button.toolTip() == "not over MAVLink"
+
+
+# -- the mode box follows the device ---------------------------------------------------------------
+
+def modes_sent(session):
+    session.wait_idle()
+    return [c for c in session.fake.commands if c[0] == "MODE"]
+
+
+def test_box_follows_a_mode_changed_elsewhere_without_sending(qtbot, panel):
+    session, p = panel
+    session.store.append_telemetry(TelemetrySample(5, (0.0, 0.0, 0.0), (0, 0, 0), (0, 0, 0),
+                                                   (0.05, -0.1, 0.2), (0, 0, 0)))
+    p.show_device_mode("IDLE", False)
+    assert p.mode == "IDLE"
+    p.show_device_mode("ATT", True)  # e.g. a Tests-dock stabilise run switched the device
+    assert p.mode == "ATT" and p.unit_labels[0].text() == "deg" and p.spins[0].isEnabled()
+    # the values start from the present attitude, so a Send holds still
+    assert p.values_display() == pytest.approx((round(math.degrees(0.05), 1), round(math.degrees(-0.1), 1),
+                                                round(math.degrees(0.2), 1)))
+    assert "ATT, motors on" in p.device_mode.text()
+    p.show_device_mode("IDLE", False)  # a STOP from the CLI or another client
+    assert p.mode == "IDLE" and not p.spins[0].isEnabled()
+    assert p.sent == [] and modes_sent(session) == [] and sps(session) == []  # no feedback loop
+
+
+def test_box_shows_the_device_mode_found_at_connect(panel):
+    session, p = panel
+    p.show_device_mode("JPOS", True)  # the first status: the device was left in JPOS
+    assert p.mode == "JPOS" and modes_sent(session) == []
+
+
+def test_a_status_older_than_a_choice_does_not_undo_it(qtbot, panel):
+    session, p = panel
+    p.show_device_mode("IDLE", False)
+    p.mode_box.setCurrentText("JPOS")
+    p.show_device_mode("IDLE", False)  # sent before MODE JPOS reached the device
+    assert p.mode == "JPOS"
+    p.mode_box.setCurrentText("RATE")  # a second choice while the first is still on its way
+    p.show_device_mode("JPOS", True)
+    assert p.mode == "RATE"
+    p.show_device_mode("RATE", True)
+    assert p.mode == "RATE"
+    assert p.sent == [("MODE", "JPOS"), ("MODE", "RATE")]  # each asked for once, nothing re-sent
+    assert modes_sent(session)[-1] == ("MODE", "RATE")
+
+
+def test_a_choice_the_device_never_took_gives_way(panel):
+    session, p = panel
+    p.show_device_mode("IDLE", False)
+    p.mode_box.setCurrentText("DUTY")
+    p.show_device_mode("IDLE", False)
+    p.show_device_mode("IDLE", False)
+    assert p.mode == "DUTY"  # the device may still be on its way there
+    p.show_device_mode("IDLE", False)  # DISAGREE_STATUSES statuses: it refused
+    assert p.mode == "IDLE"
+    assert [c[1] for c in modes_sent(session)] == ["DUTY"]
+
+
+def test_device_leaving_a_rate_mode_stops_the_held_pad(qtbot, panel):
+    session, p = panel
+    p.mode_box.setCurrentText("RATE")
+    p.show_device_mode("RATE", True)
+    p.pad.press((0, 1))
+    assert p._resend.isActive()
+    p.show_device_mode("IDLE", False)  # stopped from elsewhere while a key is held
+    assert p.mode == "IDLE" and not p.pad.held and not p._resend.isActive()
+    session.wait_idle()
+    n = len(sps(session))
+    qtbot.wait(250)  # two re-send periods
+    session.wait_idle()
+    assert len(sps(session)) == n  # no more RATE setpoints after the device went IDLE
+
+
+# -- on the simulated gimbal: a Tests-dock run moves the box ------------------------------------------
+
+STABILISE = """
+[[test]]
+name = "stabilise roll 5 deg 2 Hz"
+kind = "stabilise"
+axis = "roll"
+amplitude_deg = 5
+freq_hz = 2
+pre_s = 0.2
+settle_s = 0.8
+duration_s = 1.5
+"""
+
+
+def test_a_tests_dock_stabilise_run_shows_att_in_the_box(qtbot, tmp_path, monkeypatch):
+    from app.core.session import Session
+    from app.core.settings import Settings
+    from app.qt.main_window import MainWindow
+
+    monkeypatch.setenv("KARDAN_DATA_DIR", str(tmp_path / "data"))
+    session = Session("sim", telemetry_hz=50)
+    w = MainWindow(session, Settings(), redraw_ms=0)
+    qtbot.addWidget(w)
+    w.show()
+    try:
+        session.connect()
+        qtbot.waitUntil(lambda: session.state == "connected", timeout=60_000)
+        p = w.setpoint_panel
+        assert p.mode == "IDLE"
+        path = tmp_path / "stab.toml"
+        path.write_text(STABILISE)
+        assert w.tests_panel.load_file(path)
+        assert w.tests_panel.run() is not None
+        qtbot.waitUntil(lambda: w.tests_panel.outcome is not None, timeout=60_000)
+        device = session.client.transport.device
+        assert device.firmware.mode == "ATT"
+        qtbot.waitUntil(lambda: "ATT, motors on" in p.device_mode.text(), timeout=10_000)
+        assert p.mode == "ATT" and p.unit_labels[0].text() == "deg"
+        assert p.sent == []  # shown, not commanded by the panel
+    finally:
+        w.close()
