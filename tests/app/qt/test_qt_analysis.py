@@ -66,7 +66,8 @@ def _fill(store: TelemetryStore, seconds: float, freq_hz: float) -> None:
         store.append_reference(ReferenceSample(k, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
 
 
-def test_live_spectrum_toggles_beside_the_plots_and_finds_the_peak(qtbot):
+def _spectrum_panel(qtbot):
+    """A shown plot panel on an empty store with the live spectrum attached: (store, panel, view)."""
     from app.qt.plot_panel import PlotPanel
     from app.qt.spectrum_view import attach_spectrum
 
@@ -75,6 +76,11 @@ def test_live_spectrum_toggles_beside_the_plots_and_finds_the_peak(qtbot):
     qtbot.addWidget(panel)
     view = attach_spectrum(panel)
     panel.show()
+    return store, panel, view
+
+
+def test_live_spectrum_toggles_beside_the_plots_and_finds_the_peak(qtbot):
+    store, panel, view = _spectrum_panel(qtbot)
     assert not view.isVisible() and panel.spectrum_button.isCheckable()
     assert panel.graphics.parent() is view.parent()  # side by side in one splitter
     panel.spectrum_button.setChecked(True)
@@ -122,14 +128,9 @@ def _truth_items(view):
 
 
 def test_live_spectrum_offers_truth_only_while_the_link_delivers_it(qtbot):
-    from app.qt.plot_panel import NO_TRUTH_TIP, PlotPanel
-    from app.qt.spectrum_view import attach_spectrum
+    from app.qt.plot_panel import NO_TRUTH_TIP
 
-    store = TelemetryStore()
-    panel = PlotPanel(store, redraw_ms=0)
-    qtbot.addWidget(panel)
-    view = attach_spectrum(panel)
-    panel.show()
+    store, panel, view = _spectrum_panel(qtbot)
     panel.spectrum_button.setChecked(True)
     _fill(store, 10.0, 7.5)  # a real device: telemetry, no truth
     view.redraw()
