@@ -45,6 +45,7 @@ def main() -> int:
     base = load_params()
     load0 = os.getloadavg()
     run_batch([s.as_dict() for s in specs], base, jobs[:1], 0)  # compiled kernels loaded outside the clock
+    ceiling = _device_alone(base)
 
     configs = (("plain loop", 0), ("dask 1 worker", 1), ("dask 2 workers", 2))
     runners = {label: SweepRunner(workers=w).__enter__() for label, w in configs}
@@ -76,6 +77,8 @@ def main() -> int:
         print(f"{label:<16} {wall:8.2f} {sim / wall / w:24.0f}x")
     loop_wall, loop_sim, _, loop_cpu, _ = best["plain loop"]
     print(f"plain loop CPU time: {loop_cpu:.2f} s -> {loop_sim / loop_cpu:.0f}x real time per CPU second")
+    print(f"physics + firmware alone (a direct gimbal holding JPOS, no test, no telemetry log): "
+          f"{ceiling:.0f}x real time per CPU second")
     w1, w2 = best["dask 1 worker"][0], best["dask 2 workers"][0]
     print(f"scaling 1 -> 2 workers: {w1 / w2:.2f}x (goal >= 1.7x)")
     print(f"Dask overhead (1 worker vs plain loop): {100 * (w1 - loop_wall) / loop_wall:+.1f} % (goal <= 10 %)")
@@ -84,6 +87,21 @@ def main() -> int:
         print(f"{label}: time outside the cases (scheduling, transfer, idle) "
               f"{100 * (wall * w - in_task) / (wall * w):.1f} % of worker time")
     return 0
+
+
+def _device_alone(base, ticks: int = 3000) -> float:
+    """Simulated s per CPU s of the device's tick alone: the ceiling of a case's rate."""
+    from app.core.links.direct import DirectClient
+
+    client = DirectClient(base)
+    client.set_telemetry_rate(100)
+    client.set_setpoint("JPOS", (0.2, 0.1, 0.3))
+    client.wait_ticks(200)
+    c0 = time.process_time()
+    client.wait_ticks(ticks)
+    cpu = time.process_time() - c0
+    client.close()
+    return ticks * 0.01 / cpu
 
 
 if __name__ == "__main__":
