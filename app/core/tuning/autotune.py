@@ -293,9 +293,9 @@ def backoff_factor(resp) -> float:
 
 
 def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
-    """The largest position P of :data:`K_POS_LEVELS` at which each axis does not hunt after a
-    small step (``hunt`` test kind, all axes at once, the proposed velocity PIs in place):
-    a bisection per axis, about four probes.  An axis that hunts at every level gets the
+    """Per axis the position P one level of :data:`K_POS_LEVELS` below the largest at which it
+    does not hunt after a small step (``hunt`` test kind, all axes at once, the proposed
+    velocity PIs in place): a bisection per axis, about four probes.  An axis that hunts at every level gets the
     lowest (and an entry in ``out.unmet``)."""
     from app.core.gains import apply_and_confirm
 
@@ -322,7 +322,8 @@ def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
     for a in axes:
         if lo[a] < 0:
             out.unmet.append(f"POS.{a.upper()}: hunts at every P tried (down to {K_POS_LEVELS[0]:g})")
-        found[a] = K_POS_LEVELS[max(lo[a], 0)]
+        # one level below the largest calm one: the probe's 10 deg step is not every move
+        found[a] = K_POS_LEVELS[max(lo[a] - 1, 0)]
     return found
 
 

@@ -110,17 +110,21 @@ def test_verdict_rows_match_the_section_3_rule(tunes, name):
 
 
 @pytest.mark.parametrize("name", PRESETS)
-def test_position_gain_is_the_largest_that_does_not_hunt(tunes, name):
+def test_position_gain_is_one_level_below_the_largest_that_does_not_hunt(tunes, name):
+    from app.core.tuning.autotune import K_POS_LEVELS
+
     out, _ = tunes[name]
     for axis in ("yaw", "roll", "pitch"):
         probes = [p[axis] for p in out.hunts if axis in p]
         assert probes, axis
         calm = [p["k_pos"] for p in probes if not p["hunting"]]
         hunting = [p["k_pos"] for p in probes if p["hunting"]]
-        k_pos = out.proposed[GainKey("POS", axis.upper(), "P")].K if axis not in out.kept_present else None
-        if k_pos is not None and calm:
-            assert k_pos == max(calm)
-            assert all(h > k_pos for h in hunting)
+        assert all(h > c for h in hunting for c in calm)  # a bisection: calm below, hunting above
+        if axis in out.kept_present or not calm:
+            continue
+        k_pos = out.proposed[GainKey("POS", axis.upper(), "P")].K
+        assert k_pos == K_POS_LEVELS[max(K_POS_LEVELS.index(max(calm)) - 1, 0)]
+        assert out.proposed[GainKey("POS", axis.upper(), "N")].K == k_pos
 
 
 def test_default_and_unseen_presets_beat_the_hardware_set_by_30_percent_on_an_axis(tunes):
