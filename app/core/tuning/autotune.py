@@ -14,8 +14,8 @@
    gain scaled by the largest of :data:`BACKOFF_STEPS` at which the measured response,
    scaled so, meets them, and is measured again when the budget allows (otherwise the
    scaled measured response is reported: ``scaled_from_measurement``);
-   the position P of each axis is the largest of :data:`K_POS_LEVELS` at which the axis
-   does not hunt at rest after a small step (``hunt`` test kind, :func:`search_position`);
+   the position P of each axis is one level of :data:`K_POS_LEVELS` below the largest at
+   which the axis does not hunt at rest after a small step (``hunt`` kind, :func:`search_position`);
 4. verify: the seed test file with the present set and with the proposed set, side by side
    (two recorded runs, the A/B pair of the Runs panel); the proposed set passes when every
    position step settles in the 2 % band with overshoot <= 10 %, no limit cycle, and every
@@ -104,7 +104,7 @@ class TuneOutcome:
                 "margins_rejected": self.margins_rejected,
                 "margins_source": "VEL: measured on the gimbal (loop test, multisine, python-control); "
                                   "POS: computed from the velocity plant refined on the measured loop "
-                                  "(the P itself: the largest that does not hunt on the gimbal)"}
+                                  "(the P itself: one level below the largest that does not hunt on the gimbal)"}
 
 
 def identify_specs(axes, *, gear_ratio, Ke: float, V_batt: float) -> list[TestSpec]:
