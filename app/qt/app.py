@@ -3,8 +3,10 @@
 Environment (for scripted screenshots and smoke tests):
 
 * ``KARDAN_SCREENSHOT=path.png`` grab the window into ``path.png`` once 8 s of telemetry
-  have been plotted (or at quit time, whichever comes first);
-* ``KARDAN_QUIT_AFTER_S=seconds`` quit by itself after that many seconds.
+  have been plotted;
+* ``KARDAN_QUIT_AFTER_S=seconds`` quit by itself after that many seconds; with a screenshot
+  asked for, not before it is taken (a slow start on a loaded machine would otherwise grab
+  an empty window), at most ``SCREENSHOT_WAIT_S`` after the start (then it grabs what there is).
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from app.qt.main_window import MainWindow
 from assets import asset_path
 
 ICON = asset_path("icons", "kardan.svg")
+#: the longest a scripted run (KARDAN_QUIT_AFTER_S) waits for its screenshot
+SCREENSHOT_WAIT_S = 120.0
 
 
 def run(link: str = "sim", baud: int | None = None, speed: float = 1.0, telemetry_hz: int | None = None,
@@ -81,5 +85,13 @@ def run(link: str = "sim", baud: int | None = None, speed: float = 1.0, telemetr
             window.close()
             app.quit()
 
-        QTimer.singleShot(int(float(quit_after) * 1000), finish)
+        def quit_when_shot() -> None:
+            if shot["done"] or not screenshot:
+                finish()
+            else:
+                QTimer.singleShot(200, quit_when_shot)
+
+        QTimer.singleShot(int(float(quit_after) * 1000), quit_when_shot)
+        if screenshot:
+            QTimer.singleShot(int(max(SCREENSHOT_WAIT_S, float(quit_after)) * 1000), finish)
     return app.exec()
