@@ -13,8 +13,8 @@ frames drawn in it.  Cases:
 * ``sim``: the window on ``sim`` (the simulated gimbal runs inside the window's process),
   100 Hz telemetry, at rest.
 
-"new" is this checkout; "old" is the tag ``baseline-pre-structure`` checked out into a
-temporary git worktree (removed afterwards).  Old and new run one after the other,
+"new" is this checkout; "old" is the tag ``baseline-pre-structure`` (or ``--baseline REF``)
+checked out into a temporary git worktree (removed afterwards).  Old and new run one after the other,
 interleaved, ``--repeat`` times per case, and the medians are reported: the machine is
 shared, so absolute figures move with its load but the ratio of neighbours holds.
 Goal: new <= 25 % of one core at the same ~30 fps.  A loaded machine may not give the old
@@ -172,9 +172,9 @@ def ms_per_frame(r: dict) -> float:
     return 10.0 * r["cpu_pct"] / r["fps"] if r["fps"] > 0 else math.inf
 
 
-def baseline_tree(tmp: Path) -> Path:
+def baseline_tree(tmp: Path, ref: str = BASELINE_TAG) -> Path:
     path = tmp / "baseline"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), BASELINE_TAG],
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), ref],
                    check=True, capture_output=True)
     return path
 
@@ -186,6 +186,8 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=3, help="runs per tree and case, interleaved (default 3)")
     parser.add_argument("--cases", default="uart,sim", help="comma list of uart, sim (default both)")
     parser.add_argument("--no-baseline", action="store_true", help="measure this checkout only")
+    parser.add_argument("--baseline", default=BASELINE_TAG, metavar="REF",
+                        help=f"git ref of the \"old\" tree (default {BASELINE_TAG})")
     args = parser.parse_args()
     cases = [c for c in args.cases.split(",") if c]
     xvfb = start_xvfb(f"{SIZE[0] + 100}x{SIZE[1] + 100}")
@@ -194,10 +196,12 @@ def main() -> int:
     try:
         trees = {"new": ROOT}
         if not args.no_baseline:
-            old = baseline_tree(tmp)
+            old = baseline_tree(tmp, args.baseline)
             trees = {"old": old, "new": ROOT}
         for tree in trees.values():
             prime(tree)
+        if old is not None:
+            print(f"old = {args.baseline}")
         print(f"window CPU, {SIZE[0]}x{SIZE[1]} under Xvfb, 100 Hz telemetry, gimbal at rest; "
               f"{args.warmup:g} s warm-up, {args.seconds:g} s measured, {args.repeat} interleaved runs, medians; "
               f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
