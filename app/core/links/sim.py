@@ -8,7 +8,8 @@ Pacing (docs/architecture.md "Device time and the lock-step simulator"):
   100 ticks); ``advance_ticks(n)`` grants n ticks in the caller's thread.  Same seed, same
   calls -> same bytes.
 * real time (``speed`` a number): :class:`RealtimeSimTransport`; a
-  ``plant.realtime.RealtimeRunner`` thread advances the device by wall clock x speed.
+  ``plant.realtime.RealtimeRunner`` thread advances the device by wall clock x speed (at
+  rest in 20 ms batches; a command written wakes it, so replies are not held back).
 
 The device is ``transport.device``; :class:`app.core.sim_control.SimControl` is the one way
 the application changes the simulated plant.
