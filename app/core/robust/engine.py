@@ -224,7 +224,11 @@ class SweepRunner:
         try:
             if self.client is None:
                 for b in batches:
-                    take(run_batch(spec_dicts, base_params, b, seed))
+                    try:
+                        batch_rows = run_batch(spec_dicts, base_params, b, seed)
+                    except Exception as exc:  # the batch itself failed (as a failed task below)
+                        batch_rows = [_failed(job, exc) for job in b]
+                    take(batch_rows)
             else:
                 from dask.distributed import as_completed
 

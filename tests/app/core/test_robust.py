@@ -267,3 +267,25 @@ def test_grid_levels_are_the_decimal_values_meant():
     assert parse_vary("payload_kg=0:0.5:6").values() == [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
     assert parse_vary("vbat_v=14:17:3").values() == [14.0, 15.5, 17.0]
     assert parse_vary("encoder_bits=10:14:3").values() == [10, 12, 14]
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_batch_that_fails_as_a_whole_gives_error_rows_and_the_run_goes_on(short, workers):
+    # a task failing outside its cases (here the specs do not parse on the worker) keeps
+    # every case of it as a row with its parameters and the error, in a loop and on Dask
+    _meta, specs = load_test_file(short)
+
+    class Broken:
+        def as_dict(self):
+            return {"kind": "no-such-kind", "name": "broken"}
+
+        def device_ticks(self):
+            return 100
+
+    jobs = [CaseJob(0, "g", None, {"payload_kg": 0.1}), CaseJob(1, "g", None, {"payload_kg": 0.2})]
+    with SweepRunner(workers=workers) as runner:
+        out = runner.run([Broken()], load_params(), jobs, 0)
+        good = runner.run(specs, load_params(), jobs[:1], 0)  # the runner is still usable
+    assert [r["case"] for r in out.rows] == [0, 1] and [r["payload_kg"] for r in out.rows] == [0.1, 0.2]
+    assert all(r["error"] and r["passed"] is False for r in out.rows) and len(out.failures) == 2
+    assert good.rows[0]["error"] is None
