@@ -76,8 +76,18 @@ def joint_target_from_attitude(theta, alpha, alpha_des, r_des=None) -> tuple[flo
 
     ``r_des`` may pass gR3(alpha_des) pre-computed (it changes only with the setpoint).
     """
-    r_err = matmul(transpose(rot_zxy(*alpha)), r_des if r_des is not None else rot_zxy(*alpha_des))
-    return ik_zxy(matmul(rot_zxy(*theta), r_err))
+    # matmul(rot(theta), matmul(transpose(rot(alpha)), r_des)) term by term, in the same order
+    # of operations, with only the five entries ik_zxy reads of the final product
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = rot_zxy(alpha[0], alpha[1], alpha[2])
+    n0, n1, n2, n3, n4, n5, n6, n7, n8 = r_des if r_des is not None else rot_zxy(*alpha_des)
+    e0, e1, e2 = a0 * n0 + a3 * n3 + a6 * n6, a0 * n1 + a3 * n4 + a6 * n7, a0 * n2 + a3 * n5 + a6 * n8
+    e3, e4, e5 = a1 * n0 + a4 * n3 + a7 * n6, a1 * n1 + a4 * n4 + a7 * n7, a1 * n2 + a4 * n5 + a7 * n8
+    e6, e7, e8 = a2 * n0 + a5 * n3 + a8 * n6, a2 * n1 + a5 * n4 + a8 * n7, a2 * n2 + a5 * n5 + a8 * n8
+    t0, t1, t2, t3, t4, t5, t6, t7, t8 = rot_zxy(theta[0], theta[1], theta[2])
+    s2 = t6 * e1 + t7 * e4 + t8 * e7
+    s2 = 1.0 if s2 > 1.0 else -1.0 if s2 < -1.0 else s2
+    return (math.atan2(-(t0 * e1 + t1 * e4 + t2 * e7), t3 * e1 + t4 * e4 + t5 * e7), math.asin(s2),
+            math.atan2(-(t6 * e0 + t7 * e3 + t8 * e6), t6 * e2 + t7 * e5 + t8 * e8))
 
 
 def jinv_apply(roll: float, pitch: float, p_yaw: float, p_roll: float, p_pitch: float):
@@ -136,11 +146,12 @@ class EncoderChannel:
             self.omega = 0 if self.fixed else 0.0
             return
         dn = n - self._n_prev
-        half = self.counts >> 1
+        counts = self.counts
+        half = counts >> 1
         if dn > half:
-            dn -= self.counts
+            dn -= counts
         elif dn < -half:
-            dn += self.counts
+            dn += counts
         self._n_prev = n
         unw = self._unw + dn
         self._unw = unw
@@ -152,9 +163,11 @@ class EncoderChannel:
             om = self.omega
             self.omega = iq24.sat(om + ((self._w_omega_iq * (w_raw - om)) >> 24))
         else:
-            w_raw = d * self.step_rad * self.fs_hz
-            self.theta += self.w_theta * (unw * self.step_rad - self.offset_rad - self.theta)
-            self.omega += self.w_omega * (w_raw - self.omega)
+            step = self.step_rad
+            th = self.theta
+            self.theta = th + self.w_theta * (unw * step - self.offset_rad - th)
+            om = self.omega
+            self.omega = om + self.w_omega * (d * step * self.fs_hz - om)
 
     def _theta_of(self, unw: int):
         if self.fixed:
@@ -233,10 +246,10 @@ class AttitudeEstimator:
         r = self.rate_rad_s
         r[0], r[1], r[2] = p_yaw, p_roll, p_pitch
         fx, fy, fz = accel_m_s2
-        tilt = self.tilt_from_accel(fx, fy, fz)
         a = self.alpha_rad
         if not self._started:
             self._started = True
+            tilt = self.tilt_from_accel(fx, fy, fz)
             if tilt is not None:
                 a[1], a[2] = tilt
             a[0] = wrap(mag_yaw_rad)
@@ -249,10 +262,12 @@ class AttitudeEstimator:
         d1, d2, d3 = jinv_apply(a[1] + h * q[1], a[2] + h * q[2], p_yaw, p_roll, p_pitch)
         q[0], q[1], q[2] = d1, d2, d3
         yaw, roll, pitch = a[0] + ts * d1, a[1] + ts * d2, a[2] + ts * d3
-        if tilt is not None:
+        # the accelerometer tilt of tilt_from_accel, inline (once a tick)
+        g = self.g
+        if not abs(math.sqrt(fx * fx + fy * fy + fz * fz) - g) > ACCEL_TRUST * g:
             kt = self.k_tilt * ts
-            roll += kt * (tilt[0] - roll)
-            pitch += kt * wrap(tilt[1] - pitch)
+            roll += kt * (math.atan2(-fy, math.sqrt(fx * fx + fz * fz)) - roll)
+            pitch += kt * wrap(math.atan2(fx, -fz) - pitch)
         yaw += self.k_yaw * ts * wrap(mag_yaw_rad - yaw)
         # one step moves less than a turn: a compare-and-shift wraps, cheaper than a modulo
         pi = math.pi

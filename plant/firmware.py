@@ -196,28 +196,30 @@ class Firmware:
     def tick(self, reading) -> tuple[int, int, int]:
         """One control sample from a ``SensorReading``; returns the duty in permille."""
         self.tick_count = (self.tick_count + 1) & U32
-        enc = reading.encoder_counts
-        gyro = reading.gyro_lsb
-        acc = reading.accel_m_s2
+        enc, gyro, acc = reading.encoder_counts, reading.gyro_lsb, reading.accel_m_s2
         if hasattr(enc, "tolist"):  # numpy scalars are slow in scalar arithmetic
             enc, gyro, acc = enc.tolist(), gyro.tolist(), acc.tolist()
         e0, e1, e2 = self.enc
         e0.update(enc[0])
         e1.update(enc[1])
         e2.update(enc[2])
-        if self.imu.update(gyro, acc, float(reading.mag_yaw_rad)):
+        imu = self.imu
+        if imu.update(gyro, acc, float(reading.mag_yaw_rad)):
             callbacks, self._cal_callbacks = self._cal_callbacks, []
             for cb in callbacks:
                 cb()
         # the camera rate the velocity loop sees in ATT/RATE: (3.8)-style EMA of the gyro
-        g, f, w = self.imu.rate_rad_s, self._phi_f, self.gyro_ema
-        f[0] += w * (g[0] - f[0])
-        f[1] += w * (g[1] - f[1])
-        f[2] += w * (g[2] - f[2])
+        g, f, w = imu.rate_rad_s, self._phi_f, self.gyro_ema
+        f0, f1, f2 = f
+        f[0] = f0 + w * (g[0] - f0)
+        f[1] = f1 + w * (g[1] - f1)
+        f[2] = f2 + w * (g[2] - f2)
         mode = self.mode
         if mode == "IDLE":
-            th = self.joint_angles_rad
-            self.theta_ref_rad = list(th)
+            if self.fixed_point:
+                self.theta_ref_rad = [e0.theta_rad, e1.theta_rad, e2.theta_rad]
+            else:
+                self.theta_ref_rad = [e0.theta, e1.theta, e2.theta]
             self.omega_ref_rad_s = [0.0, 0.0, 0.0]
             duty = (0, 0, 0)
         elif mode == "DUTY":
@@ -285,21 +287,23 @@ class Firmware:
     def _cascade(self, th_r, ff, pos_on, th, om) -> tuple[int, int, int]:
         duty = [0, 0, 0]
         w_ref = self.omega_ref_rad_s
-        for i in range(3):
+        pos, vel, limits = self._pos, self._vel, self.limits_rad
+        for i in (0, 1, 2):
             w_r = ff[i]
+            th_i = th[i]
             if pos_on:
-                e = th_r[i] - th[i]
-                w_r += self._pos[i].step(e, e >= 0.0)
-            lo, hi = self.limits_rad[i]
-            top = LIMIT_GAIN_1_S * (hi - th[i])
-            bottom = LIMIT_GAIN_1_S * (lo - th[i])
+                e = th_r[i] - th_i
+                w_r += pos[i].step(e, e >= 0.0)
+            lo, hi = limits[i]
+            top = LIMIT_GAIN_1_S * (hi - th_i)
             if w_r > top:
                 w_r = top
-            elif w_r < bottom:
-                w_r = bottom
+            else:
+                bottom = LIMIT_GAIN_1_S * (lo - th_i)
+                if w_r < bottom:
+                    w_r = bottom
             w_ref[i] = w_r
-            u = self._vel[i].step(w_r - om[i], w_r >= 0.0)
-            duty[i] = round(u * 1000.0)
+            duty[i] = round(vel[i].step(w_r - om[i], w_r >= 0.0) * 1000.0)
         return duty[0], duty[1], duty[2]
 
     def _cascade_iq(self, th_r, ff, pos_on) -> tuple[int, int, int]:
