@@ -285,7 +285,8 @@ class SimulatedGimbal:
         """Queue ``$TRUTH`` of this tick if it fits in ``room``; return the bytes queued."""
         sim = self.sim
         camera, base = sim.true_attitudes_rad()
-        frame = encode_truth(self.firmware.tick_count, sim.theta_rad.tolist(), sim.omega_rad_s.tolist(), camera, base)
+        theta, omega = sim.joint_state_lists()
+        frame = encode_truth(self.firmware.tick_count, theta, omega, camera, base)
         if len(frame) > room:
             self.firmware.tx_drop += 1
             return 0

@@ -268,9 +268,13 @@ class Firmware:
                     ff[i] = -m
             pos_on = False
         else:  # ATT
-            t = joint_target_from_attitude(th, self.imu.alpha_rad, self._alpha_d, self._r_d)
-            th_r = [min(lim[0][1], max(lim[0][0], t[0])), min(lim[1][1], max(lim[1][0], t[1])),
-                    min(lim[2][1], max(lim[2][0], t[2]))]
+            t0, t1, t2 = joint_target_from_attitude(th, self.imu.alpha_rad, self._alpha_d, self._r_d)
+            # min(hi, max(lo, t)) as comparisons (what min/max return, NaN included)
+            (lo0, hi0), (lo1, hi1), (lo2, hi2) = lim
+            t0 = t0 if t0 > lo0 else lo0
+            t1 = t1 if t1 > lo1 else lo1
+            t2 = t2 if t2 > lo2 else lo2
+            th_r = [t0 if t0 < hi0 else hi0, t1 if t1 < hi1 else hi1, t2 if t2 < hi2 else hi2]
             self.theta_ref_rad = th_r
             p = self._phi_f
             w1, w2, w3 = jinv_apply(th[1], th[2], p[0], p[1], p[2])

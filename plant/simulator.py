@@ -48,6 +48,9 @@ ACCEL_STD_M_S2 = 0.02
 
 # sensor parameter vector layout (see _pack_sensors)
 _SP_N = 18
+_S_T = fm.S_T
+_S_DUTY = fm.S_DUTY
+_DUTY_INDEX = (fm.S_DUTY, fm.S_DUTY + 1, fm.S_DUTY + 2)
 
 
 class SensorReading(NamedTuple):
@@ -170,6 +173,7 @@ class Simulator:
         self._rng = np.random.default_rng(seed)
         self._z = self._rng.standard_normal((1024, 10))
         self._zi = 0
+        self._true_out = np.empty(12)
         self._pwm_max = float(self.params.control.pwm_permille_max)
         self._init_history()
 
@@ -240,9 +244,10 @@ class Simulator:
     def set_duty_permille(self, duty) -> None:
         """PWM command per motor in permille of V_batt, held until changed (clamped to +/-max)."""
         m = self._pwm_max
-        for k in range(3):
-            v = float(duty[k])
-            self._S[fm.S_DUTY + k] = m if v > m else (-m if v < -m else v)
+        S = self._S
+        for k in _DUTY_INDEX:
+            v = float(duty[k - _S_DUTY])
+            S[k] = m if v > m else (-m if v < -m else v)
 
     def set_base_motion(self, axis, amplitude_rad: float, freq_hz: float = 0.0) -> None:
         """Sinusoidal attitude of body 0 about one base axis, starting now at phase 0.
@@ -296,8 +301,15 @@ class Simulator:
 
     def true_attitudes_rad(self) -> tuple[list[float], list[float]]:
         """(camera attitude, base attitude), each (yaw, roll, pitch) w.r.t. ground, from one evaluation."""
-        t = self._true().tolist()
+        out = self._true_out  # reused: this runs with every telemetry sample that carries truth
+        fs.sense(self._P, self._S, self.dt_s, self._z[0], out)
+        t = out.tolist()
         return t[6:9], t[9:12]
+
+    def joint_state_lists(self) -> tuple[list[float], list[float]]:
+        """(theta, omega) of the joints as lists of floats (``theta_rad``/``omega_rad_s`` without the arrays)."""
+        S = self._S
+        return S[fm.S_THETA:fm.S_THETA + 3].tolist(), S[fm.S_OMEGA:fm.S_OMEGA + 3].tolist()
 
     def gravity_base(self) -> np.ndarray:
         """Gravity acceleration in frame 0 now."""
@@ -305,13 +317,14 @@ class Simulator:
 
     def read_sensors(self) -> SensorReading:
         """Sample every sensor now, with noise (seeded) and quantisation."""
-        if self._zi >= len(self._z):
+        i = self._zi
+        if i >= len(self._z):
             self._z = self._rng.standard_normal((1024, 10))
-            self._zi = 0
-        z = self._z[self._zi]
-        self._zi += 1
-        enc, gyro, acc, yaw = _read(self._P, self._S, self._SP, self.dt_s, z)
-        return SensorReading(float(self._S[fm.S_T]), enc, gyro, acc, yaw)
+            i = 0
+        self._zi = i + 1
+        S = self._S
+        enc, gyro, acc, yaw = _read(self._P, S, self._SP, self.dt_s, self._z[i])
+        return SensorReading(S.item(_S_T), enc, gyro, acc, yaw)
 
     def step_and_read(self, n: int) -> SensorReading:
         """``step(n)`` then ``read_sensors()``: one sample period of the firmware in one call."""

@@ -204,8 +204,13 @@ class DirectGimbal(SimulatedGimbal):
         steps = self.steps_per_tick
         emit, log = self.emit_samples, self.collectors > 0
         enc, imu = fw.enc, fw.imu
+        e0, e1, e2 = enc
+        stops, inbox, outbox = self._stops, self._inbox, uart.outbox
+        telemetry_log, truth_log = self.telemetry_log, self.truth_log
+        step_and_read, tick_fw, set_duty = sim.step_and_read, fw.tick, sim.set_duty_permille
+        alpha, rate = imu.alpha_rad, imu.rate_rad_s  # updated in place by the estimator
         for _ in range(n):
-            if self._stops or self._inbox:
+            if stops or inbox:
                 sim.step(steps)
                 while self._stops:
                     reply = uart.handle(self._stops.popleft())
@@ -215,31 +220,29 @@ class DirectGimbal(SimulatedGimbal):
                     self._answer_commands()
                 reading = sim.read_sensors()
             else:  # no command this tick: physics and the sensor read in one call
-                reading = sim.step_and_read(steps)
-            duty = fw.tick(reading)
-            sim.set_duty_permille(duty)
+                reading = step_and_read(steps)
+            set_duty(tick_fw(reading))
             self.ticks += 1
-            if uart.outbox:
-                self.replies.extend(uart.outbox)
-                uart.outbox.clear()
+            if outbox:
+                self.replies.extend(outbox)
+                outbox.clear()
             tick = fw.tick_count
             hz = fw.trate_hz
             if hz and not tick % (TICK_HZ // hz):
                 if log:
-                    e0, e1, e2 = enc
                     if fw.fixed_point:
-                        self.telemetry_log.append((
-                            tick, e0.theta_rad, e1.theta_rad, e2.theta_rad, *imu.alpha_rad, *fw.theta_ref_rad,
-                            e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s, *imu.rate_rad_s, *fw.omega_ref_rad_s,
+                        telemetry_log.append((
+                            tick, e0.theta_rad, e1.theta_rad, e2.theta_rad, *alpha, *fw.theta_ref_rad,
+                            e0.omega_rad_s, e1.omega_rad_s, e2.omega_rad_s, *rate, *fw.omega_ref_rad_s,
                             *fw.motor_permille))
                     else:
-                        self.telemetry_log.append((
-                            tick, e0.theta, e1.theta, e2.theta, *imu.alpha_rad, *fw.theta_ref_rad,
-                            e0.omega, e1.omega, e2.omega, *imu.rate_rad_s, *fw.omega_ref_rad_s, *fw.motor_permille))
+                        telemetry_log.append((
+                            tick, e0.theta, e1.theta, e2.theta, *alpha, *fw.theta_ref_rad,
+                            e0.omega, e1.omega, e2.omega, *rate, *fw.omega_ref_rad_s, *fw.motor_permille))
                     if self.truth_enabled:
                         camera, base = sim.true_attitudes_rad()
-                        self.truth_log.append((tick, *sim.theta_rad.tolist(), *camera, *base,
-                                               *sim.omega_rad_s.tolist()))
+                        theta, omega = sim.joint_state_lists()
+                        truth_log.append((tick, *theta, *camera, *base, *omega))
                 if emit:
                     self._telemetry(tick)
             if tick % TICK_HZ == 0:
@@ -271,9 +274,9 @@ class DirectGimbal(SimulatedGimbal):
         if self.truth_enabled:  # the simulator's $TRUTH of the same tick, as the sim link sends it
             sim = self.sim
             camera, base = sim.true_attitudes_rad()
-            t = [round(((x + pi) % tau - pi) * k) * lsb for x in (*sim.theta_rad.tolist(), *camera, *base)]
-            w = [(v if -sat <= (v := round(x * kr)) <= sat else (sat if v > 0 else -sat)) * rl
-                 for x in sim.omega_rad_s.tolist()]
+            theta, omega = sim.joint_state_lists()
+            t = [round(((x + pi) % tau - pi) * k) * lsb for x in (*theta, *camera, *base)]
+            w = [(v if -sat <= (v := round(x * kr)) <= sat else (sat if v > 0 else -sat)) * rl for x in omega]
             sink("truth", TruthSample(tick, (t[0], t[1], t[2]), (w[0], w[1], w[2]), (t[3], t[4], t[5]),
                                       (t[6], t[7], t[8])))
 
