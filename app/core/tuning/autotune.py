@@ -58,6 +58,12 @@ VERIFY_S = 68.0
 #: device time kept after the loop measurements: the hunting probes, two seed runs and a
 #: partial third one (s)
 RESERVE_S = 4 * 4.6 + 2 * VERIFY_S + 45.0
+#: what a climb step must leave: the hunting probes and two seed runs (s)
+KEEP_S = 4 * 4.6 + 2 * VERIFY_S
+#: a measured loop with every direction's Ms at or below CLIMB_MS is designed again on that
+#: measurement (at most CLIMB_STEPS times)
+CLIMB_MS = 1.5
+CLIMB_STEPS = 2
 
 
 @dataclass
@@ -346,10 +352,29 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
                    for m in pair]
         measured = {d: [(first[d], vel0[d][0])] for d in first}
         # the derivative's bound comes from the duty-step time constant (the loop fit trades tau for lag)
-        vel, _, _ = design_axis_measured(refined, measured, objective, STAB_HZ[axis],
-                                         td_max_s={m.direction: m.tau_s / 4 for m in pair})
+        # Td: at most a quarter of the duty-step time constant, or half the extra delay the
+        # loop measurement found (lead against a measured dead time)
+        td_max = {m.direction: max(m.tau_s / 4, r.lag_s / 2) for m, r in zip(pair, refined, strict=True)}
+        vel, _, _ = design_axis_measured(refined, measured, objective, STAB_HZ[axis], td_max_s=td_max)
         gains = {d: g for d, (g, _) in vel.items()}
         final = measure(axis, gains, MEASURE_LEGS, "proposed")
+        left = len(models) - len(finals) - 1  # axes still to measure after this one
+        for _ in range(CLIMB_STEPS):
+            # the prediction from a measurement at low gain is pessimistic at higher gain
+            # (friction, quantisation): a loop measured with room below VEL_RULE's Ms is
+            # designed again on that measurement alone, and measured
+            room = all(r.ms is not None and r.ms <= CLIMB_MS for r in final.values()) and len(final) == len(gains)
+            if not room or measure.used_s() + 17.6 * (1 + left) + 13.2 * left + KEEP_S > budget_s:
+                break
+            vel, _, _ = design_axis_measured(refined, {d: [(final[d], gains[d])] for d in final}, objective,
+                                             STAB_HZ[axis], td_max_s=td_max)
+            climbed = {d: g for d, (g, _) in vel.items()}
+            if climbed == gains:
+                break
+            again = measure(axis, climbed, MEASURE_LEGS, "climb")
+            if any(misses(loop_metrics(r)) for r in again.values()):
+                break  # the previous gains stay (measured, meeting the targets)
+            gains, final = climbed, again
         # a direction that misses its targets: K and K Ts/Ti scaled down together, the factor
         # computed on the measured response (L scales with C); measured again when the budget allows
         factors = {d: backoff_factor(r) for d, r in final.items()}
@@ -358,7 +383,6 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
                 if f < 1.0:
                     gains[d] = scaled(gains[d], f)
                     out.backoff[f"VEL.{A}.{d}"] = f
-            left = len(models) - len(finals) - 1  # axes still to measure after this one
             if measure.used_s() + 17.6 * (1 + 1.7 * left) + RESERVE_S <= budget_s:
                 final = measure(axis, gains, MEASURE_LEGS, "backoff")
             else:

@@ -16,8 +16,8 @@ optimisation): of every ``(K, Ti)`` on a log grid whose loop has Ms <= 1.5, phas
 >= 50 deg and gain margin >= 6 dB (:data:`VEL_RULE`: inside the issue's Ms <= 1.6,
 PM >= 45 deg, which the *measured* loop must meet, :data:`VEL_TARGET`) and whose
 integral time is at most 0.15 s, and whose
-proportional path passes one encoder count of rate flicker (0.614 rad/s, 0.154 after (3.8))
-as at most :func:`flicker_bound` of duty (encoder quantisation), the one with the largest
+proportional and derivative paths pass a one-count step of the rate (0.614 rad/s, 0.154
+after (3.8)) as at most :func:`flicker_bound` of duty (encoder quantisation), the one with the largest
 integral gain ``K Ts/Ti``: the low-frequency loop gain that holds the camera against the
 base's friction and back-EMF drag.  Objective ``track`` takes the largest ``K`` instead.
 
@@ -125,8 +125,8 @@ def _passes(m: Margins, rule: dict) -> bool:
 
 def flicker_bound(model) -> float:
     """Duty one encoder count of rate flicker may cause: :data:`MAX_FLICKER_DUTY`, or on a
-    joint with a larger dead zone 2.5 x that dead zone (the friction swallows the buzz)."""
-    return max(MAX_FLICKER_DUTY, 2.5 * model.d0)
+    joint with a larger dead zone 3 x that dead zone (the friction swallows the buzz)."""
+    return max(MAX_FLICKER_DUTY, 3.0 * model.d0)
 
 
 #: loop gains K * K_plant tried, and integral times (s): at most 0.15 s, so that the integral
@@ -150,8 +150,9 @@ def velocity_candidates(model, rule: dict | None = None, td_max_s: float | None 
     for g in LOOP_GAIN_GRID:
         K = float(g / model.K_rad_s)
         for Td in (t for t in TD_GRID_S if t <= td_max_s + 1e-9):
-            # one count of flicker passes K, and twice K Td/Ts through the derivative
-            if K * (1 + 2 * Td / TICK_S) * FLICKER_RAD_S > flicker_bound(model):
+            # the duty kick of a one-count step of the filtered rate: K, and K Td/Ts once
+            # through the derivative (the next sample takes it back)
+            if K * (1 + Td / TICK_S) * FLICKER_RAD_S > flicker_bound(model):
                 continue
             for Ti in TI_GRID_S:
                 gain = Gain(round(K, 6), round(float(Ti), 6), Td)

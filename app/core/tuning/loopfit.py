@@ -117,6 +117,8 @@ def passing_candidates(model, measured, rule: dict | None = None, td_max_s: floa
 #: the position P the velocity PI's score assumes (1/s); the P itself is found on the
 #: gimbal afterwards (:mod:`app.core.testkinds.hunt`)
 K_POS_SCORE = 60.0
+#: candidates scoring at least this fraction of the best are equals; the largest K of them wins
+SCORE_TIE = 0.8
 
 
 def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_stab_hz: float = 2.0,
@@ -127,7 +129,8 @@ def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_s
     measured lines, a gross check on the refined model).  ``stabilise``: the one whose
     cascade, with a position P of :data:`K_POS_SCORE`, has the most loop gain at the axis's
     stabilisation frequency ``f_stab_hz`` (:func:`app.core.tuning.design.stabilisation_gain`:
-    at 1-2 Hz that is mostly the integral gain, at 5 Hz also K); ``track``: the largest K.
+    at 1-2 Hz that is mostly the integral gain, at 5 Hz also K), or rather the largest K of
+    those scoring at least :data:`SCORE_TIE` of the best; ``track``: the largest K.
     The axis's P from the model's rule (:func:`app.core.tuning.design.design_position`) is
     the floor of the search on the gimbal.  Returns ``({direction: (Gain, Margins)}, k_pos, {direction: Margins})`` like
     :func:`app.core.tuning.design.design_axis`."""
@@ -145,7 +148,12 @@ def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_s
             key = (lambda c: (_ki(c[0]), c[0].K)) if objective == "stabilise" else (lambda c: (c[0].K, _ki(c[0])))
             vel[model.direction] = max(cands, key=key)
             continue
-        vel[model.direction] = max(cands, key=lambda c, m=model: stabilisation_gain(m, c[0], K_POS_SCORE, f_stab_hz))
+        score = {c[0]: stabilisation_gain(model, c[0], K_POS_SCORE, f_stab_hz) for c in cands}
+        top = max(score.values())
+        # the single-frequency score is flat near its top: of the sets within SCORE_TIE of it,
+        # the stiffest (largest K), which holds a friction-dominated joint better
+        vel[model.direction] = max((c for c in cands if score[c[0]] >= SCORE_TIE * top),
+                                   key=lambda c: (c[0].K, score[c[0]]))
     try:
         k_pos, pos_m = design_position(pair, [vel[m.direction][0] for m in pair])
     except ValueError:
