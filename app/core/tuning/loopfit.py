@@ -85,6 +85,8 @@ def predicted_lines(resp, gain_measured, gain_new):
     return np.asarray(resp.L) * pi_response(gain_new, z1) / pi_response(gain_measured, z1)
 
 
+#: a candidate's K is at most TRUST_K times the largest K the lines were measured with
+TRUST_K = 2.5
 #: what the refined model must still meet once measured lines decide (a gross check between
 #: and beyond the lines: the first-order model misses part of the real loop near crossover)
 MODEL_GROSS_RULE = {"pm_deg": 30.0, "gm_db": 4.0, "ms": 2.0}
@@ -102,7 +104,10 @@ def passing_candidates(model, measured, rule: dict | None = None, td_max_s: floa
     rule = VEL_RULE if rule is None else rule
     out, worst = [], None
     usable = [(r, g) for r, g in measured if len(r.freq_hz) >= 3]
+    k_max = TRUST_K * max((g.K for _, g in usable), default=math.inf)
     for gain, m in velocity_candidates(model, MODEL_GROSS_RULE if usable else rule, td_max_s):
+        if gain.K > k_max:
+            continue  # the lines predict a loop only near the gain they were measured with
         pm, ms = math.inf, 0.0
         for resp, g0 in usable:
             p, s_ = line_margins(resp.freq_hz, predicted_lines(resp, g0, gain))
