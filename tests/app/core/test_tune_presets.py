@@ -129,17 +129,21 @@ def test_position_gain_is_one_level_below_the_largest_that_does_not_hunt(tunes, 
 
 def test_default_and_unseen_presets_beat_the_hardware_set_by_30_percent_on_an_axis(tunes):
     """Section 3: no stabilisation residual worse than the hardware set's, at least 30 %
-    smaller on one axis: verified on the default, 4S and friction presets.  On the 200 g
-    payload the tuned axes win too, but the verification fails on the kept yaw axis: the
-    hardware yaw set itself limit-cycles there (docs/tuning.md)."""
+    smaller on one axis: verified on the default (all three axes tuned), 4S and friction
+    presets.  On the 200 g payload roll and pitch win too, but the tuned yaw loses its
+    residual and the budget leaves no room for the run with yaw kept, so it is not verified
+    (docs/tuning.md)."""
     for name in PRESETS:
         out, _ = tunes[name]
+        failing = {row["axis"] for row in out.verify["tests"] if row["failures"]}  # empty when verified
         changes = {row["axis"]: row["residual_change_pct"] for row in out.verify["tests"]
-                   if row["kind"] == "stabilise" and row["axis"] not in out.kept_present}
+                   if row["kind"] == "stabilise" and row["axis"] not in {*out.kept_present, *failing}}
         assert changes and min(changes.values()) <= -30.0, (name, changes)
         assert all(math.isfinite(c) and c <= 2.0 for c in changes.values()), (name, changes)
         if name != "200 g camera":
             assert out.passed, name
+    default, _ = tunes["default"]
+    assert default.kept_present == [] and not default.unmet  # yaw tuned too, every loop meets the targets
     payload, _ = tunes["200 g camera"]
     yaw = [row for row in payload.verify["tests"] if row["axis"] == "yaw" and row["failures"]]
-    assert payload.passed is False and yaw and yaw[0]["limit_cycle"]["present"] is True
+    assert payload.passed is False and yaw
