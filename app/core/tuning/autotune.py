@@ -13,7 +13,9 @@
    Ms <= 1.6 (or GM >= 6 dB where the band has a phase crossover) gets its K and integral
    gain scaled by the largest of :data:`BACKOFF_STEPS` at which the measured response,
    scaled so, meets them, and is measured again when the budget allows (otherwise the
-   scaled measured response is reported: ``scaled_from_measurement``);
+   scaled measured response is reported: ``scaled_from_measurement``); a loop measured with
+   room (every direction's Ms <= :data:`CLIMB_MS`) is designed again on that measurement
+   alone and measured, up to :data:`CLIMB_STEPS` times while the budget allows (``climb``);
    the position P of each axis is one level of :data:`K_POS_LEVELS` below the largest at
    which the axis does not hunt at rest after a small step (``hunt`` kind, :func:`search_position`);
 4. verify: the seed test file with the present set and with the proposed set, side by side
@@ -351,9 +353,8 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
         refined = [refine_model(m, first[m.direction], vel0[m.direction][0]) if m.direction in first else m
                    for m in pair]
         measured = {d: [(first[d], vel0[d][0])] for d in first}
-        # the derivative's bound comes from the duty-step time constant (the loop fit trades tau for lag)
-        # Td: at most a quarter of the duty-step time constant, or half the extra delay the
-        # loop measurement found (lead against a measured dead time)
+        # Td: at most a quarter of the duty-step time constant (the loop fit trades tau for lag),
+        # or half the extra delay the loop measurement found (lead against a measured dead time)
         td_max = {m.direction: max(m.tau_s / 4, r.lag_s / 2) for m, r in zip(pair, refined, strict=True)}
         vel, _, _ = design_axis_measured(refined, measured, objective, STAB_HZ[axis], td_max_s=td_max)
         gains = {d: g for d, (g, _) in vel.items()}
