@@ -13,7 +13,14 @@ RATE and JVEL setpoints that expire, DUTY, STOP, back to ATT) is played at fixed
 each in floating point and in IQ24 (``fixed_point``), with noise on.  Prints one SHA-256
 per run; ``--save`` writes them to a JSON file, ``--check`` compares against one (exit 1 on
 any difference).  A speed change of the firmware, the sensors or the device bookkeeping
-must leave every digest unchanged.
+must leave every digest unchanged: save the digests on the tree before the change (e.g. a
+``git worktree`` of ``main``), check them on the tree after it.
+
+The digests are of this machine's numba build of the plant, and only of cache-loaded
+kernels: the process that compiles the kernels afresh (a new checkout, an edited
+``plant/fastmodel.py``) gets a ``simulate`` whose results differ in the last bits from
+the cached one's, so run each tree once before saving or checking.  That is also why this
+is a script and not a test with a stored digest.
 """
 
 from __future__ import annotations
