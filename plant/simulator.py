@@ -29,6 +29,10 @@ still-quantised sensors.
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -119,6 +123,54 @@ def _read(P, S, SP, dt, z):
     return ((enc[0], enc[1], enc[2]), (gyro[0], gyro[1], gyro[2]), (a0, a1, a2), yaw)
 
 
+_kernels_loaded = False
+
+
+def _entry_kernels() -> tuple:
+    """The compiled kernels Python calls (each has its own cache index)."""
+    return (fm.simulate, fm.imu_position_ground, fm.base_motion, fs.sense, _read)
+
+
+def _kernels_cached() -> bool:
+    try:
+        return all(k._cache._cache_file._load_index() for k in _entry_kernels())
+    except Exception:  # numba internals moved: fall back to compiling here
+        return False
+
+
+def _warm() -> None:
+    """Run every entry kernel once (compiles or loads each, with the types the simulator uses)."""
+    global _kernels_loaded
+    _kernels_loaded = True
+    sim = Simulator(seed=0)
+    sim.set_duty_permille((100, -100, 100))
+    sim.step(2)
+    sim.step_and_read(10)
+    sim.true_attitudes_rad()
+    sim.gravity_base()
+
+
+def load_kernels() -> None:
+    """Make this process run the kernels as numba's on-disk cache holds them, not freshly compiled.
+
+    With ``fastmath`` the machine code of a fresh compile and the code loaded back from the
+    cache give results that differ in the last bits (numba optimises the two differently),
+    so the first process after a checkout would not repeat the numbers of every later one.
+    A cold cache is therefore filled by a child process, and every process, the first one
+    included, runs the same cached code: one seed, the same numbers in every process.
+    Called by ``Simulator()``; once per process.
+    """
+    if _kernels_loaded:
+        return
+    if not _kernels_cached():
+        root = Path(__file__).resolve().parents[1]
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH", "")) if p)
+        subprocess.run([sys.executable, "-c", "from plant.simulator import _warm; _warm()"], cwd=root, env=env,
+                       stdin=subprocess.DEVNULL, capture_output=True, timeout=1800, check=False)
+    _warm()  # loads from the cache the child filled (or, if it could not, compiles here)
+
+
 class Simulator:
     """Fixed-step simulation of the gimbal plant and its sensors.
 
@@ -155,6 +207,7 @@ class Simulator:
         motors: bool = True,
         end_stops: bool = True,
     ) -> None:
+        load_kernels()
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         if base_coupling not in ("inertial", "kinematic"):
