@@ -16,10 +16,10 @@ any difference).  A speed change of the firmware, the sensors or the device book
 must leave every digest unchanged: save the digests on the tree before the change (e.g. a
 ``git worktree`` of ``main``), check them on the tree after it.
 
-The digests are of this machine's numba build of the plant, and only of cache-loaded
-kernels: the process that compiles the kernels afresh (a new checkout, an edited
-``plant/fastmodel.py``) gets a ``simulate`` whose results differ in the last bits from
-the cached one's, so run each tree once before saving or checking.  That is also why this
+The digests are of this machine's numba build of the plant.  Every process runs the
+kernels as numba's cache holds them (``plant.simulator.load_kernels``: with fastmath a fresh
+compile differs from the cached code in the last bits), so the first run after a checkout
+gives the same digests as the later ones; they are still of one build, which is why this
 is a script and not a test with a stored digest.
 """
 
