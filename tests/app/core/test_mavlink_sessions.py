@@ -98,7 +98,9 @@ def test_tlog_beside_the_session_holds_every_frame_and_pymavlink_reads_it(record
     assert ("COMMAND_LONG", 245, 190) in seen  # what Kardan sent is in it too
     # wall-clock stamps of the recording: now-ish, in order, spanning the session
     assert abs(stamps[0] - time.time()) < 120 and stamps == sorted(stamps)
-    assert stamps[-1] - stamps[0] == pytest.approx(session.t_s[-1] - session.t_s[1], abs=0.05)
+    # the same clock as the session's own frame records (events around them are not in the tlog)
+    frames_t = session.t_s[np.isin(session.kind, (rec.KIND_RX, rec.KIND_TX))]
+    assert stamps[-1] - stamps[0] == pytest.approx(frames_t[-1] - frames_t[0], abs=1e-3)
 
 
 def test_mavlogdump_prints_the_gimbal_messages(recorded):
