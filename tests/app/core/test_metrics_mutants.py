@@ -53,3 +53,37 @@ def test_stabilise_residual_is_measured_from_the_held_attitude():
     r = m.stabilise_metrics(t, base, camera, 1.0, camera_ref=0.5)
     assert r.residual_peak == pytest.approx(0.01, rel=1e-3)
     assert r.residual_rms == pytest.approx(0.01 / math.sqrt(2), rel=1e-3)
+
+
+def test_step_metrics_of_a_ramp_interpolate_exactly():
+    t = np.arange(0.0, 2.0 + 1e-9, 0.03)
+    y = np.clip(t, 0.0, 1.0)          # reaches exactly 1.0 and stays: final value 1.0
+    s = m.step_metrics(t, y, 1.0)
+    assert s.final_value == 1.0
+    assert s.rise_time_s == pytest.approx(0.8)      # 0.1 -> 0.9, between samples
+    assert s.settling_time_s == pytest.approx(0.98)  # |r - 1| <= 2 % from t = 0.98
+    assert s.overshoot_pct == 0.0 and s.peak_value == 1.0
+
+
+def test_step_metrics_peak_and_overshoot_and_an_early_start():
+    t = np.arange(0.0, 1.0, 0.01)
+    y = np.where(t < 0.2, 0.5, 1.0)   # already half-way at the first sample
+    y[30] = 1.25                       # one sample 25 % beyond the final value
+    s = m.step_metrics(t, y, 1.0, y0=0.0)
+    assert s.peak_value == 1.25 and s.overshoot_pct == pytest.approx(25.0)
+    # 10 % is crossed at the first sample (t = 0), 90 % between 0.19 and 0.20
+    assert s.rise_time_s == pytest.approx(0.19 + 0.8 * 0.01)
+
+
+def test_residual_oscillation_definitions():
+    t = np.arange(0.0, 1.0, 0.001)
+    r = m.residual_oscillation(t, 0.01 * np.sin(2 * math.pi * 7.3 * t))
+    assert r.freq_hz == pytest.approx(7.3, abs=0.2)   # zero-padded FFT: finer than the 1 Hz bins
+    assert r.limit_cycle
+    one = m.residual_oscillation(t, np.cos(2 * math.pi * t), resolution=0.1)
+    assert one.crossings == 2 and one.limit_cycle     # two mean crossings are enough
+    four = m.residual_oscillation(t[:4], np.array([0.0, 1.0, 0.0, 1.0]))
+    assert four.p2p == 1.0                            # four samples are enough for a verdict
+    ramp = m.residual_oscillation(t, 3.0 * t)
+    assert ramp.p2p == pytest.approx(3.0 * t[-1])     # no detrend unless asked
+    assert m.residual_oscillation(t, 3.0 * t, detrend=True).p2p == pytest.approx(0.0, abs=1e-9)
