@@ -30,7 +30,10 @@ def test_a_step_is_taken_the_short_way(fixed, first, second, dn):
     ch.update(second)
     # (3.7): half the step after one sample; (3.8): a quarter of the raw rate
     assert ch.theta_rad - start == pytest.approx(0.5 * dn * STEP, abs=2e-5)  # IQ24: 2^-24 per count
-    assert ch.omega_rad_s == pytest.approx(0.25 * dn * STEP * 100, abs=1e-5)
+    raw = dn * STEP * 100
+    if fixed and abs(raw) >= 128:  # IQ24 holds [-128, 128): the raw rate saturates
+        raw = math.copysign(128 - 2**-24, raw)
+    assert ch.omega_rad_s == pytest.approx(0.25 * raw, abs=1e-5)
 
 
 def test_attitude_integrates_a_body_rate_about_a_tilted_axis():
