@@ -194,3 +194,82 @@ def test_an_unknown_mode_names_the_modes():
 
 def test_telemetry_sample_type_is_the_decoded_t():
     assert isinstance(m.decode_reply(frames_of(t_frame(1))), TelemetrySample)
+
+
+# -- the client's argument checks: one clear line, nothing sent ------------------------------------
+@pytest.mark.parametrize("call,message", [
+    (lambda c: c.set_setpoint("FLY", (0, 0, 0)), "setpoint mode 'FLY': one of JPOS, JVEL, ATT, RATE, DUTY"),
+    (lambda c: c.set_setpoint("JPOS", (0, 0)), "a setpoint needs 3 finite values (yaw, roll, pitch), got (0, 0)"),
+    (lambda c: c.set_setpoint("JPOS", (0, float("inf"), 0)),
+     "a setpoint needs 3 finite values (yaw, roll, pitch), got (0, inf, 0)"),
+    (lambda c: c.set_setpoint("DUTY", (0, 1000.5, 0)), "DUTY values are permille: -1000..1000"),
+    (lambda c: c.set_telemetry_rate(101), "telemetry rate 101: an integer 0..100 Hz"),
+    (lambda c: c.set_telemetry_rate(2.5), "telemetry rate 2.5: an integer 0..100 Hz"),
+    (lambda c: c.get_limits("tilt"), "unknown axis 'tilt': one of YAW, ROLL, PITCH"),
+    (lambda c: c.sim_base("PITCH", 1.5, 1.0), "base motion: amplitude 0..1 rad and frequency 0 < hz <= 10"),
+])
+def test_bad_arguments_are_refused_before_sending(call, message):
+    host, dev = pipe_pair()
+    client = UartClient(host, timeout_s=1.0)
+    try:
+        with pytest.raises(ValueError) as exc:
+            call(client)
+        assert str(exc.value) == message
+        assert client.stats()["tx_frames"] == 0
+    finally:
+        client.close()
+
+
+def test_edge_values_are_sent():
+    from tests.protocol.test_uart_client import make
+
+    client, device = make()
+    try:
+        client.set_setpoint("DUTY", (1000, -1000, 0))
+        client.set_telemetry_rate(0)
+        client.sim_truth(False)
+        client.sim_truth(1)
+        assert device.received == ["SP", "TRATE", "SIM", "SIM"]
+        assert client.get_limits("roll") == (-0.9, 0.9)
+    finally:
+        device.stop_flag = True
+        client.close()
+
+
+def test_every_dropped_frame_counts_and_says_why():
+    host, dev = pipe_pair()
+    client = UartClient(host, timeout_s=1.0)
+    bad = []
+    client.add_listener(lambda e, p: bad.append(p) if e == "bad_frame" else None)
+    try:
+        long_bad = b"$" + b"A" * 50 + b"*00\r\n"
+        dev.write(b"$PING*11\r\n" + long_bad)
+        assert wait_until(lambda: client.stats()["rx_bad"] == 2)
+        assert bad == ["checksum: b'$PING*11\\r'", f"grammar: {long_bad[:40]!r}"]  # TYPE too long; 40 bytes shown
+    finally:
+        client.close()
+
+
+def test_a_closed_client_says_so_and_a_lost_one_says_why():
+    host, _dev = pipe_pair()
+    client = UartClient(host, timeout_s=1.0)
+    client.close()
+    with pytest.raises(LinkLost, match=f"^link {client.name} is closed$"):
+        client.ping()
+    with pytest.raises(LinkLost, match=f"^link {client.name} is closed$"):
+        client.wait_ticks(1, timeout_s=0.5)
+
+
+def test_wait_ticks_times_out_naming_what_it_waited_for():
+    host, dev = pipe_pair()
+    client = UartClient(host, timeout_s=1.0)
+    try:
+        dev.write(t_frame(10))
+        assert wait_until(lambda: client.last_tick == 10)
+        feeder = threading.Timer(0.05, lambda: dev.write(t_frame(11) + t_frame(12)))
+        feeder.start()
+        assert client.wait_ticks(2, timeout_s=0.9) == 12  # less than a second left is enough
+        with pytest.raises(Exception, match=f"^no tick 13 from {client.name}$"):
+            client.wait_ticks(1, timeout_s=0.2)
+    finally:
+        client.close()
