@@ -273,3 +273,20 @@ def test_wait_ticks_times_out_naming_what_it_waited_for():
             client.wait_ticks(1, timeout_s=0.2)
     finally:
         client.close()
+
+
+# -- host-to-device numbers (clarification 7): no exponent, at most 24 characters -------------------
+def test_format_number_at_the_field_limit():
+    from protocol.uart.codec import format_number, parse_int, parse_number
+
+    assert format_number(1e23) == "1" + "0" * 23                      # exactly 24 characters: as it is
+    assert format_number(1.234e-22) == "0." + "0" * 21 + "1"          # 27 -> rounded to 24 characters
+    assert format_number(-1e-30) == "0"                               # rounds to a zero: no "-0"
+    with pytest.raises(ValueError, match="^1e\\+30 needs more than 24 characters$"):
+        format_number(1e30)
+    with pytest.raises(ValueError, match="^inf cannot be sent: not a finite number$"):
+        format_number(float("inf"))
+    with pytest.raises(ValueError, match="^'1e-3' is not a decimal number"):
+        parse_number("1e-3")
+    with pytest.raises(ValueError, match="^'1.5' is not an integer$"):
+        parse_int("1.5")
