@@ -248,6 +248,37 @@ def pick(names: list[str], work: Path, target_of, sample: int, seed: int) -> tup
     return chosen, population
 
 
+def _function_sources(path: Path) -> dict[str, str]:
+    """Every function of a mutated file (mutmut's ``mutants/`` copy) by name, as source text."""
+    import ast
+
+    text = path.read_text()
+    lines = text.splitlines()
+    return {node.name: "\n".join(lines[node.lineno - 1 : node.end_lineno])
+            for node in ast.walk(ast.parse(text)) if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)}
+
+
+def mutant_diff(work: Path, mutant: str, files: list[str], cache: dict) -> str:
+    """The diff of one mutant against the original function, read from the mutated copy
+    (as ``mutmut show`` prints it, without a process per mutant); ``mutmut show`` if that fails."""
+    import difflib
+
+    m = NAME_RE.match(mutant)
+    try:
+        path = module_file(m.group("module"), files)
+        if path not in cache:
+            cache[path] = _function_sources(work / "mutants" / path)
+        funcs = cache[path]
+        func = mutant.rsplit(".", 1)[1]
+        plain = func.rsplit("__mutmut_", 1)[0]
+        # each copy is named after its mutant: compare them under the function's own name
+        orig = funcs[plain + "__mutmut_orig"].replace(plain + "__mutmut_orig", plain, 1).splitlines()
+        new = funcs[func].replace(func, plain, 1).splitlines()
+        return "\n".join(difflib.unified_diff(orig, new, path, path, lineterm="", n=3)) + "\n"
+    except Exception:  # noqa: BLE001 - an odd name or layout: let mutmut print it
+        return mutmut(work, "show", mutant)
+
+
 def collect(names: list[str], work: Path, out: Path, files: list[str], chosen: dict, population: dict) -> list[dict]:
     """Kill rates and survivors' diffs per target from the mutmut state in ``work`` (mutants
     not run yet, e.g. of a run stopped early, are left out of the counts)."""
@@ -263,9 +294,10 @@ def collect(names: list[str], work: Path, out: Path, files: list[str], chosen: d
         mine = {m: st for m, st in final.items() if target_of(m) == n}
         per = tally("\n".join(f"{m}: {st}" for m, st in mine.items()))
         survivors = sorted(m for m, st in mine.items() if st in ("survived", "no tests", "suspicious"))
+        cache: dict = {}
         with (out / f"{n}-survivors.txt").open("w") as fh:
             for m in survivors:
-                fh.write(mutmut(work, "show", m) + "\n")
+                fh.write(f"# {m}: {mine[m]}\n" + mutant_diff(work, m, files, cache) + "\n")
         for module, counts in sorted(per.items()):
             killed, total = kill_rate(counts)
             print(f"   {module}: {killed}/{total} killed ({100 * killed / max(total, 1):.1f} %) {counts}", flush=True)
