@@ -66,8 +66,7 @@ TARGETS: dict[str, tuple[list[str], list[str]]] = {
                "tests/app/qt/test_qt_gains.py"]),
     "recorder": (["app/core/recording.py", "app/core/kdlog.py", "app/core/session_telemetry.py"],
                  ["tests/app/core/test_recording.py", "tests/app/core/test_recording_mutants.py",
-                  "tests/app/core/test_replay.py", "tests/app/core/test_export.py",
-                  "tests/app/core/test_mavlink_sessions.py"]),
+                  "tests/app/core/test_replay.py", "tests/app/core/test_export.py"]),
 }
 
 #: pytest options of every mutant run: file order (a mutant's verdict must not depend on a

@@ -290,3 +290,70 @@ def test_format_number_at_the_field_limit():
         parse_number("1e-3")
     with pytest.raises(ValueError, match="^'1.5' is not an integer$"):
         parse_int("1.5")
+
+
+def test_unwrapped_samples_keep_every_field():
+    from protocol.types import ReferenceSample
+
+    host, dev = pipe_pair()
+    client = UartClient(host, timeout_s=1.0)
+    got = {}
+    client.add_listener(lambda e, p: got.setdefault(e, []).append(p))
+    try:
+        status = StatusSample(0, "ATT", True, 16.8, 3, 4)
+        ref = ReferenceSample(0, (0.1, 0.2, 0.3), (0.4, 0.5, 0.6))
+        dev.write(t_frame(2**32 - 1) + t_frame(0, 100) + m.encode(ref) + m.encode(status))
+        assert wait_until(lambda: "status" in got)
+        t = got["telemetry"][1]
+        assert t.tick == 2**32 and t.motor_permille == (113.0, 114.0, 115.0)
+        assert got["reference"] == [ReferenceSample(2**32, (0.1, 0.2, 0.3), (0.4, 0.5, 0.6))]
+        assert got["status"] == [StatusSample(2**32, "ATT", True, 16.8, 3, 4)]
+    finally:
+        client.close()
+
+
+def test_stats_count_bytes_sent_and_each_drop_reason():
+    from tests.protocol.test_uart_client import make
+
+    client, device = make()
+    try:
+        client.ping()
+        device.send(b"$PING*11\r\n" + b"$" + b"A" * 50 + b"*00\r\n" + b"$X$Y*00\r\n" + b"$" + b"B" * 130 + b"\r\n")
+        assert wait_until(lambda: client.stats()["rx_bad"] == 5)
+        s = client.stats()
+        assert s["tx_bytes"] == len(b"$PING*10\r\n") and s["tx_frames"] == 1
+        # $PING*11 and $Y*00 checksum; 50 A's a TYPE too long; $X cut short by $Y; 130 B's too long
+        assert (s["drop_checksum"], s["drop_grammar"], s["drop_truncated"], s["drop_too_long"]) == (2, 1, 1, 1)
+    finally:
+        device.stop_flag = True
+        client.close()
+
+
+def test_a_timeout_after_retries_says_how_many():
+    from protocol.errors import ReplyTimeout
+    from tests.protocol.test_uart_client import make
+
+    client, device = make(timeout_s=0.05, silent=True)
+    try:
+        with pytest.raises(ReplyTimeout, match=r"^no reply to \$PING from .* within 50 ms after 3 retries$"):
+            client.ping()
+    finally:
+        device.stop_flag = True
+        client.close()
+
+
+def test_reference_sample_encodes_and_a_24_character_field_is_accepted():
+    from protocol.types import ReferenceSample
+
+    ref = ReferenceSample(5, (0.1, -0.2, 0.3), (1.0, -2.0, 3.0))
+    assert m.decode_reply(frames_of(m.encode(ref))) == ref
+    field = "0." + "0" * 21 + "1"            # 24 characters: the longest field (uart-v1.md)
+    cmd = m.decode_command(frames_of(encode_frame("SP", ("JPOS", field, "0", "0"))))
+    assert cmd.values[0] == pytest.approx(1e-22)
+
+
+def test_decode_int_sentence_finds_its_frames_itself():
+    from protocol.uart.decode import T_SENTENCE, decode_int_sentence
+
+    idx, values = decode_int_sentence(index_of([t_frame(3), encode_frame("PING"), t_frame(4)]), T_SENTENCE)
+    assert idx.tolist() == [0, 2] and values[:, 0].tolist() == [3, 4]
