@@ -195,3 +195,31 @@ def test_open_errors_give_the_os_reason_in_one_line(tmp_path):
         open_serial_transport("nosuchscheme://x")
     assert str(exc.value).startswith("cannot open nosuchscheme://x: ") and "\n" not in str(exc.value)
     assert len(str(exc.value)) > len("cannot open nosuchscheme://x: ") + 5
+
+
+# -- types and the in-process pipe -------------------------------------------------------------------
+def test_gain_key_aliases_and_sim_base_ranges():
+    from protocol.types import sim_base_in_range
+
+    assert GainKey.parse("vel/roll/+") == GainKey("VEL", "ROLL", "P")
+    assert GainKey.parse("POS.PITCH.-") == GainKey("POS", "PITCH", "N")
+    assert GainKey.parse("pos.yaw.pos") == GainKey("POS", "YAW", "P")
+    assert GainKey.parse("pos.yaw.neg") == GainKey("POS", "YAW", "N")
+    # clarification 8: 0 <= amp <= 1 rad and 0 < hz <= 10, both upper ends included
+    assert sim_base_in_range(1.0, 10.0) and sim_base_in_range(0.0, 0.1)
+    assert not sim_base_in_range(1.0001, 1.0) and not sim_base_in_range(0.5, 0.0)
+
+
+def test_pipe_ends_are_named_and_closing_one_ends_both():
+    from protocol.links import PipeTransport, pipe_pair
+
+    a, b = pipe_pair()
+    assert (a.name, b.name) == ("host", "device") and not a.closed
+    assert PipeTransport().name == "pipe"
+    a.write(b"x")
+    assert b.read(10, 1.0) == b"x"
+    b.close()
+    with pytest.raises(LinkLost, match=f"^{a.name}: the other end is closed$"):
+        a.write(b"y")
+    with pytest.raises(LinkLost):
+        b.write(b"z")

@@ -87,3 +87,17 @@ def test_residual_oscillation_definitions():
     ramp = m.residual_oscillation(t, 3.0 * t)
     assert ramp.p2p == pytest.approx(3.0 * t[-1])     # no detrend unless asked
     assert m.residual_oscillation(t, 3.0 * t, detrend=True).p2p == pytest.approx(0.0, abs=1e-9)
+
+
+def test_short_records_and_a_step_away_from_the_target():
+    assert not m.residual_oscillation(np.arange(3.0), np.array([0.0, 1.0, 0.0])).limit_cycle
+    t = np.arange(3.0)
+    s = m.step_metrics(t, np.array([0.0, 0.5, 1.0]), 1.0)      # three samples are enough
+    assert s.final_value == 1.0
+    away = m.step_metrics(np.arange(10.0), -np.arange(10.0), 1.0)  # it moved the wrong way
+    assert math.isnan(away.rise_time_s) and math.isnan(away.overshoot_pct)
+    with pytest.raises(ValueError, match="^t_s and y must be 1-D arrays of the same length$"):
+        m.step_metrics(np.arange(5.0), np.arange(4.0), 1.0)
+    # the final value is the mean of the last 10 %: one sample of ten
+    assert m.step_metrics(np.arange(10.0), np.r_[np.zeros(9), 1.0] + np.r_[0, np.ones(8) * 0.5, 0], 1.0
+                          ).final_value == 1.0

@@ -114,3 +114,17 @@ def test_one_and_three_lost_samples_are_gaps_of_one_and_three(tmp_path):
     gaps = rec.decode_telemetry(rec.open_session(r.path)).gaps()
     assert [(g.t_s, g.samples_lost) for g in gaps] == [(pytest.approx(0.18), 1), (pytest.approx(0.78), 3)]
     assert gaps[0].duration_s == pytest.approx(0.04) and gaps[1].duration_s == pytest.approx(0.08)
+
+
+def test_a_uart_session_names_its_link_and_protocol_and_has_no_tlog(tmp_path):
+    client = Client()
+    client.protocol_name = "uart"
+    r = rec.start_recording(client, link="uart:/dev/ttyUSB0", log_dir=tmp_path)
+    r.close()
+    head = rec.open_session(r.path).events()[0]
+    assert (head["link"], head["protocol"]) == ("uart:/dev/ttyUSB0", "uart") and "app_version" in head
+    assert sorted(p.suffix for p in tmp_path.iterdir()) == [".kdlog"]  # a .tlog is for MAVLink only
+    bare = Client()  # no protocol_name: "?"
+    r2 = rec.start_recording(bare, link="x", log_dir=tmp_path / "b", read_gains=False)
+    r2.close()
+    assert rec.open_session(r2.path).events()[0]["protocol"] == "?"
