@@ -483,3 +483,10 @@ def test_every_handler_failure_is_counted(monkeypatch):
     for n in (1, 2, 3):
         assert uart.handle(frame) == encode_frame("NAK", ("LIM?", "UNSUPPORTED"))
         assert uart.errors == n
+
+
+def test_idle_references_are_the_present_angles_and_zero_rates():
+    fw = Firmware()
+    run(fw, 3, (0.2, -0.1, 0.3))
+    theta_r, omega_r = fw.references
+    assert theta_r == pytest.approx(fw.joint_angles_rad) and omega_r == (0.0, 0.0, 0.0)
