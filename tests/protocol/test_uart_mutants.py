@@ -268,7 +268,7 @@ def test_wait_ticks_times_out_naming_what_it_waited_for():
         assert wait_until(lambda: client.last_tick == 10)
         feeder = threading.Timer(0.05, lambda: dev.write(t_frame(11) + t_frame(12)))
         feeder.start()
-        assert client.wait_ticks(2, timeout_s=0.9) == 12  # less than a second left is enough
+        assert client.wait_ticks(2, timeout_s=1.0) == 12  # a wait of at most a second still waits
         with pytest.raises(Exception, match=f"^no tick 13 from {client.name}$"):
             client.wait_ticks(1, timeout_s=0.2)
     finally:
