@@ -7,6 +7,13 @@ from tests.support.fake_client import FakeOpener
 
 
 @pytest.fixture(autouse=True)
+def _qapplication(qapp):
+    """Every Qt test has its QApplication, whatever the (random) test order: a widget built
+    before any exists aborts the whole interpreter."""
+    return qapp
+
+
+@pytest.fixture(autouse=True)
 def _fresh_settings(tmp_path, monkeypatch):
     # never read or write the developer's own settings
     monkeypatch.setenv("KARDAN_CONFIG_DIR", str(tmp_path / "config"))

@@ -105,17 +105,17 @@ def test_stopped_shows_idle_without_sending(qtbot, panel):
     assert p.mode == "IDLE" and not p.pad.held and not p._resend.isActive()
 
 
-def test_capabilities_disable_modes():
+def test_capabilities_disable_modes(qtbot):  # qtbot: a QApplication exists whatever the test order
     store = TelemetryStore(10)
 
     class NoSession:
         def set_mode(self, mode):
             pass
     p = SetpointPanel(NoSession(), store)
+    qtbot.addWidget(p)
     p.apply_capabilities({"JPOS": "joint setpoints are not in MAVLink gimbal v2"})
     item = p.mode_box.model().item(1)
     assert not item.isEnabled() and "MAVLink" in item.toolTip()
-    p.deleteLater()
 
 
 def test_calibrate_button(qtbot, panel):
