@@ -3,6 +3,7 @@ A/B overlay, Cancel and STOP during a run, editors locked, a replay link refused
 
 import json
 import math
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -64,6 +65,20 @@ def sim_window(qtbot, tmp_path, monkeypatch):
     w.close()
 
 
+def _parked_at(job, fraction: float):
+    """Hold the job's thread at its first progress report past ``fraction`` until released:
+    on lock-step sim a 20 s test takes a fraction of a second, so a click "during the run"
+    must not race the run to its end.  Returns (reached, release) events."""
+    reached, release = threading.Event(), threading.Event()
+
+    def park(j) -> None:
+        if j.fraction > fraction and not release.is_set():
+            reached.set()
+            release.wait(30)
+    job.add_progress_listener(park)
+    return reached, release
+
+
 def _file(tmp_path, name, text) -> Path:
     path = tmp_path / name
     path.write_text(text)
@@ -122,10 +137,13 @@ def test_cancel_ends_the_run_holding_the_joints(qtbot, sim_window, tmp_path):
     panel = w.tests_panel
     assert panel.load_file(_file(tmp_path, "long.toml", LONG))
     job = panel.run()
-    qtbot.waitUntil(lambda: job.fraction > 0.2, timeout=60_000)
-    assert "long pitch step" in panel.progress.format() and "left" in panel.progress.format()
+    reached, release = _parked_at(job, 0.2)
+    qtbot.waitUntil(reached.is_set, timeout=60_000)
+    qtbot.waitUntil(lambda: "left" in panel.progress.format(), timeout=10_000)
+    assert "long pitch step" in panel.progress.format()
     at_cancel = job.fraction
     panel.cancel_button.click()
+    release.set()
     qtbot.waitUntil(lambda: panel.outcome is not None, timeout=30_000)
     # it ended where it was cancelled (a loaded machine may reach any point before the click)
     assert job.state == "cancelled" and job.fraction < 1.0 and job.fraction - at_cancel < 0.1
@@ -139,8 +157,10 @@ def test_stop_during_a_run_stops_the_motors_and_ends_it(qtbot, sim_window, tmp_p
     panel = w.tests_panel
     assert panel.load_file(_file(tmp_path, "long.toml", LONG))
     job = panel.run()
-    qtbot.waitUntil(lambda: job.fraction > 0.2, timeout=60_000)
+    reached, release = _parked_at(job, 0.2)
+    qtbot.waitUntil(reached.is_set, timeout=60_000)
     w.stop_button.click()
+    release.set()
     qtbot.waitUntil(lambda: panel.outcome is not None, timeout=30_000)
     assert job.state == "cancelled" and job.reason == "STOP"
     qtbot.waitUntil(lambda: _device(session).firmware.mode == "IDLE", timeout=5000)
