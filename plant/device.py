@@ -54,24 +54,6 @@ MAX_COMMANDS_PER_TICK = 16
 TickHook = Callable[["SimulatedGimbal"], None]
 
 
-_kernels_ready = False
-
-
-def compile_kernels() -> None:
-    """Compile the plant's numba kernels (or load them from numba's cache) once per process.
-
-    A cold compile takes from seconds to a minute; left to a wall-clock-paced device's first
-    tick it would hold the device lock that long, and a client's first requests would time out.
-    """
-    global _kernels_ready
-    if not _kernels_ready:
-        warm = SimulatedGimbal()
-        warm.truth_enabled = True
-        warm.advance_ticks(10)
-        warm.uart_read()
-        _kernels_ready = True
-
-
 class SimulatedGimbal:
     """A complete simulated gimbal behind a UART byte port.
 

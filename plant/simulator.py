@@ -158,7 +158,8 @@ def load_kernels() -> None:
     so the first process after a checkout would not repeat the numbers of every later one.
     A cold cache is therefore filled by a child process, and every process, the first one
     included, runs the same cached code: one seed, the same numbers in every process.
-    Called by ``Simulator()``; once per process.
+    Called by ``Simulator()``, once per process, so a device has its kernels before any
+    wall-clock pacing starts (a cold compile in a first tick would hold the device lock).
     """
     if _kernels_loaded:
         return

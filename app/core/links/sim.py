@@ -107,11 +107,10 @@ def make_sim_device(*, baud: int = 921600, seed: int = 0, params_path: str | Pat
                     fixed_point: bool = False, nv_path: str | Path | None = None,
                     noise_scale: float = 1.0):
     """A ``SimulatedGimbal`` from a parameter file (the default preset if None)."""
-    from plant.device import SimulatedGimbal, compile_kernels
+    from plant.device import SimulatedGimbal
     from plant.params import load_params
 
     params = load_params(params_path)
-    compile_kernels()  # before any wall-clock pacing starts (a cold numba compile takes seconds)
     return SimulatedGimbal(params, seed=seed, baud=baud, fixed_point=fixed_point, nv_path=nv_path,
                            noise_scale=noise_scale)
 
