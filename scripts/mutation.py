@@ -66,6 +66,7 @@ TARGETS: dict[str, tuple[list[str], list[str]]] = {
                "tests/app/qt/test_qt_gains.py"]),
     "recorder": (["app/core/recording.py", "app/core/kdlog.py", "app/core/session_telemetry.py"],
                  ["tests/app/core/test_recording.py", "tests/app/core/test_recording_mutants.py",
+                  "tests/app/core/test_kdlog*_mutants.py", "tests/app/core/test_session_telemetry*_mutants.py",
                   "tests/app/core/test_replay.py", "tests/app/core/test_export.py"]),
 }
 

@@ -199,9 +199,9 @@ def _walk_chunks(data: bytes) -> tuple[list[tuple[int, int, int]], int, int, int
 
 
 def _index(data: bytes, tables: list[tuple[int, int, int]]) -> tuple[np.ndarray, ...]:
-    """``(t_s, kind, length, offset, chunks dropped as inconsistent)`` of the good chunks."""
+    """``(t_s, kind, length, offset, chunks dropped as inconsistent, their bytes)`` of the good chunks."""
     if not tables:
-        return np.zeros(0), np.zeros(0, np.uint8), np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+        return np.zeros(0), np.zeros(0, np.uint8), np.zeros(0, np.int64), np.zeros(0, np.int64), 0, 0
     # One join of the tables' bytes and one frombuffer: per-chunk structured arrays
     # and np.concatenate cost ~10 us a chunk in dtype promotion.
     isz = RECORD_DTYPE.itemsize
@@ -213,9 +213,10 @@ def _index(data: bytes, tables: list[tuple[int, int, int]]) -> tuple[np.ndarray,
     chunk_id = np.repeat(np.arange(counts.size), counts)
     sums = np.bincount(chunk_id, weights=length, minlength=counts.size).astype(np.int64)
     consistent = sums + counts * isz == body_lens
-    dropped = 0
+    dropped = dropped_bytes = 0
     if not consistent.all():  # a CRC-valid chunk whose table disagrees (a flipped count): skip it
         dropped = int((~consistent).sum())
+        dropped_bytes = int((body_lens[~consistent] + CHUNK_HEADER.size).sum())
         keep = np.repeat(consistent, counts)
         tables = [t for t, ok in zip(tables, consistent.tolist(), strict=True) if ok]
         allt, length, counts = allt[keep], length[keep], counts[consistent]
@@ -225,7 +226,7 @@ def _index(data: bytes, tables: list[tuple[int, int, int]]) -> tuple[np.ndarray,
     chunk_first = np.repeat(np.cumsum(counts) - counts, counts)
     chunk_base = np.repeat(np.array(data_starts, np.int64), counts)
     offset = chunk_base + csum - csum[chunk_first]
-    return allt["t_s"].copy(), allt["kind"].copy(), length, offset, dropped
+    return allt["t_s"].copy(), allt["kind"].copy(), length, offset, dropped, dropped_bytes
 
 
 def open_session(path: str | os.PathLike) -> Session:
@@ -241,15 +242,16 @@ def open_session(path: str | os.PathLike) -> Session:
     path = Path(path)
     data = path.read_bytes()
     if data[: len(MAGIC)] != MAGIC:
-        if data[:6] == MAGIC[:6]:
+        if data[:6] == MAGIC[:6] and len(data) > 6 and data[6] != FORMAT_VERSION:
             raise SessionFormatError(f"{path}: session format version {data[6]} is not supported (1)")
         hint = ""
         if path.suffix == TLOG_SUFFIX:
             hint = f" (a MAVLink .tlog; its session is {path.with_suffix(SESSION_SUFFIX).name})"
         raise SessionFormatError(f"{path}: not a Kardan session file{hint}")
     tables, torn, bad, bad_bytes = _walk_chunks(data)
-    t_s, kind, length, offset, inconsistent = _index(data, tables)
+    t_s, kind, length, offset, inconsistent, inconsistent_bytes = _index(data, tables)
     bad += inconsistent
+    bad_bytes += inconsistent_bytes
     warnings: list[str] = []
     if torn:
         warnings.append(f"torn tail: {torn} bytes after the last complete chunk were ignored")
