@@ -27,7 +27,15 @@ MAX_SOURCES = 16  # UDP source addresses with a parser of their own; more share 
 
 
 class ClientReceiver:
-    """Reader thread and received state of a MAVLink client (a mix-in of ``MavlinkClient``)."""
+    """Reader thread and received state of a MAVLink client (a mix-in of ``MavlinkClient``).
+
+    Test seams (``tests/support/mav_harness.py`` drives a client in lock step with a
+    simulated gimbal through them): ``_clock`` (seconds, monotonic), :meth:`_read_step` (one
+    pass of the reader thread) and :meth:`_pause` (how :meth:`_wait` waits for news).
+    """
+
+    #: the time source of heartbeat timeouts, reply deadlines and ``raw`` event stamps
+    _clock = time.monotonic
 
     def _init_receiver(self, transport, signing_key: bytes | None) -> None:
         self._transport = transport
@@ -58,6 +66,7 @@ class ClientReceiver:
         self._control: tuple[tuple[int, int], tuple[int, int]] | None = None
         self.device_info: DeviceInfo | None = None
         self.attitude_status = None  # newest GIMBAL_DEVICE_ATTITUDE_STATUS
+        self._next_heartbeat = 0.0  # when the reader sends our next HEARTBEAT (``_clock`` time)
         self._reader = threading.Thread(target=self._read_loop, name="mavlink-client-rx", daemon=True)
 
     @property
@@ -84,39 +93,44 @@ class ClientReceiver:
         with self._tx_lock:
             buf = bytes(msg.pack(self._tx))
         self._transport.write(buf)
-        self._emit("raw", ("tx", buf, time.monotonic()))
+        self._emit("raw", ("tx", buf, self._clock()))
 
     def _send_heartbeat(self) -> None:
         self._send(self._tx.heartbeat_encode(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0,
                                              mav2.MAV_STATE_ACTIVE))
 
     def _read_loop(self) -> None:
-        next_hb = 0.0
-        while not self._closed:
-            now = time.monotonic()
-            try:
-                if now >= next_hb:
-                    self._send_heartbeat()  # also tells a udpin gimbal where we are
-                    next_hb = now + HEARTBEAT_PERIOD_S
-                chunks = self._receive(0.05)
-            except LinkError as exc:
-                if not self._closed:
-                    self._link_lost(f"MAVLink link failed: {exc}")
-                return
-            for parser, data in chunks:
-                bad_before = parser.bad_frames + parser.bad_signatures
-                msgs = parser.feed(data)
-                bad = parser.bad_frames + parser.bad_signatures - bad_before
-                if bad:
-                    self._emit("bad_frame", f"{bad} bad MAVLink frame(s)")
-                for msg in msgs:
-                    try:
-                        self._on_message(msg)
-                    except Exception:  # a strange message must not kill the reader
-                        log.exception("MAVLink message %s", msg.get_type())
-            hb = self._last_heartbeat_mono
-            if hb is not None and not self._lost and time.monotonic() - hb > self.heartbeat_timeout_s:
-                self._link_lost(f"no heartbeat from the gimbal for {self.heartbeat_timeout_s:g} s")
+        while not self._closed and self._read_step(0.05):
+            pass
+
+    def _read_step(self, timeout_s: float) -> bool:
+        """One pass of the reader: our heartbeat when due, read (up to ``timeout_s``), handle,
+        check the gimbal's heartbeat; False once the link has failed."""
+        now = self._clock()
+        try:
+            if now >= self._next_heartbeat:
+                self._send_heartbeat()  # also tells a udpin gimbal where we are
+                self._next_heartbeat = now + HEARTBEAT_PERIOD_S
+            chunks = self._receive(timeout_s)
+        except LinkError as exc:
+            if not self._closed:
+                self._link_lost(f"MAVLink link failed: {exc}")
+            return False
+        for parser, data in chunks:
+            bad_before = parser.bad_frames + parser.bad_signatures
+            msgs = parser.feed(data)
+            bad = parser.bad_frames + parser.bad_signatures - bad_before
+            if bad:
+                self._emit("bad_frame", f"{bad} bad MAVLink frame(s)")
+            for msg in msgs:
+                try:
+                    self._on_message(msg)
+                except Exception:  # a strange message must not kill the reader
+                    log.exception("MAVLink message %s", msg.get_type())
+        hb = self._last_heartbeat_mono
+        if hb is not None and not self._lost and self._clock() - hb > self.heartbeat_timeout_s:
+            self._link_lost(f"no heartbeat from the gimbal for {self.heartbeat_timeout_s:g} s")
+        return True
 
     def _link_lost(self, reason: str) -> None:
         with self._cond:
@@ -144,10 +158,10 @@ class ClientReceiver:
                     self._cond.notify_all()
         if not self._is_gimbal(msg):
             return  # other vehicles, other components, ourselves: not our gimbal
-        self._emit("raw", ("rx", bytes(msg.get_msgbuf()), time.monotonic()))
+        self._emit("raw", ("rx", bytes(msg.get_msgbuf()), self._clock()))
         if kind == "HEARTBEAT":
             with self._cond:
-                self._last_heartbeat_mono = time.monotonic()
+                self._last_heartbeat_mono = self._clock()
                 if self._lost:
                     self._lost = False  # it came back: link_lost may fire again later
                 self._cond.notify_all()
@@ -158,7 +172,7 @@ class ClientReceiver:
             # device time from here only while KDN_TLM is off: it is sent first within a
             # tick, so counting it would end wait_ticks before that tick's telemetry
             seen = self._tlm_mono
-            if seen is None or time.monotonic() - seen > 1.0:
+            if seen is None or self._clock() - seen > 1.0:
                 self._set_tick(msg.time_boot_ms // 10)
         elif kind == "GIMBAL_MANAGER_STATUS":
             self._on_manager_status(msg)
@@ -200,7 +214,7 @@ class ClientReceiver:
             ref = ReferenceSample(tick, tuple(d[15:18]), tuple(d[18:21]))
             self._emit("telemetry", tlm)
             self._emit("reference", ref)
-            self._tlm_mono = time.monotonic()
+            self._tlm_mono = self._clock()
             self._set_tick(tick)
         elif name == codec.TRUTH_ARRAY_NAME and msg.array_id == codec.TRUTH_ARRAY_ID:
             # simulated gimbal only: the true state behind the KDN_TLM of the same tick
@@ -267,7 +281,7 @@ class ClientReceiver:
 
     # -- waiting -----------------------------------------------------------------------------------
     def _wait(self, predicate, timeout_s: float):
-        deadline = time.monotonic() + timeout_s
+        deadline = self._clock() + timeout_s
         with self._cond:
             while True:
                 result = predicate()
@@ -275,10 +289,14 @@ class ClientReceiver:
                     return result
                 if self._closed:
                     raise LinkLost("client closed")
-                left = deadline - time.monotonic()
+                left = deadline - self._clock()
                 if left <= 0:
                     return None
-                self._cond.wait(left)
+                self._pause(left)
+
+    def _pause(self, left_s: float) -> None:
+        """Wait (``_cond`` held) until news may have arrived, at most ``left_s``."""
+        self._cond.wait(left_s)
 
     def wait_for_gimbal(self, timeout_s: float = 5.0) -> tuple[int, int]:
         """Block until a gimbal heartbeat has been heard; return its (sysid, compid)."""
