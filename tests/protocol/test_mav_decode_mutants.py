@@ -1,0 +1,203 @@
+"""Recorded MAVLink frames decoded offline (``protocol.mavlink.decode``), the parser's
+counters, parameter ids, tlog records and signing keys: exact values written here.
+
+decode_frames: KDN_TLM (id 1) rows = 21 values, tick = time_usec // 10000, KDN_STS (id 2)
+rows = (t, tick, mode, motors on, vbat, rx_bad, tx_drop), KDN_TRU (id 3) = 12 values
+joined to the telemetry row of its tick; tlog records = 8-byte big-endian microseconds then
+the frame (pymavlink's format); a signing key is 32 bytes raw or 64 hex digits (MAVLink 2
+signing).
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+
+from protocol.mavlink import codec, signing
+from protocol.mavlink.decode import decode_frames
+
+KEY = bytes(range(32))
+
+
+def _enc():
+    return codec.new_mavlink(1, 154)
+
+
+def _frame(msg, mav=None):
+    return bytes(msg.pack(mav or _enc()))
+
+
+def _array(name, array_id, data, tick):
+    return _enc().debug_float_array_encode(tick * 10000 + 9999, name.encode(), array_id,
+                                           list(data) + [0.0] * (58 - len(data)))
+
+
+def test_decode_frames_columns_status_truth_and_text():
+    enc = _enc()
+    records = [
+        (0.5, "rx", _frame(_array("KDN_TLM", 1, [float(i) for i in range(21)], 7), enc)),
+        (0.6, "rx", _frame(_array("KDN_TRU", 3, [100.0 + i for i in range(12)], 7), enc)),
+        (0.7, "rx", _frame(_array("KDN_STS", 2, [4.0, 1.0, 11.25, 3.0, 2.0], 8), enc)),
+        (0.75, "rx", _frame(_array("KDN_STS", 2, [6.0, 0.0, 11.0, 0.0, 0.0], 9), enc)),
+        (0.8, "rx", _frame(_array("KDN_TLM", 1, [-float(i) for i in range(21)], 9), enc)),
+        (0.9, "tx", _frame(enc.heartbeat_encode(6, 8, 0, 0, 4), enc)),
+        (1.0, "xx", _frame(enc.heartbeat_encode(6, 8, 0, 0, 4), enc)),  # not a direction: skipped
+    ]
+    out = decode_frames(records)
+    assert out.tick.dtype == np.int64 and out.tick.tolist() == [7, 9]
+    assert out.t_rx_s.tolist() == [0.5, 0.8]
+    assert out.values.dtype == np.float64 and out.values.shape == (2, 21)
+    assert out.values[0].tolist() == [float(i) for i in range(21)]
+    assert out.values[1, 20] == -20.0
+    assert out.truth.shape == (2, 12)
+    assert out.truth[0].tolist() == [100.0 + i for i in range(12)]
+    assert np.isnan(out.truth[1]).all()
+    assert out.status == [(0.7, 8, "RATE", True, 11.25, 3, 2), (0.75, 9, "?", False, 11.0, 0, 0)]
+    assert isinstance(out.status[0][1], int) and isinstance(out.status[0][0], float)
+    # KDN_TRU and the heartbeat are listed as text; KDN_TLM and KDN_STS are not
+    assert [(t, d) for t, d, _text in out.messages] == [(0.6, "rx"), (0.9, "tx")]
+    assert "KDN_TRU" in out.messages[0][2] and "HEARTBEAT" in out.messages[1][2]
+    assert out.bad_frames == 0
+    quiet = decode_frames(records, text_messages=False)
+    assert quiet.messages == [] and quiet.tick.tolist() == [7, 9]
+
+
+def test_decode_frames_of_tx_arrays_and_other_ids():
+    enc = _enc()
+    records = [(0.1, "tx", _frame(_array("KDN_TLM", 1, [1.0] * 21, 3), enc)),
+               (0.2, "rx", _frame(_array("KDN_TLM", 4, [1.0] * 21, 3), enc)),
+               (0.3, "rx", _frame(_array("KDN_XXX", 1, [1.0] * 21, 3), enc))]
+    out = decode_frames(records)
+    assert out.tick.tolist() == [] and out.values.shape == (0, 21) and out.truth.shape == (0, 12)
+    assert out.tick.dtype == np.int64
+    assert len(out.messages) == 3
+
+
+def test_decode_frames_counts_bad_frames_and_reads_several_per_record():
+    enc = _enc()
+    a = _frame(_array("KDN_TLM", 1, [1.0] * 21, 1), enc)
+    b = _frame(_array("KDN_TLM", 1, [2.0] * 21, 2), enc)
+    broken = bytearray(_frame(enc.heartbeat_encode(6, 8, 0, 0, 4), enc))
+    broken[-1] ^= 0xFF
+    out = decode_frames([(0.0, "rx", a + b), (0.1, "rx", bytes(broken)), (0.2, "tx", bytes(broken))])
+    assert out.tick.tolist() == [1, 2]
+    assert out.bad_frames == 2
+
+
+def test_parser_counts_every_bad_frame():
+    enc = _enc()
+    good = _frame(enc.heartbeat_encode(6, 8, 0, 0, 4), enc)
+    bad = bytearray(good)
+    bad[-2] ^= 0x55
+    p = codec.MavParser()
+    assert len(p.feed(bytes(bad) + good + bytes(bad) + bytes(bad))) == 1
+    assert p.bad_frames == 3
+
+
+def test_parser_tries_a_mavlink1_start_byte_first():
+    enc = _enc()
+    good = _frame(enc.heartbeat_encode(6, 8, 0, 0, 4), enc)
+    p = codec.MavParser()
+    # a MAVLink 1 candidate at the very start (8 bytes, bad CRC) before a MAVLink 2 frame
+    msgs = p.feed(b"\xfe\x00\x00\x00\x00\x00\x00\x00" + good)
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT"]
+    assert p.bad_frames == 1
+    p = codec.MavParser()
+    assert [m.get_type() for m in p.feed(b"\x00\x01" + good)] == ["HEARTBEAT"]
+    assert p.bad_frames == 0
+
+
+def test_param_id_text():
+    assert codec.param_id_str(b"VEL_PIT_P_K\x00\x00junk\x00x") == "VEL_PIT_P_K"
+    assert codec.param_id_str("ABCDEFGHIJKLMNOPQR") == "ABCDEFGHIJKLMNOP"  # 16 characters at most
+    assert codec.param_id_str(bytearray(b"A\xffB")) == "A\ufffdB"
+    assert codec.param_id_str("X\x00Y\x00Z") == "X"
+
+
+def test_tlog_records_are_microseconds_then_the_frame(tmp_path):
+    path = tmp_path / "a.tlog"
+    w = codec.TlogWriter(str(path))
+    frame = _frame(_enc().heartbeat_encode(6, 8, 0, 0, 4))
+    w.write_frame(frame, 1.5)
+    w.write_frame(frame, 2.000001)
+    assert w.frames == 2
+    w.close()
+    w.write_frame(frame, 3.0)  # closed: ignored
+    data = path.read_bytes()
+    n = len(frame)
+    assert len(data) == 2 * (8 + n)
+    assert struct.unpack(">Q", data[:8])[0] == 1_500_000
+    assert struct.unpack(">Q", data[8 + n:16 + n])[0] == 2_000_001
+    assert data[8:8 + n] == frame
+
+
+def test_float32_helpers():
+    assert codec.f32(0.1) == pytest.approx(0.10000000149011612, abs=0)
+    assert codec.decimal_f32(codec.f32(0.08)) == 0.08
+    assert codec.decimal_f32(codec.f32(123.456789)) == 123.4568
+    assert codec.decimal_f32(float("inf")) == float("inf")
+
+
+# -- signing keys ---------------------------------------------------------------------------------
+def test_signing_key_file_forms(tmp_path):
+    raw = tmp_path / "raw.key"
+    raw.write_bytes(KEY)
+    assert signing.load_signing_key(raw) == KEY
+    hexed = tmp_path / "hex.key"
+    hexed.write_text("  " + KEY.hex().upper() + "\n\n")
+    assert signing.load_signing_key(hexed) == KEY
+    # a key file is read up to 129 bytes: 64 hex digits after 65 blanks still count, what
+    # follows is not read
+    padded = tmp_path / "pad.key"
+    padded.write_bytes(b" " * 65 + KEY.hex().encode() + b"x")
+    assert signing.load_signing_key(padded) == KEY
+
+
+def test_signing_key_errors(tmp_path):
+    short = tmp_path / "short.key"
+    short.write_bytes(b"abc")
+    with pytest.raises(ValueError) as exc:
+        signing.load_signing_key(short)
+    assert str(exc.value) == (f"{short}: a MAVLink signing key is 32 bytes, raw or as 64 hex digits "
+                              f"(got 3 bytes)")
+    notes = tmp_path / "nothex.key"
+    notes.write_bytes(b"g" * 64)
+    with pytest.raises(ValueError, match="got 64 bytes"):
+        signing.load_signing_key(notes)
+    with pytest.raises(ValueError) as exc:
+        signing.load_signing_key(tmp_path / "missing.key")
+    assert str(exc.value) == f"{tmp_path / 'missing.key'}: cannot read the signing key: No such file or directory"
+    with pytest.raises(ValueError, match=r"^signing key: a MAVLink signing key is 32 bytes"):
+        signing.parse_signing_key(b"x")
+
+
+def test_default_signing_key(monkeypatch):
+    monkeypatch.setattr(signing, "_default_key", None)
+    assert signing.default_signing_key() is None
+    signing.set_default_signing_key(KEY)
+    assert signing.default_signing_key() == KEY
+    signing.set_default_signing_key(None)
+    assert signing.default_signing_key() is None
+    with pytest.raises(ValueError, match=r"^a MAVLink signing key is 32 bytes, got 31$"):
+        signing.set_default_signing_key(bytes(31))
+
+
+def test_setup_signing_arms_a_codec():
+    mav = codec.new_mavlink(1, 154)
+    signing.setup_signing(mav, KEY, link_id=258)
+    assert mav.signing.secret_key == KEY
+    assert mav.signing.sign_outgoing is True
+    assert mav.signing.link_id == 2
+    assert mav.signing.allow_unsigned_callback(mav, 0) is False
+    assert abs(mav.signing.timestamp - signing.signing_timestamp()) < 100_000 * 60
+    with pytest.raises(ValueError, match=r"^a MAVLink signing key is 32 bytes, got 5$"):
+        signing.setup_signing(mav, b"short")
+
+
+def test_signing_timestamp_units(monkeypatch):
+    monkeypatch.setattr(signing.time, "time", lambda: 1420070400 + 2.5)
+    assert signing.signing_timestamp() == 250_000  # 10 us units since 2015-01-01
+    monkeypatch.setattr(signing.time, "time", lambda: 100.0)
+    assert signing.signing_timestamp() == 0
