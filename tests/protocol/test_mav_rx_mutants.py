@@ -428,3 +428,36 @@ def test_unsigned_client_sends_unsigned_frames(hc):
     assert not hc.client.signed
     assert not hc.pipe.writes[-1][2] & 0x01
     assert codec.MavParser().feed(hc.pipe.writes[-1])
+
+
+def test_datagrams_are_parsed_per_source_address(hc):
+    """On UDP every source address has its own parser: a torn frame from one never costs
+    another's frame."""
+    base = hc.client.last_tick + 100
+    a = bytes(_array(hc, "KDN_TLM", 1, [1.0] * 21, base).pack(hc.encoder()))
+    b = bytes(_array(hc, "KDN_TLM", 1, [2.0] * 21, base + 1).pack(hc.encoder()))
+
+    class Datagrams:
+        datagrams = True
+
+        def __init__(self, chunks):
+            self.chunks = chunks
+
+        def read_datagrams(self, timeout_s):
+            return [self.chunks.pop(0)] if self.chunks else []
+
+        def write(self, data):
+            pass
+
+        def close(self):
+            pass
+
+    hc.mute_gimbal = True
+    hc.client._transport = Datagrams([(a[:20], ("127.0.0.1", 1)), (b, ("127.0.0.1", 2)), (a[20:], ("127.0.0.1", 1))])
+    hc.client._datagrams = True
+    for _ in range(3):
+        hc.client._read_step(0.0)
+    assert [t.tick for t in hc.events_of("telemetry")[-2:]] == [base + 1, base]
+    assert len(hc.client._parsers) == 2
+    assert hc.client.bad_signatures == 0
+    assert hc.events_of("bad_frame") == []
