@@ -154,7 +154,6 @@ class SerialTransport:
         if data and max_bytes > 1:
             port.timeout = 0
             data += port.read(max_bytes - 1)
-        self._timeout_s = None
         return data
 
     def close(self) -> None:
@@ -187,7 +186,8 @@ def open_serial_transport(url_or_path: str, baud: int = 921600) -> SerialTranspo
     if not url_or_path:
         raise LinkError("no serial port given (e.g. /dev/ttyUSB0, socket://127.0.0.1:5760, loop://)")
     try:
-        port = serial.serial_for_url(url_or_path, baudrate=int(baud), timeout=0.05, write_timeout=2.0)
+        # no timeouts here: SerialTransport sets the write timeout and each read's timeout itself
+        port = serial.serial_for_url(url_or_path, baudrate=int(baud))
     except (serial.SerialException, OSError, ValueError) as exc:
         import os
 
