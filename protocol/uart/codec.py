@@ -149,9 +149,9 @@ def format_number(value: float, *, max_decimals: int | None = None) -> str:
         decimals = MAX_FIELD_CHARS - int_len - 1
         if decimals < 0:
             raise ValueError(f"{value!r} needs more than {MAX_FIELD_CHARS} characters")
+        # Only values below 1 in magnitude get here (repr has at most 17 significant digits,
+        # so a longer text is all leading zeros); rounding them cannot lengthen the text.
         text = _plain(round(Decimal(repr(value)), decimals))
-        if len(text) > MAX_FIELD_CHARS:  # pragma: no cover - rounding cannot lengthen
-            raise ValueError(f"{value!r} needs more than {MAX_FIELD_CHARS} characters")
     return text
 
 

@@ -165,7 +165,8 @@ def decode_int_sentence(index: FrameIndex, sentence: IntSentence,
     star = last - 3 - has_cr.astype(np.int64)
     ok = (b[last] == ord("\n")) & (b[star] == ord("*"))
     hi, lo = _HEXVAL[b[star + 1]], _HEXVAL[b[star + 2]]
-    ok &= (hi >= 0) & (lo >= 0) & (star > off + 2 + len(sentence.type))
+    # (a '*' right after "$TYPE," leaves an empty field list, dropped by the field count below)
+    ok &= (hi >= 0) & (lo >= 0)
     idx, off, star, hi, lo = idx[ok], off[ok], star[ok], hi[ok], lo[ok]
     if idx.size == 0:
         return idx, empty

@@ -1,0 +1,185 @@
+"""UART codec, framing, message and batch-decoder behaviour that mutation testing
+(scripts/mutation.py, target ``protocol-uart``, sample of 500, seed 17) found untested.
+Expected values come from uart-v1.md and docs/protocol-uart.md, written here."""
+
+import numpy as np
+import pytest
+
+from protocol.errors import CommandRejected, FrameError, ProtocolError
+from protocol.types import StatusSample
+from protocol.uart import messages as m
+from protocol.uart.codec import checksum, encode_frame, encode_frame_unchecked, unwrap_u32
+from protocol.uart.decode import FrameIndex, decode_frames, decode_status_frames, unwrap_ticks
+from protocol.uart.framing import Frame, FrameDecoder
+
+
+def xor(body: bytes) -> int:
+    x = 0
+    for ch in body:
+        x ^= ch
+    return x
+
+
+def index_of(frames: list[bytes], t_s=None) -> FrameIndex:
+    lengths = np.array([len(f) for f in frames], np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    return FrameIndex(b"".join(frames), offsets, lengths,
+                      np.arange(len(frames)) * 0.01 if t_s is None else t_s)
+
+
+def t_frame(tick: int, first: str = "0") -> bytes:
+    return encode_frame("T", (str(tick), first, *("0",) * 14))
+
+
+def r_frame(tick: int) -> bytes:
+    return encode_frame("R", (str(tick), "1", "2", "3", "4", "5", "6"))
+
+
+# -- codec -------------------------------------------------------------------------------------------
+def test_checksum_of_a_long_body_is_the_xor_of_every_byte():
+    body = bytes((7 * k + 3) % 256 for k in range(300))  # three 128-byte blocks
+    assert checksum(body) == xor(body)
+    assert checksum(body[:129]) == xor(body[:129])
+
+
+def test_a_bad_type_names_itself():
+    with pytest.raises(FrameError) as exc:
+        encode_frame("GAIN!")
+    assert str(exc.value) == "bad TYPE 'GAIN!': 1 to 8 characters of A-Z 0-9 ?"
+
+
+def test_a_step_of_exactly_half_the_counter_unwraps_the_same_live_and_offline():
+    """The live client (unwrap_u32) and the session decoder (unwrap_ticks) resolve every step
+    alike, also the one of exactly 2**31 (equally far both ways: taken as a step back)."""
+    for raw in ([0, 2**31], [5, 5 + 2**31], [2**32 - 1, 2**31 - 1], [5, 3], [2**32 - 1, 0, 1]):
+        live, prev = [], None
+        for r in raw:
+            prev = unwrap_u32(prev, r)
+            live.append(prev)
+        assert unwrap_ticks(np.array(raw)).tolist() == live
+    assert unwrap_u32(0, 2**31) == -(2**31)
+    assert unwrap_ticks(np.array([5, 3])).tolist() == [5, 3]  # a step back stays one
+    assert unwrap_ticks(np.array([2**32 - 1, 0, 1])).tolist() == [2**32 - 1, 2**32, 2**32 + 1]
+
+
+# -- framing -----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("body", [b"T,1", b"PONG,1,kardan", b"T," + b"1234567890," * 6 + b"7",
+                                  b"GAIN,POS,PITCH,P," + b"123.456789," * 8 + b"0"])
+def test_of_the_256_checksums_exactly_the_xor_is_accepted(body):
+    """uart-v1.md: HH is the XOR of the bytes between '$' and '*'; every other value is a drop,
+    also for a TYPE the decoder has seen before (its fast path)."""
+    dec = FrameDecoder()
+    good = encode_frame_unchecked(body.decode())
+    assert len(dec.feed(good)) == 1  # the TYPE is now known
+    stream = b"".join(b"$%s*%02X\r\n" % (body, hh) for hh in range(256))
+    frames = dec.feed(stream)
+    assert [f.raw for f in frames] == [good]
+    assert dec.dropped_checksum == 255
+
+
+def test_a_known_type_without_its_star_is_dropped():
+    dec = FrameDecoder()
+    assert len(dec.feed(encode_frame("T", ("1",)))) == 1
+    starless = b"$T,12" + b"%02X" % xor(b"T,12") + b"\r\n"  # '2' where the '*' belongs
+    assert dec.feed(starless) == [] and dec.dropped_checksum == 1
+
+
+def test_a_cut_segment_of_128_bytes_is_too_long_and_of_127_truncated():
+    """A frame cut by a new '$' is too long if, with its '\\n', it would exceed 128 bytes."""
+    seen = []
+    dec = FrameDecoder(on_drop=lambda reason, raw: seen.append((reason, raw)))
+    ping = encode_frame("PING")
+    frames = dec.feed(b"$" + b"A" * 127 + ping + b"$" + b"B" * 126 + ping)
+    assert [f.type for f in frames] == ["PING", "PING"]
+    assert (dec.dropped_too_long, dec.dropped_truncated) == (1, 1)
+    assert seen == [("too_long", b"$" + b"A" * 127), ("truncated", b"$" + b"B" * 126)]
+
+
+def test_an_unfinished_tail_too_long_is_counted_as_too_long():
+    seen = []
+    dec = FrameDecoder(on_drop=lambda reason, raw: seen.append(reason))
+    assert dec.feed(b"$" + b"A" * 200) == []  # no '\n' yet, already over 128 bytes
+    assert dec.feed(b"\n$" + b"C" * 150 + b"," + encode_frame("PING")[1:]) == []
+    assert (dec.dropped_too_long, dec.dropped_grammar, dec.dropped_total) == (2, 0, 2)
+    assert seen == ["too_long", "too_long"]
+
+
+def test_reset_forgets_a_partial_frame():
+    dec = FrameDecoder()
+    assert dec.feed(b"$PIN") == []
+    dec.reset()
+    frames = dec.feed(b"G*10\r\n" + encode_frame("PING"))
+    assert frames == [Frame("PING", (), b"$PING*10\r\n")]
+    assert dec.dropped_total == 0  # "G*10" was outside any frame: skipped, not counted
+
+
+# -- messages: texts of the rejections and the host-side errors ---------------------------------------
+def frame_of(type_: str, *fields: str) -> Frame:
+    (f,) = FrameDecoder().feed(encode_frame(type_, fields))
+    return f
+
+
+@pytest.mark.parametrize("type_,fields,code,detail", [
+    ("FLY", (), "UNKNOWN", "unknown command"),
+    ("MODE", ("IDLE", "X"), "FIELDS", "expected 1 fields, got 2"),
+    ("SIM", ("FOO",), "FIELDS", "unknown SIM sub-command 'FOO'"),
+    ("SIM", (), "FIELDS", "unknown SIM sub-command ''"),
+    ("SP", ("JPOS", "1e-3", "0", "0"), "FIELDS", "bad number '1e-3'"),
+    ("SP", ("DUTY", "0", "1001", "0"), "RANGE", "duty outside -1000..1000 permille"),
+    ("GAIN", ("POS", "YAW", "P", "1", "0", "x"), "FIELDS", "bad number 'x'"),
+    ("TRATE", ("-0",), "RANGE", "rate outside 0..100 Hz"),  # a minus sign is out of range, even on 0
+])
+def test_rejections_name_the_command_code_and_reason(type_, fields, code, detail):
+    with pytest.raises(CommandRejected) as exc:
+        m.decode_command(frame_of(type_, *fields))
+    assert (exc.value.command, exc.value.code, exc.value.detail) == (type_, code, detail)
+
+
+@pytest.mark.parametrize("type_,fields,message", [
+    ("GAIN", ("POS", "YAW", "P", "inf", "0", "0"), "bad $GAIN reply: 'inf' is not finite"),
+    ("FOO", ("1", "2"), "unexpected $FOO frame with 2 fields"),
+    ("S", ("1", "FLY", "1", "16800", "0", "0"), "bad $S mode/motors 'FLY'/'1'"),
+    ("S", ("1", "ATT", "1", "16.8", "0", "0"), "$S field is not an integer"),
+    ("R", ("1", "2", "3"), "$R needs 7 fields, got 3"),
+    ("T", ("1", "2"), "$T needs 16 fields, got 2"),
+    ("T", ("1", *("x",) * 15), "$T field is not an integer"),
+])
+def test_bad_replies_say_what_is_wrong(type_, fields, message):
+    with pytest.raises(ProtocolError) as exc:
+        m.decode_reply(frame_of(type_, *fields))
+    assert str(exc.value) == message
+
+
+def test_status_with_motors_off():
+    s = StatusSample(200, "IDLE", False, 12.0, 0, 0)
+    assert m.encode(s) == encode_frame("S", ("200", "IDLE", "0", "12000", "0", "0"))
+
+
+# -- the batch decoder ---------------------------------------------------------------------------------
+def test_a_bad_status_frame_counts_as_one_bad_frame():
+    good = m.encode(StatusSample(100, "ATT", True, 16.8, 0, 0))
+    bad = good[:-5] + b"00\r\n" if good[-4:-2] != b"00" else good[:-5] + b"11\r\n"
+    rows, n_bad = decode_status_frames(index_of([good, bad, good]))
+    assert n_bad == 1 and len(rows) == 2
+    assert decode_frames(index_of([t_frame(1), bad])).bad_frames == 1
+
+
+def test_a_plus_sign_is_not_a_plain_integer_for_the_batch_decoder():
+    """decode.py: fields must be plain integers (digits and '-'); '+5' is dropped."""
+    plus = t_frame(2, "+5")
+    out = decode_frames(index_of([t_frame(1), plus]))
+    assert out.tick.tolist() == [1] and out.bad_frames == 1
+
+
+def test_a_reference_joins_the_telemetry_before_it_across_a_half_counter_step():
+    """Each $R is unwrapped next to the $T before it in frame order (here tick 0, not the
+    next $T's 2**31 step, which unwraps to -2**31)."""
+    out = decode_frames(index_of([t_frame(0), r_frame(0), t_frame(2**31)]))
+    assert out.tick.tolist() == [0, -(2**31)]
+    assert out.values[0, 15:].tolist() == pytest.approx([1e-4, 2e-4, 3e-4, 4e-4, 5e-4, 6e-4])
+    assert np.isnan(out.values[1, 15:]).all()
+
+
+def test_receive_times_are_float_seconds_whatever_they_were_given_as():
+    out = decode_frames(index_of([t_frame(1), t_frame(2)], t_s=[3, 4]))
+    assert out.t_rx_s.dtype == np.float64 and out.t_rx_s.tolist() == [3.0, 4.0]
