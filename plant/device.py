@@ -103,12 +103,8 @@ class SimulatedGimbal:
         self.lock = threading.RLock()
         #: notified (under ``lock``) whenever ``uart_read`` has new bytes
         self.output_ready = threading.Condition(self.lock)
-        nv = NvStore(nv_path)
-        if params is not None:
-            self.firmware = Firmware.from_params(params, fixed_point=fixed_point, nv_store=nv, sim=self,
-                                                 tick0=tick0)
-        else:
-            self.firmware = Firmware(fixed_point=fixed_point, nv_store=nv, sim=self, tick0=tick0)
+        self.firmware = self._make_firmware(params, fixed_point=fixed_point, nv_store=NvStore(nv_path), sim=self,
+                                            tick0=tick0)
         #: the firmware's UART command layer and telemetry encoder
         self.uart = FirmwareUart(self.firmware)
         self.decoder = FrameDecoder(accept_bare_cr=True)  # a terminal's Enter sends a lone \r
@@ -134,6 +130,12 @@ class SimulatedGimbal:
         self.bytes_sent = 0
         #: called after ``uart_write`` queued a command (the pacing thread's ``poke``)
         self.input_hook: Callable[[], None] | None = None
+
+    @staticmethod
+    def _make_firmware(params, **kw) -> Firmware:
+        """The firmware this device runs: the reference ``Firmware`` (the batch link's device
+        runs the compiled float tick, ``plant.fastfw``)."""
+        return Firmware.from_params(params, **kw) if params is not None else Firmware(**kw)
 
     # -- configuration --------------------------------------------------------------------
     @property

@@ -127,8 +127,10 @@ _kernels_loaded = False
 
 
 def _entry_kernels() -> tuple:
-    """The compiled kernels Python calls (each has its own cache index)."""
-    return (fm.simulate, fm.imu_position_ground, fm.base_motion, fs.sense, _read)
+    """The compiled kernels Python calls (each has its own cache index), the firmware's too."""
+    from plant import fastfw
+
+    return (fm.simulate, fm.imu_position_ground, fm.base_motion, fs.sense, _read, *fastfw.kernels())
 
 
 def _kernels_cached() -> bool:
@@ -148,6 +150,9 @@ def _warm() -> None:
     sim.step_and_read(10)
     sim.true_attitudes_rad()
     sim.gravity_base()
+    from plant import fastfw
+
+    fastfw.warm()
 
 
 def load_kernels() -> None:
@@ -379,6 +384,15 @@ class Simulator:
         S = self._S
         enc, gyro, acc, yaw = _read(self._P, S, self._SP, self.dt_s, self._z[i])
         return SensorReading(S.item(_S_T), enc, gyro, acc, yaw)
+
+    def noise_row(self) -> np.ndarray:
+        """The standard normals of the next sensor sample (what ``read_sensors`` takes), consumed."""
+        i = self._zi
+        if i >= len(self._z):
+            self._z = self._rng.standard_normal((1024, 10))
+            i = 0
+        self._zi = i + 1
+        return self._z[i]
 
     def step_and_read(self, n: int) -> SensorReading:
         """``step(n)`` then ``read_sensors()``: one sample period of the firmware in one call."""

@@ -2,7 +2,8 @@
 
 With ``fastmath``, numba's freshly compiled kernels and the ones it loads back from its
 cache differ in the last bits; ``plant.simulator.load_kernels`` makes every process run the
-cached code (a cold cache is filled by a child process first).
+cached code (a cold cache is filled by a child process first).  The firmware's compiled tick
+(``plant.fastfw``, no fastmath) is loaded the same way, before the first tick.
 """
 
 import hashlib
@@ -29,6 +30,16 @@ h = hashlib.sha256()
 for _ in range(300):
     r = sim.step_and_read(10)
     h.update(sim.theta_rad.tobytes() + sim.omega_rad_s.tobytes() + repr(r).encode())
+# the batch link's compiled firmware tick: loaded before the first tick, the cached code
+from app.core.links.direct import DirectClient
+from plant import fastfw
+c = DirectClient(seed=3)
+if sys.argv[1] != "fresh":
+    stats = [k.stats for k in fastfw.kernels()]
+    assert all(sum(s.cache_hits.values()) == 1 and not s.cache_misses for s in stats), stats
+c.set_setpoint("JPOS", (0.2, -0.1, 0.3))
+c.wait_ticks(300)
+h.update(repr(c.device.firmware.motor_permille).encode() + c.device.sim.theta_rad.tobytes())
 print(h.hexdigest())
 """
 

@@ -38,7 +38,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from plant import fastmodel as fm
 from plant.device import SimulatedGimbal
+from plant.fastfw import FastFirmware, make_firmware, sense_tick
+from plant.fastfw_kernel import I_MOTOR, I_TICK
 from protocol.client import GimbalClient
 from protocol.errors import CommandRejected, LinkLost, ReplyTimeout, Unsupported
 from protocol.types import (
@@ -199,7 +202,11 @@ class DirectGimbal(SimulatedGimbal):
     def _queue(self, frame: bytes) -> None:  # the replies of _answer_commands / _answer_stops
         self.replies.append(frame)
 
+    _make_firmware = staticmethod(make_firmware)
+
     def advance_ticks(self, n: int = 1) -> int:
+        if isinstance(self.firmware, FastFirmware):
+            return self._advance_compiled(n)
         fw, uart, sim, sink = self.firmware, self.uart, self.sim, self.sink
         steps = self.steps_per_tick
         emit, log = self.emit_samples, self.collectors > 0
@@ -249,6 +256,62 @@ class DirectGimbal(SimulatedGimbal):
                 sink("status", StatusSample(tick, fw.mode, fw.motors_on,
                                             round(fw.vbat_mv / 1000.0 / VOLTAGE_LSB_V) * VOLTAGE_LSB_V,
                                             fw.rx_bad & 0xFFFFFFFF, fw.tx_drop & 0xFFFFFFFF))
+        return fw.tick_count
+
+    def _advance_compiled(self, n: int) -> int:
+        """``advance_ticks`` with the compiled float firmware (``plant.fastfw``), bit for bit
+        the loop above: the firmware's state stays in its arrays while the ticks run, and is
+        copied to its objects (``pull``) before anything else may look at it or change it (a
+        command, a ``$CAL`` callback, a listener) and back (``push``) after."""
+        fw, uart, sim, sink = self.firmware, self.uart, self.sim, self.sink
+        steps = self.steps_per_tick
+        emit, log = self.emit_samples, self.collectors > 0
+        F, I = fw.F, fw.I
+        stops, inbox, outbox = self._stops, self._inbox, uart.outbox
+        telemetry_log, truth_log = self.telemetry_log, self.truth_log
+        noise_row, simulate = sim.noise_row, fm.simulate
+        fw.push()
+        try:
+            for _ in range(n):
+                simulate(sim._P, sim._S, steps, sim.dt_s, sim.friction)
+                if stops or inbox:
+                    fw.pull()
+                    while stops:
+                        reply = uart.handle(stops.popleft())
+                        if reply is not None:
+                            self.replies.append(reply)
+                    if inbox:
+                        self._answer_commands()
+                    fw.push()
+                if sense_tick(sim._P, sim._S, sim._SP, sim.dt_s, noise_row(), F, I, sim._pwm_max):
+                    fw.pull()
+                    fw.run_cal_callbacks()
+                    fw.push()
+                self.ticks += 1
+                if outbox:
+                    self.replies.extend(outbox)
+                    outbox.clear()
+                tick = I.item(I_TICK)
+                hz = fw.trate_hz
+                if hz and not tick % (TICK_HZ // hz):
+                    if log:
+                        telemetry_log.append((tick, *F[:18].tolist(), *I[I_MOTOR:I_MOTOR + 3].tolist()))
+                        if self.truth_enabled:
+                            camera, base = sim.true_attitudes_rad()
+                            theta, omega = sim.joint_state_lists()
+                            truth_log.append((tick, *theta, *camera, *base, *omega))
+                    if emit:
+                        fw.pull()
+                        self._telemetry(tick)
+                        fw.push()
+                if tick % TICK_HZ == 0:
+                    fw.pull()
+                    sink("status", StatusSample(tick, fw.mode, fw.motors_on,
+                                                round(fw.vbat_mv / 1000.0 / VOLTAGE_LSB_V) * VOLTAGE_LSB_V,
+                                                fw.rx_bad & 0xFFFFFFFF, fw.tx_drop & 0xFFFFFFFF))
+                    fw.push()
+        finally:
+            fw.pull()
         return fw.tick_count
 
     def _telemetry(self, tick: int) -> None:

@@ -1,0 +1,174 @@
+"""``FastFirmware``: the float firmware with its tick compiled (``plant.fastfw_kernel``), bit for bit.
+
+The batch link (``app.core.links.direct.DirectGimbal``) runs this instead of the Python
+tick of :class:`plant.firmware.Firmware`, which stays the readable reference and what the
+UART device (``kardan sim``) runs.  The command API (``set_mode``, ``set_setpoint``,
+``set_gain``, ``calibrate`` ...) is the reference's, inherited unchanged: it works on the
+reference's objects (encoder channels, IMU filter, PIDs, references).  The tick works on two
+arrays, ``F`` (floats) and ``I`` (integers), with the layout of ``plant.fastfw_kernel``:
+
+* :meth:`push` copies the objects' state into the arrays, :meth:`pull` copies it back;
+* :meth:`tick` (same signature as ``Firmware.tick``) pushes, runs one compiled tick and
+  pulls, so the objects are current after every tick (tests, any caller);
+* a batch loop pushes once, runs many ticks with :func:`sense_tick` (sensor read + firmware
+  + duty write in one compiled call), and pulls before it answers a command, runs the
+  ``$CAL`` callbacks or hands telemetry over, and when it returns.
+
+IQ24 (``fixed_point``) has no compiled tick; :func:`make_firmware` gives the reference
+firmware for it.  ``KARDAN_FASTFW=0`` in the environment makes :func:`make_firmware` give
+the reference firmware for float too (old-against-new benchmarks).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from numba import njit
+
+from plant import fastfw_kernel as k
+from plant.firmware import Firmware
+from plant.simulator import _read
+from protocol.types import MODES
+
+_MODE_INDEX = {m: i for i, m in enumerate(MODES)}
+
+
+@njit(cache=True)
+def sense_tick(P, S, SP, dt, z, F, I, pwm_max):
+    """One firmware sample on the simulator's state: ``Simulator.read_sensors`` (noise row
+    ``z``), :func:`plant.fastfw_kernel.fw_core`, ``set_duty_permille``.  Returns 1 on the tick
+    that finishes a ``$CAL``."""
+    enc, gyro, acc, yaw = _read(P, S, SP, dt, z)
+    done = k.fw_core(F, I, enc[0], enc[1], enc[2], gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], yaw)
+    k.set_duty(S, I, pwm_max)
+    return done
+
+
+def kernels() -> tuple:
+    """The compiled entry points (for ``plant.simulator.load_kernels``)."""
+    return (k.fw_tick, sense_tick)
+
+
+def warm() -> None:
+    """Run each entry kernel once (compiles or loads it with the types the firmware uses)."""
+    from plant.simulator import Simulator
+
+    sim = Simulator(seed=0)
+    fw = FastFirmware()
+    fw.set_setpoint("JPOS", (0.1, 0.0, 0.0))
+    fw.tick(sim.read_sensors())
+    fw.push()
+    sense_tick(sim._P, sim._S, sim._SP, sim.dt_s, sim._z[0], fw.F, fw.I, sim._pwm_max)
+
+
+def make_firmware(params=None, *, fixed_point: bool = False, **kw) -> Firmware:
+    """A firmware for ``params`` (``Firmware.from_params``; keyword defaults if None): the
+    compiled :class:`FastFirmware` in float, the reference in IQ24 or with ``KARDAN_FASTFW=0``."""
+    cls = Firmware if fixed_point or os.environ.get("KARDAN_FASTFW", "1") == "0" else FastFirmware
+    if params is None:
+        return cls(fixed_point=fixed_point, **kw)
+    return cls.from_params(params, fixed_point=fixed_point, **kw)
+
+
+class FastFirmware(Firmware):
+    """The float :class:`~plant.firmware.Firmware` whose tick is compiled (module docstring).
+
+    ``F`` and ``I`` are the kernel's state arrays; between :meth:`push` and :meth:`pull`
+    they, not the objects, hold the state.
+    """
+
+    def __init__(self, **kw) -> None:
+        if kw.get("fixed_point"):
+            raise ValueError("FastFirmware is the float firmware; IQ24 runs plant.firmware.Firmware")
+        super().__init__(**kw)
+        self.F = np.zeros(k.N_F)
+        self.I = np.zeros(k.N_I, dtype=np.int64)
+        self.push()
+
+    def tick(self, reading) -> tuple[int, int, int]:
+        """``Firmware.tick``: one compiled sample, the objects updated from it."""
+        self.push()
+        enc, gyro, acc = reading.encoder_counts, reading.gyro_lsb, reading.accel_m_s2
+        done = k.fw_tick(self.F, self.I, np.asarray(enc, np.int64), np.asarray(gyro, np.int64),
+                         np.asarray(acc, np.float64), float(reading.mag_yaw_rad))
+        self.pull()
+        if done:
+            self.run_cal_callbacks()
+        return tuple(self.motor_permille)
+
+    def run_cal_callbacks(self) -> None:
+        """What ``Firmware.tick`` does on the sample that finishes a calibration."""
+        callbacks, self._cal_callbacks = self._cal_callbacks, []
+        for cb in callbacks:
+            cb()
+
+    def push(self) -> None:
+        """Objects -> arrays."""
+        F, I = self.F, self.I
+        e0, e1, e2 = self.enc
+        imu = self.imu
+        F[k.F_TH:k.F_TH + 3] = (e0.theta, e1.theta, e2.theta)
+        F[k.F_OM:k.F_OM + 3] = (e0.omega, e1.omega, e2.omega)
+        F[k.F_ALPHA:k.F_ALPHA + 3] = imu.alpha_rad
+        F[k.F_THR:k.F_THR + 3] = self.theta_ref_rad
+        F[k.F_RATE:k.F_RATE + 3] = imu.rate_rad_s
+        F[k.F_OMR:k.F_OMR + 3] = self.omega_ref_rad_s
+        F[k.F_PHI:k.F_PHI + 3] = self._phi_f
+        F[k.F_OSP:k.F_OSP + 3] = self._omega_sp
+        F[k.F_ALPHA_D:k.F_ALPHA_D + 3] = self._alpha_d
+        F[k.F_R_D:k.F_R_D + 9] = self._r_d
+        F[k.F_LIM:k.F_LIM + 6] = [x for lim in self.limits_rad for x in lim]
+        F[k.F_BIAS:k.F_BIAS + 3] = imu.bias_rad_s
+        F[k.F_EULER:k.F_EULER + 3] = imu._euler_rate
+        F[k.F_LSB:k.F_GYRO_EMA + 1] = (imu.lsb, imu.ts_s, imu.k_tilt, imu.k_yaw, imu.g, self.gyro_ema)
+        F[k.F_ENC:k.F_PID] = [x for ch in self.enc for x in (ch.step_rad, ch.offset_rad, ch.fs_hz, ch.w_theta,
+                                                              ch.w_omega)]
+        F[k.F_PID:k.N_F] = [x for pid in (*self._pos, *self._vel) for x in (*pid.coef_p, *pid.coef_n, pid.I, pid.a)]
+        I[k.I_TICK] = self.tick_count
+        I[k.I_MODE] = _MODE_INDEX[self.mode]
+        I[k.I_DUTY_SP:k.I_DUTY_SP + 3] = self._duty_sp
+        I[k.I_RATE_ACTIVE] = self._rate_active
+        I[k.I_SP_TICK] = self._sp_tick
+        I[k.I_MOTOR:k.I_MOTOR + 3] = self.motor_permille
+        for i, ch in enumerate(self.enc):
+            started = ch._n_prev is not None
+            I[k.I_ENC_ON + i] = started
+            I[k.I_NPREV + i] = ch._n_prev if started else 0
+            I[k.I_UNW + i] = ch._unw
+            I[k.I_COUNTS + i] = ch.counts
+        I[k.I_IMU_ON] = imu._started
+        I[k.I_CAL_LEFT] = imu._cal_left
+        I[k.I_CAL_N] = imu._cal_n
+        I[k.I_CAL_SUM:k.I_CAL_SUM + 3] = imu._cal_sum
+
+    def pull(self) -> None:
+        """Arrays -> objects (what the kernel changes; the rest only commands change)."""
+        f = self.F.tolist()
+        i = self.I.tolist()
+        imu = self.imu
+        for c, ch in enumerate(self.enc):
+            if i[k.I_ENC_ON + c]:
+                ch._n_prev = i[k.I_NPREV + c]
+                ch._unw = i[k.I_UNW + c]
+                ch.theta = f[k.F_TH + c]
+                ch.omega = f[k.F_OM + c]
+        imu.alpha_rad[:] = f[k.F_ALPHA:k.F_ALPHA + 3]  # in place: callers hold these lists
+        imu.rate_rad_s[:] = f[k.F_RATE:k.F_RATE + 3]
+        imu._euler_rate[:] = f[k.F_EULER:k.F_EULER + 3]
+        imu.bias_rad_s = f[k.F_BIAS:k.F_BIAS + 3]
+        imu._started = bool(i[k.I_IMU_ON])
+        imu._cal_left = i[k.I_CAL_LEFT]
+        imu._cal_sum = i[k.I_CAL_SUM:k.I_CAL_SUM + 3]
+        self.theta_ref_rad = f[k.F_THR:k.F_THR + 3]
+        self.omega_ref_rad_s = f[k.F_OMR:k.F_OMR + 3]
+        self._phi_f = f[k.F_PHI:k.F_PHI + 3]
+        self._omega_sp = f[k.F_OSP:k.F_OSP + 3]
+        self._duty_sp = i[k.I_DUTY_SP:k.I_DUTY_SP + 3]
+        self._rate_active = bool(i[k.I_RATE_ACTIVE])
+        self.motor_permille = i[k.I_MOTOR:k.I_MOTOR + 3]
+        self.tick_count = i[k.I_TICK]
+        for j, pid in enumerate((*self._pos, *self._vel)):
+            c = k.F_PID + k.PID_N * j
+            pid.I = f[c + 6]
+            pid.a = f[c + 7]
