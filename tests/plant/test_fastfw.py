@@ -203,3 +203,46 @@ def test_make_firmware_picks_the_compiled_tick_for_float_only(monkeypatch):
     assert type(make_firmware()) is firmware.Firmware
     with pytest.raises(ValueError, match="IQ24"):
         FastFirmware(fixed_point=True)
+
+
+def test_the_batch_links_fused_tick_is_the_reference_loop(monkeypatch):
+    """``DirectGimbal`` with the compiled tick (read + firmware + duty in one call, state pulled
+    and pushed around commands, ``$CAL`` and listeners) against its reference loop."""
+    from app.core.links.direct import DirectClient
+
+    monkeypatch.setenv("KARDAN_FASTFW", "0")
+    ref = DirectClient(seed=9)
+    monkeypatch.setenv("KARDAN_FASTFW", "1")
+    fast = DirectClient(seed=9)
+    assert type(ref.device.firmware) is firmware.Firmware and type(fast.device.firmware) is FastFirmware
+    events: list[list] = [[], []]
+    for c in (ref, fast):
+        c.add_listener(c.series_collector())
+        c.device.sim.set_state((0.1, -0.05, 0.2))
+
+    def both(method: str, *args, ticks: int = 0) -> None:
+        for c in (ref, fast):
+            getattr(c, method)(*args)
+            if ticks:
+                c.wait_ticks(ticks)
+        assert ref.device.telemetry_log == fast.device.telemetry_log
+        assert repr(ref.device.telemetry_log) == repr(fast.device.telemetry_log)
+        assert ref.device.truth_log == fast.device.truth_log
+        assert ref.device.sim._S.tobytes() == fast.device.sim._S.tobytes()
+        assert_same(ref.device.firmware, fast.device.firmware, method)
+
+    both("set_telemetry_rate", 100)
+    both("calibrate", ticks=30)
+    both("set_setpoint", "JPOS", (0.8, -0.4, 0.5), ticks=120)
+    both("set_gain", GainKey("VEL", "ROLL", "N"), Gain(0.6, 0.04, 0.0), ticks=5)
+    both("sim_base", "PITCH", 0.1, 2.0)
+    both("set_setpoint", "ATT", (0.1, 0.05, -0.1), ticks=150)
+    for i, c in enumerate((ref, fast)):  # a listener: typed samples and status, pulled state
+        c.add_listener(lambda event, sample, i=i: events[i].append((event, sample)))
+    both("set_setpoint", "RATE", (0.3, 0.0, 0.1), ticks=90)
+    both("set_telemetry_rate", 33)
+    both("set_setpoint", "JVEL", (0.5, -0.3, 0.2), ticks=70)
+    both("set_setpoint", "DUTY", (100, -50, 30), ticks=60)
+    both("stop", ticks=20)
+    assert events[0] == events[1] and repr(events[0]) == repr(events[1])
+    assert any(e == "status" for e, _ in events[1]) and any(e == "telemetry" for e, _ in events[1])
