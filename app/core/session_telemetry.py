@@ -87,12 +87,14 @@ class Telemetry:
         if tick.size < 3:
             return []
         d = np.diff(tick).astype(np.int64)
-        # candidates first (a step twice a neighbour), then the median test on those few
-        before = np.concatenate([d[1:2], d[:-1]])
-        after = np.concatenate([d[1:], d[-2:-1]])
+        # candidates first, then the median test on those few: the median of the positive
+        # steps around is at least their minimum, so a gap is a step of twice that minimum
+        pos = np.concatenate([np.full(5, np.inf), np.where(d > 0, d, np.inf), np.full(5, np.inf)])
+        win = np.lib.stride_tricks.sliding_window_view(pos, 5).min(axis=1)
+        near = np.minimum(win[: d.size], win[6 : d.size + 6])  # the 5 steps before, the 5 after
         t = self.columns["t_s"]
         out = []
-        for i in np.nonzero(d >= 2 * np.maximum(np.minimum(before, after), 1))[0].tolist():
+        for i in np.nonzero(d >= 2 * near)[0].tolist():
             around = np.concatenate([d[max(0, i - 5) : i], d[i + 1 : i + 6]])
             step = float(np.median(around[around > 0])) if (around > 0).any() else 0.0
             if step > 0 and d[i] >= 2 * step:

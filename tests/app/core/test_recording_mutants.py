@@ -244,6 +244,20 @@ def test_the_timer_flushes_a_quiet_link(tmp_path, clock):
         r.close()
 
 
+def test_the_timer_writes_nothing_before_it_is_due(tmp_path, clock):
+    import threading
+    import time
+
+    r = rec.SessionRecorder(tmp_path / "a.kdlog", flush_interval_s=1 / 64)
+    try:
+        assert "kardan-recorder" in [t.name for t in threading.enumerate()]  # named for thread dumps
+        r.write_frame("rx", b"pending", 1.0)
+        time.sleep(0.3)  # ~40 wake-ups of the timer; the frozen clock says nothing is due
+        assert len(chunks(r.path)) == 1
+    finally:
+        r.close()
+
+
 def test_the_timer_keeps_running_after_a_failed_flush(tmp_path, clock, caplog):
     r = rec.SessionRecorder(tmp_path / "a.kdlog", flush_interval_s=0.02)
     calls = []
@@ -311,10 +325,11 @@ def test_listener_records_raw_frames_gains_and_the_low_rate_events_only(tmp_path
     ]
 
 
-def test_a_listener_failure_is_kept_in_error_and_never_raised(tmp_path, clock):
+def test_a_listener_failure_is_kept_in_error_and_never_raised(tmp_path, clock, caplog):
     r = rec.SessionRecorder(tmp_path / "a.kdlog")
     r.listener("raw", ("rx", b"only two"))
     assert r.error == "ValueError: not enough values to unpack (expected 3, got 2)"
+    assert "recording raw failed" in caplog.text
     r.listener("gain", None)
     assert r.error.startswith("TypeError: ")
     r.listener("raw", ("rx", b"fine", 1.0))  # and it goes on recording

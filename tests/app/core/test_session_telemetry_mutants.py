@@ -70,6 +70,7 @@ def _uart_session(tmp_path, *, truth=True):
           (50.030, RX, frame("T,1003," + ",".join(map(str, T_FIELDS[1003])))),
           (50.031, RX, frame("R,1003," + ",".join(map(str, R_FIELDS[1003])))),
           (50.040, RX, frame("ACK,GAIN")),
+          (50.045, RX, b"?"),  # a one-byte frame is still a received frame
           (50.050, EVENT, b'{"type":"end"}')]
     return open_session(write(tmp_path / "u.kdlog", chunk(c1), chunk(c2)))
 
@@ -115,11 +116,11 @@ def test_events_are_the_json_records_commands_and_replies_in_file_order(tmp_path
     tel = st.decode_telemetry(_uart_session(tmp_path))
     got = [(e["type"], e.get("frame", e.get("key"))) for e in tel.events]
     assert got == [("session", None), ("tx", "$PING*10"), ("rx", frame("PONG,1,kardan-fw").decode().strip()),
-                   ("gain", "VEL.PITCH.P"), ("rx", frame("ACK,GAIN").decode().strip()), ("end", None)]
+                   ("gain", "VEL.PITCH.P"), ("rx", frame("ACK,GAIN").decode().strip()), ("rx", "?"), ("end", None)]
     t_mono = [e["t_mono_s"] for e in tel.events]
-    np.testing.assert_allclose(t_mono, [0.0, 0.005, 0.006, 0.027, 0.040, 0.050], atol=1e-9)
+    np.testing.assert_allclose(t_mono, [0.0, 0.005, 0.006, 0.027, 0.040, 0.045, 0.050], atol=1e-9)
     # device time: before the first sample is the first sample's 0; between samples interpolated
-    np.testing.assert_allclose([e["t_s"] for e in tel.events], [0.0, 0.0, 0.0, 0.024, 0.03, 0.03], atol=1e-9)
+    np.testing.assert_allclose([e["t_s"] for e in tel.events], [0.0, 0.0, 0.0, 0.024, 0.03, 0.03, 0.03], atol=1e-9)
     assert tel.events[0]["link"] == "crafted"
 
 
@@ -191,6 +192,10 @@ def test_gap_rule_at_its_edges():
     rep = [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 8, 8, 9, 9, 10, 10, 11, 11]
     assert _gaps(rep) == [(0.04, 0.04, 3)]
     assert _gaps([5] * 10) == []  # no step at all
+    assert _gaps([0, 1, 3]) == [(0.01, 0.02, 1)]  # three samples are enough
+    # three lost stretches in a row: each step is twice the median of the ten around it
+    ticks = [*range(11), 15, 20, 25, *range(26, 36)]
+    assert _gaps(ticks) == [(0.1, 0.05, 4), (0.15, 0.05, 4), (0.2, 0.05, 4)]
 
 
 def test_gap_json_keys():
