@@ -162,6 +162,13 @@ def test_no_metadata_record_is_a_warning(tmp_path):
     empty = kdlog.open_session(write(tmp_path / "b.kdlog"))
     assert len(empty) == 0 and empty.warnings == ["no metadata record"] and empty.duration_s == 0.0
     assert not empty.end_clean and list(empty.frames()) == [] and empty.events() == []
+    # the same arrays as for a file with records: no special case for a reader
+    full = kdlog.open_session(write(tmp_path / "c.kdlog", chunk([HEAD, (2.0, RX, b"x")])))
+    for name in ("t_s", "kind", "length", "offset"):
+        a, b = getattr(empty, name), getattr(full, name)
+        assert (a.shape, a.dtype) == ((0,), b.dtype) and b.shape == (2,), name
+    assert [full.t_s.dtype, full.kind.dtype, full.length.dtype, full.offset.dtype] == [
+        np.float64, np.uint8, np.int64, np.int64]
 
 
 @pytest.mark.parametrize(("last", "clean"), [
@@ -247,9 +254,11 @@ def test_a_crc_valid_chunk_whose_table_disagrees_with_its_body_is_skipped(tmp_pa
     assert s.warnings == [f"1 corrupt chunk(s) skipped ({len(forged)} bytes)"]
 
 
-def test_a_damaged_chunk_with_no_chunk_after_it_is_the_torn_tail(tmp_path):
+@pytest.mark.parametrize("how", ["crc", "count"])
+def test_a_damaged_chunk_with_no_chunk_after_it_is_the_torn_tail(tmp_path, how):
     c1, c2, _ = _three_chunks()
-    bad = chunk(c2, crc=5)
+    # a wrong CRC, or a CRC-valid header claiming more records than the body (and file) hold
+    bad = chunk(c2, crc=5) if how == "crc" else chunk(c2, n=1000)
     s = kdlog.open_session(write(tmp_path / "l.kdlog", chunk(c1), bad))
     assert _recs(s) == c1 and (s.torn_tail_bytes, s.bad_chunks) == (len(bad), 0)
     assert s.warnings == [f"torn tail: {len(bad)} bytes after the last complete chunk were ignored"]
