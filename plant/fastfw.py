@@ -104,43 +104,29 @@ class FastFirmware(Firmware):
             cb()
 
     def push(self) -> None:
-        """Objects -> arrays."""
-        F, I = self.F, self.I
+        """Objects -> arrays (one list per array, in the layout's order: cheaper than slices)."""
         e0, e1, e2 = self.enc
         imu = self.imu
-        F[k.F_TH:k.F_TH + 3] = (e0.theta, e1.theta, e2.theta)
-        F[k.F_OM:k.F_OM + 3] = (e0.omega, e1.omega, e2.omega)
-        F[k.F_ALPHA:k.F_ALPHA + 3] = imu.alpha_rad
-        F[k.F_THR:k.F_THR + 3] = self.theta_ref_rad
-        F[k.F_RATE:k.F_RATE + 3] = imu.rate_rad_s
-        F[k.F_OMR:k.F_OMR + 3] = self.omega_ref_rad_s
-        F[k.F_PHI:k.F_PHI + 3] = self._phi_f
-        F[k.F_OSP:k.F_OSP + 3] = self._omega_sp
-        F[k.F_ALPHA_D:k.F_ALPHA_D + 3] = self._alpha_d
-        F[k.F_R_D:k.F_R_D + 9] = self._r_d
-        F[k.F_LIM:k.F_LIM + 6] = [x for lim in self.limits_rad for x in lim]
-        F[k.F_BIAS:k.F_BIAS + 3] = imu.bias_rad_s
-        F[k.F_EULER:k.F_EULER + 3] = imu._euler_rate
-        F[k.F_LSB:k.F_GYRO_EMA + 1] = (imu.lsb, imu.ts_s, imu.k_tilt, imu.k_yaw, imu.g, self.gyro_ema)
-        F[k.F_ENC:k.F_PID] = [x for ch in self.enc for x in (ch.step_rad, ch.offset_rad, ch.fs_hz, ch.w_theta,
-                                                              ch.w_omega)]
-        F[k.F_PID:k.N_F] = [x for pid in (*self._pos, *self._vel) for x in (*pid.coef_p, *pid.coef_n, pid.I, pid.a)]
-        I[k.I_TICK] = self.tick_count
-        I[k.I_MODE] = _MODE_INDEX[self.mode]
-        I[k.I_DUTY_SP:k.I_DUTY_SP + 3] = self._duty_sp
-        I[k.I_RATE_ACTIVE] = self._rate_active
-        I[k.I_SP_TICK] = self._sp_tick
-        I[k.I_MOTOR:k.I_MOTOR + 3] = self.motor_permille
-        for i, ch in enumerate(self.enc):
-            started = ch._n_prev is not None
-            I[k.I_ENC_ON + i] = started
-            I[k.I_NPREV + i] = ch._n_prev if started else 0
-            I[k.I_UNW + i] = ch._unw
-            I[k.I_COUNTS + i] = ch.counts
-        I[k.I_IMU_ON] = imu._started
-        I[k.I_CAL_LEFT] = imu._cal_left
-        I[k.I_CAL_N] = imu._cal_n
-        I[k.I_CAL_SUM:k.I_CAL_SUM + 3] = imu._cal_sum
+        f = [e0.theta, e1.theta, e2.theta, *imu.alpha_rad, *self.theta_ref_rad,
+             e0.omega, e1.omega, e2.omega, *imu.rate_rad_s, *self.omega_ref_rad_s,
+             *self._phi_f, *self._omega_sp, *self._alpha_d, *self._r_d]
+        for lo, hi in self.limits_rad:
+            f += (lo, hi)
+        f += imu.bias_rad_s
+        f += imu._euler_rate
+        f += (imu.lsb, imu.ts_s, imu.k_tilt, imu.k_yaw, imu.g, self.gyro_ema)
+        for ch in self.enc:
+            f += (ch.step_rad, ch.offset_rad, ch.fs_hz, ch.w_theta, ch.w_omega)
+        for pid in (*self._pos, *self._vel):
+            f += pid.coef_p
+            f += pid.coef_n
+            f += (pid.I, pid.a)
+        self.F[:] = f
+        started = [ch._n_prev is not None for ch in self.enc]
+        self.I[:] = [self.tick_count, _MODE_INDEX[self.mode], *self._duty_sp, self._rate_active, self._sp_tick,
+                     *self.motor_permille, *started, *[ch._n_prev or 0 for ch in self.enc],
+                     e0._unw, e1._unw, e2._unw, e0.counts, e1.counts, e2.counts,
+                     imu._started, imu._cal_left, imu._cal_n, *imu._cal_sum]
 
     def pull(self) -> None:
         """Arrays -> objects (what the kernel changes; the rest only commands change)."""

@@ -260,33 +260,45 @@ class DirectGimbal(SimulatedGimbal):
 
     def _advance_compiled(self, n: int) -> int:
         """``advance_ticks`` with the compiled float firmware (``plant.fastfw``), bit for bit
-        the loop above: the firmware's state stays in its arrays while the ticks run, and is
+        the loop above.  While the ticks run the firmware's state is in its arrays; it is
         copied to its objects (``pull``) before anything else may look at it or change it (a
-        command, a ``$CAL`` callback, a listener) and back (``push``) after."""
+        command, a ``$CAL`` callback, a listener) and when the call returns, and back
+        (``push``) before the next compiled tick.  The status sample with ``emit_samples`` off
+        goes to the sink without a copy (its fields are not the tick's; ``DirectClient``'s sink
+        then has no listener to look further)."""
         fw, uart, sim, sink = self.firmware, self.uart, self.sim, self.sink
         steps = self.steps_per_tick
         emit, log = self.emit_samples, self.collectors > 0
         F, I = fw.F, fw.I
+        pull, push = fw.pull, fw.push
         stops, inbox, outbox = self._stops, self._inbox, uart.outbox
         telemetry_log, truth_log = self.telemetry_log, self.truth_log
         noise_row, simulate = sim.noise_row, fm.simulate
-        fw.push()
+        ahead = False  # the arrays hold ticks the objects do not (pull before a look)
+        stale = True   # the objects may hold changes the arrays do not (push before a tick)
         try:
             for _ in range(n):
                 simulate(sim._P, sim._S, steps, sim.dt_s, sim.friction)
                 if stops or inbox:
-                    fw.pull()
+                    if ahead:
+                        pull()
+                        ahead = False
                     while stops:
                         reply = uart.handle(stops.popleft())
                         if reply is not None:
                             self.replies.append(reply)
                     if inbox:
                         self._answer_commands()
-                    fw.push()
+                    stale = True
+                if stale:
+                    push()
+                    stale = False
+                ahead = True
                 if sense_tick(sim._P, sim._S, sim._SP, sim.dt_s, noise_row(), F, I, sim._pwm_max):
-                    fw.pull()
+                    pull()
+                    ahead = False
                     fw.run_cal_callbacks()
-                    fw.push()
+                    stale = True
                 self.ticks += 1
                 if outbox:
                     self.replies.extend(outbox)
@@ -301,17 +313,23 @@ class DirectGimbal(SimulatedGimbal):
                             theta, omega = sim.joint_state_lists()
                             truth_log.append((tick, *theta, *camera, *base, *omega))
                     if emit:
-                        fw.pull()
+                        if ahead:
+                            pull()
+                            ahead = False
                         self._telemetry(tick)
-                        fw.push()
+                        stale = True
                 if tick % TICK_HZ == 0:
-                    fw.pull()
+                    if emit:
+                        if ahead:
+                            pull()
+                            ahead = False
+                        stale = True
                     sink("status", StatusSample(tick, fw.mode, fw.motors_on,
                                                 round(fw.vbat_mv / 1000.0 / VOLTAGE_LSB_V) * VOLTAGE_LSB_V,
                                                 fw.rx_bad & 0xFFFFFFFF, fw.tx_drop & 0xFFFFFFFF))
-                    fw.push()
         finally:
-            fw.pull()
+            if ahead:
+                pull()
         return fw.tick_count
 
     def _telemetry(self, tick: int) -> None:
