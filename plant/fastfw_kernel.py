@@ -27,6 +27,7 @@ F_THR = 6       # 6-8 joint angle references
 F_OM = 9        # 9-11 filtered joint rates
 F_RATE = 12     # 12-14 bias-corrected gyro rates (yaw, roll, pitch)
 F_OMR = 15      # 15-17 joint rate references
+F_ROW = 18      # the floats of a telemetry row: F[:F_ROW]
 F_PHI = 18      # 18-20 EMA of the gyro for the ATT/RATE velocity error
 F_OSP = 21      # 21-23 JVEL / RATE setpoint
 F_ALPHA_D = 24  # 24-26 ATT setpoint

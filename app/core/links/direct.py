@@ -41,7 +41,7 @@ import numpy as np
 from plant import fastmodel as fm
 from plant.device import SimulatedGimbal
 from plant.fastfw import FastFirmware, make_firmware, sense_tick
-from plant.fastfw_kernel import I_MOTOR, I_TICK
+from plant.fastfw_kernel import F_ROW, I_MOTOR, I_TICK
 from protocol.client import GimbalClient
 from protocol.errors import CommandRejected, LinkLost, ReplyTimeout, Unsupported
 from protocol.types import (
@@ -270,6 +270,7 @@ class DirectGimbal(SimulatedGimbal):
         steps = self.steps_per_tick
         emit, log = self.emit_samples, self.collectors > 0
         F, I = fw.F, fw.I
+        row, motor = F[:F_ROW], I[I_MOTOR:I_MOTOR + 3]  # views: a telemetry row's floats, the duties
         pull, push = fw.pull, fw.push
         stops, inbox, outbox = self._stops, self._inbox, uart.outbox
         telemetry_log, truth_log = self.telemetry_log, self.truth_log
@@ -307,7 +308,7 @@ class DirectGimbal(SimulatedGimbal):
                 hz = fw.trate_hz
                 if hz and not tick % (TICK_HZ // hz):
                     if log:
-                        telemetry_log.append((tick, *F[:18].tolist(), *I[I_MOTOR:I_MOTOR + 3].tolist()))
+                        telemetry_log.append((tick, *row.tolist(), *motor.tolist()))
                         if self.truth_enabled:
                             camera, base = sim.true_attitudes_rad()
                             theta, omega = sim.joint_state_lists()
