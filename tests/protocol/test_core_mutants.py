@@ -455,3 +455,19 @@ def test_gain_key_parse_plain_and_bad_and_the_smallest_nonzero_term():
     assert str(exc.value) == "K=5e-07 below the smallest non-zero value 0.000001"
     with pytest.raises(ValueError, match="^Td=5e-07 below"):
         Gain(1.0, 1.0, 0.0000005).check()
+
+
+def test_pipe_read_of_a_second_waits_for_data_that_comes_within_it():
+    from protocol.links import pipe_pair
+
+    a, b = pipe_pair()
+    th, out = _blocked_read(b, 1.0)  # the suite's smallest wall-clock bound; the write follows at once
+    a.write(b"soon")
+    th.join(10.0)
+    assert out == [b"soon"]
+
+
+def test_a_bad_gain_key_names_its_parts():
+    with pytest.raises(ValueError) as exc:
+        GainKey("POS", "PITCH", "X")
+    assert str(exc.value) == "bad gain key POS/PITCH/X"
