@@ -326,9 +326,16 @@ def write_summary(out: Path, runs: list[dict]) -> None:
 
 
 def retest(names: list[str], work: Path, out: Path, jobs: int, files: list[str]) -> list[dict]:
-    """Refresh ``tests/`` in the scratch copy ``work`` and re-run the survivors mutmut resets."""
+    """Refresh ``tests/`` in the scratch copy ``work`` and re-run the survivors mutmut resets.
+
+    The rest of the tree the new tests may lean on (fakes, harnesses, modules that are not
+    mutated: e.g. a testability hook added since) is refreshed too; the mutated modules and
+    ``pyproject.toml`` are kept as the run made them, so a retest is meaningful only while
+    those are unchanged.
+    """
+    mutated = {m for n in names for m in modules_of(TARGETS[n][0], files)}
     for f in files:
-        if f.startswith("tests/"):
+        if f not in mutated and f != "pyproject.toml" and (ROOT / f).is_file():
             for dst in (work / f, work / "mutants" / f):
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 if not dst.exists() or dst.read_bytes() != (ROOT / f).read_bytes():

@@ -465,8 +465,8 @@ class UartClient(GimbalClient):
             self._drain(timeout_s)
             # The device's own tick also moves time on when telemetry is off (TRATE,0).
             with self._state:
-                self._set_tick(device_tick)
-            return self._last_tick if self._last_tick is not None else 0
+                self._set_tick(device_tick)  # sets _last_tick: it is never None after this
+                return self._last_tick
         deadline = time.monotonic() + timeout_s
         with self._state:
             while self._last_tick is None:  # the first tick tells where "now" is

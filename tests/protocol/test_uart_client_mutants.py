@@ -259,3 +259,28 @@ def test_protocol_uart_gives_the_client_on_first_use():
     assert protocol.uart.UartClient is UartClient
     with pytest.raises(AttributeError, match="^module 'protocol.uart' has no attribute 'uartclient'$"):
         protocol.uart.uartclient  # noqa: B018
+
+
+def test_an_unsupported_nak_names_the_command():
+    from protocol.errors import Unsupported
+
+    device = ReplyingDevice({"SIM": m.encode_nak("SIM", "UNSUPPORTED")})
+    client = UartClient(device.host, timeout_s=1.0)
+    try:
+        with pytest.raises(Unsupported) as exc:
+            client.sim_base("ROLL", 0.1, 1.0)
+        assert (exc.value.command, exc.value.code) == ("SIM", "UNSUPPORTED")
+        assert str(exc.value) == "SIM rejected: UNSUPPORTED"
+    finally:
+        client.close()
+
+
+def test_a_timeout_without_retries_says_only_how_long():
+    host, _dev = pipe_pair()  # a device that never answers
+    client = UartClient(host, timeout_s=0.6, retries=0)
+    try:
+        with pytest.raises(ReplyTimeout) as exc:
+            client.ping()
+        assert str(exc.value) == "no reply to $PING from host within 600 ms"
+    finally:
+        client.close()

@@ -183,3 +183,92 @@ def test_a_reference_joins_the_telemetry_before_it_across_a_half_counter_step():
 def test_receive_times_are_float_seconds_whatever_they_were_given_as():
     out = decode_frames(index_of([t_frame(1), t_frame(2)], t_s=[3, 4]))
     assert out.t_rx_s.dtype == np.float64 and out.t_rx_s.tolist() == [3.0, 4.0]
+
+
+# -- second round: what the fresh sample of 600 (seed 18) left -----------------------------------------
+def test_reply_numbers_as_docs_protocol_uart_lists_them():
+    from protocol.uart.codec import format_reply_number
+
+    # at least 6 decimals and 6 significant digits, no exponent, never over 24 characters
+    assert [format_reply_number(v) for v in (0.05, -1.6, 1000.0, 0.000001, 0.0)] == [
+        "0.0500000", "-1.600000", "1000.000000", "0.00000100000", "0.000000"]
+    assert format_reply_number(1e-20) == "0.0000000000000000000100"  # cut to 24 characters
+    assert format_reply_number(-1e-20) == "-0.000000000000000000010"
+
+
+def test_a_nak_echoes_a_command_of_24_characters_and_replaces_a_longer_one():
+    assert m.encode_nak("A" * 24, "FIELDS") == encode_frame("NAK", ("A" * 24, "FIELDS"))
+    assert m.encode_nak("A" * 25, "FIELDS") == encode_frame("NAK", ("?", "FIELDS"))
+    assert m.encode_nak("", "UNKNOWN") == encode_frame("NAK", ("?", "UNKNOWN"))
+
+
+@pytest.mark.parametrize("type_,fields,code,detail", [
+    ("MODE", ("FLY",), "FIELDS", "unknown name 'FLY'"),
+    ("GAIN", ("POS", "YAW", "P", "1001", "0", "0"), "RANGE", "K=1001.0 outside 0.0..1000.0"),
+    ("SIM", ("BASE", "ROLL", "1.5", "1"), "RANGE", "amplitude 0..1 rad, frequency 0 < hz <= 10"),
+])
+def test_more_rejection_reasons(type_, fields, code, detail):
+    with pytest.raises(CommandRejected) as exc:
+        m.decode_command(frame_of(type_, *fields))
+    assert (exc.value.command, exc.value.code, exc.value.detail) == (type_, code, detail)
+
+
+def test_every_bad_status_frame_counts():
+    good = m.encode(StatusSample(100, "ATT", True, 16.8, 0, 0))
+    bad = encode_frame("S", ("100", "FLY", "1", "0", "0", "0"))
+    rows, n_bad = decode_status_frames(index_of([bad, good, bad, bad]))
+    assert n_bad == 3 and len(rows) == 1
+
+
+def test_replies_are_listed_as_other_frames():
+    ack = m.encode_ack("MODE")
+    out = decode_frames(index_of([t_frame(1), ack, r_frame(1), m.encode_pong("fw")]))
+    assert out.other.tolist() == [1, 3]
+
+
+@pytest.mark.parametrize("frames,joined", [
+    # $R of tick 1 arriving after $T 2: unwrapped next to 2 it is 1 (a step back), row 0
+    ([t_frame(1), t_frame(2), r_frame(1)], [True, False]),
+    # $R 0 after $T 2**31 (unwrapped -2**31): exactly half the counter away is a step back,
+    # -2**32, which no $T has
+    ([t_frame(0), t_frame(2**31), r_frame(0)], [False, False]),
+    # $R 0 after $T 2**32-2 (three forward steps of 2**31-1) is tick 2**32, not 0
+    ([t_frame(0), t_frame(2**31 - 1), t_frame(2**32 - 2), r_frame(0)], [False, False, False]),
+])
+def test_references_join_by_the_tick_unwrapped_next_to_the_t_before_them(frames, joined):
+    out = decode_frames(index_of(frames))
+    assert (~np.isnan(out.values[:, 15])).tolist() == joined
+    if joined[0]:
+        assert out.values[0, 15:].tolist() == pytest.approx([1e-4, 2e-4, 3e-4, 4e-4, 5e-4, 6e-4])
+
+
+def test_clean_buffers_take_the_batch_decoders_fast_path(monkeypatch):
+    """decode.py: a buffer of well-formed frames is parsed at once by numpy's C reader; only a
+    buffer with odd frames is parsed line by line (the cost of a session's decode)."""
+    import protocol.uart.decode as d
+
+    def no_line_parse(text):
+        raise AssertionError(f"line-by-line parse of {text!r}")
+
+    monkeypatch.setattr(d, "_strict_int", no_line_parse)
+    truth = encode_frame("TRUTH", ("1", *(str(k) for k in range(1, 13))))
+    for frames in ([t_frame(1)], [t_frame(1), r_frame(1), truth], [t_frame(k, "-7") for k in range(5)]):
+        out = decode_frames(index_of(frames))
+        assert out.bad_frames == 0 and out.tick.size == sum(f.startswith(b"$T,") for f in frames)
+
+
+def test_known_valid_frames_take_the_frame_decoders_fast_path(monkeypatch):
+    """framing.py: a valid frame of a TYPE seen before is decoded inline; only drops and new
+    TYPEs go through the checking slow path."""
+    dec = FrameDecoder()
+    bodies = ["PING", "T," + ",".join(str(1000 * k) for k in range(16)), "PONG,1,kardan-" + "x" * 90,
+              "GAIN,POS,PITCH,P," + ",".join(["123.456789"] * 3)]
+    frames = [encode_frame_unchecked(b) for b in bodies]
+    assert len(dec.feed(b"".join(frames))) == 4  # each TYPE is now known
+
+    def no_slow_path(self, line, out):
+        raise AssertionError(f"slow path for {line!r}")
+
+    monkeypatch.setattr(FrameDecoder, "_line", no_slow_path)
+    lf_only = [f[:-2] + b"\n" for f in frames]  # '\r' is optional
+    assert [f.raw for f in dec.feed(b"".join(frames + lf_only))] == frames + lf_only

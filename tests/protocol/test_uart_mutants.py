@@ -306,6 +306,9 @@ def test_unwrapped_samples_keep_every_field():
         assert wait_until(lambda: "status" in got)
         t = got["telemetry"][1]
         assert t.tick == 2**32 and t.motor_permille == (113.0, 114.0, 115.0)
+        assert (t.theta_rad, t.omega_rad_s, t.gyro_rad_s, t.attitude_rad) == (
+            pytest.approx((0.0101, 0.0102, 0.0103)), pytest.approx((0.0104, 0.0105, 0.0106)),
+            pytest.approx((0.0107, 0.0108, 0.0109)), pytest.approx((0.0110, 0.0111, 0.0112)))
         assert got["reference"] == [ReferenceSample(2**32, (0.1, 0.2, 0.3), (0.4, 0.5, 0.6))]
         assert got["status"] == [StatusSample(2**32, "ATT", True, 16.8, 3, 4)]
     finally:
