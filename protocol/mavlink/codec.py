@@ -141,11 +141,22 @@ class MavParser:
             frame = bytearray(buf[start:start + size])
             signing = self._mav.signing
             rejected = signing.reject_count
+            stream = None
+            if signing.secret_key is not None and size > 12 + length:
+                # pymavlink stores a stream's timestamp before it checks the signature, so one
+                # forged frame with a future timestamp would lock the real sender out as a replay
+                stream = (frame[-13], frame[5], frame[6])  # (link id, sysid, compid)
+                stamp = signing.stream_timestamps.get(stream)
             try:
                 msg = self._mav.decode(frame)
             except Exception:  # MAVError, struct.error, bad field values: all junk to us
                 msg = None
                 if signing.reject_count != rejected:  # a whole frame, only its signature is wrong
+                    if stream is not None:
+                        if stamp is None:
+                            signing.stream_timestamps.pop(stream, None)
+                        else:
+                            signing.stream_timestamps[stream] = stamp
                     self.bad_signatures += 1
                     pos = start + size
                     continue

@@ -16,6 +16,7 @@ import math
 import pytest
 
 from protocol.errors import CommandRejected, LinkLost, ReplyTimeout, Unsupported
+from protocol.mavlink.client import MavlinkClient
 from protocol.types import DeviceInfo
 from tests.support.mav_harness import GCS, GIMBAL, MavHarness, connected
 
@@ -73,7 +74,7 @@ def test_discover_decodes_version_fields_and_names(h):
     def respond(msg):
         if msg.get_type() == "COMMAND_LONG" and msg.command == 512 and msg.param1 == 283:
             info = enc.gimbal_device_information_encode(
-                0, b"Acme\x00junk", b"  G3  ", b"", (9 << 24) | (3 << 16) | (2 << 8) | 1, 0, 0, 0, 0,
+                0, b"Ac\xffme\x00junk", b"  G3  ", b"", (9 << 24) | (3 << 16) | (2 << 8) | 1, 0, 0, 0, 0,
                 -0.5, 0.5, -1.5, 0.7, -3.0, 3.0, 1)
             return [_ack(h, 512, 0), info]
         if msg.get_type() == "COMMAND_LONG" and msg.command == 512 and msg.param1 == 280:
@@ -82,7 +83,7 @@ def test_discover_decodes_version_fields_and_names(h):
 
     h.responder = respond
     info = h.client.discover()
-    assert info.firmware_id == "Acme G3 1.2.3"
+    assert info.firmware_id == "Ac\ufffdme G3 1.2.3"  # a bad byte in a name is replaced, not fatal
     assert h.client._manager_information is None
     assert h.client._device_id() == 0
     assert h.client.get_limits("yaw") == pytest.approx((-3.0, 3.0))
@@ -611,3 +612,68 @@ def test_device_ids_of_the_client():
         assert all((m.get_srcSystem(), m.get_srcComponent()) == (200, 191) for m in h.sent())
     finally:
         h.close()
+
+
+def test_control_commands_are_named_in_their_errors(hc):
+    def respond(msg):
+        if msg.get_type() == "COMMAND_LONG" and msg.command == 1001:
+            return [_ack(hc, 1001, 2)]
+        return None
+
+    hc.responder = respond
+    with pytest.raises(CommandRejected, match=r"^CONFIGURE rejected: DENIED"):
+        hc.client.take_control()
+    with pytest.raises(CommandRejected, match=r"^CONFIGURE rejected: DENIED"):
+        hc.client.release_control()
+
+
+def test_setpoint_refusal_other_than_range_is_denied(hc):
+    enc = hc.encoder()
+
+    def respond(msg):
+        if msg.get_type() == "GIMBAL_MANAGER_SET_ATTITUDE":
+            return [enc.statustext_encode(4, b"KDN REJECT 245/190 stream no control: 7/8 has")]
+        return None
+
+    hc.responder = respond
+    with pytest.raises(CommandRejected) as exc:
+        hc.client.set_setpoint("RATE", (0.0, 0.0, 0.1))
+    assert exc.value.code == "DENIED"
+    assert "stream no control: 7/8 has" in str(exc.value)
+
+
+def test_wait_ticks_first_waits_for_telemetry(h):
+    assert h.client.last_tick is None
+    end = h.client.wait_ticks(5)
+    assert end >= 5 and h.client.last_tick == end
+
+
+def test_real_client_reads_on_a_daemon_thread_of_its_own():
+    import threading
+
+    class Quiet:
+        datagrams = False
+
+        def __init__(self):
+            self.closed = threading.Event()
+            self.writes = []
+
+        def write(self, data):
+            self.writes.append(data)
+
+        def read(self, timeout_s):
+            self.closed.wait(min(timeout_s, 0.01))
+            return b""
+
+        def close(self):
+            self.closed.set()
+
+    t = Quiet()
+    c = MavlinkClient(t)
+    try:
+        assert c._reader.name == "mavlink-client-rx" and c._reader.daemon
+        assert c._reader.is_alive()
+    finally:
+        c.close()
+    assert not c._reader.is_alive()
+    assert t.closed.is_set()

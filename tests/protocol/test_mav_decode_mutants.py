@@ -201,3 +201,38 @@ def test_signing_timestamp_units(monkeypatch):
     assert signing.signing_timestamp() == 250_000  # 10 us units since 2015-01-01
     monkeypatch.setattr(signing.time, "time", lambda: 100.0)
     assert signing.signing_timestamp() == 0
+
+
+def test_parser_goes_on_after_a_badly_signed_frame():
+    from protocol.mavlink import params
+
+    key_mav = codec.new_mavlink(1, 154)
+    signing.setup_signing(key_mav, KEY)
+    wrong = codec.new_mavlink(1, 154)
+    signing.setup_signing(wrong, bytes(32))
+    good = _frame(key_mav.heartbeat_encode(26, 8, 0, 0, 4), key_mav)
+    bad = _frame(wrong.heartbeat_encode(26, 8, 0, 0, 4), wrong)
+    decoder = codec.new_mavlink(0, 0)
+    signing.setup_signing(decoder, KEY)
+    p = codec.MavParser(decoder)
+    assert [m.get_type() for m in p.feed(bad + good)] == ["HEARTBEAT"]  # in the same call
+    assert p.bad_signatures == 1 and p.bad_frames == 0
+    assert params.PARAM_COUNT == 36
+
+
+def test_parse_param_name_errors_name_the_parameter():
+    from protocol.mavlink import params
+
+    for bad in ("VEL_PIT_P_XX", "VEL_FOO_P_K", "VEL_PIT_Q_K", "VEL_PIT_P", "ABC_PIT_P_K"):
+        with pytest.raises(KeyError) as exc:
+            params.parse_param_name(bad)
+        assert exc.value.args == (bad,)
+    key, term = params.parse_param_name(" vel_rol_n_ti ")
+    assert (key.loop, key.axis, key.direction, term) == ("VEL", "ROLL", "N", "Ti")
+
+
+def test_decode_nothing():
+    out = decode_frames([])
+    assert out.tick.dtype == np.int64 and out.tick.shape == (0,)
+    assert out.values.shape == (0, 21) and out.truth.shape == (0, 12)
+    assert out.bad_frames == 0 and out.status == [] and out.messages == []

@@ -461,3 +461,84 @@ def test_datagrams_are_parsed_per_source_address(hc):
     assert len(hc.client._parsers) == 2
     assert hc.client.bad_signatures == 0
     assert hc.events_of("bad_frame") == []
+
+
+def test_datagram_parsers_share_the_signing_state():
+    """With a key, an unsigned datagram from a new address is dropped and counted too."""
+    h = MavHarness(key=KEY)
+    try:
+        h.client.discover()
+        unsigned = bytes(_array(h, "KDN_TLM", 1, [1.0] * 21, 10**6).pack(h.encoder()))
+
+        class Datagrams:
+            datagrams = True
+            chunks = [(unsigned, ("127.0.0.1", 9))]
+
+            def read_datagrams(self, timeout_s):
+                return [self.chunks.pop(0)] if self.chunks else []
+
+            def write(self, data):
+                pass
+
+            def close(self):
+                pass
+
+        h.client._transport = Datagrams()
+        h.client._datagrams = True
+        h.client._read_step(0.0)
+        assert h.client.last_tick < 10**6
+        assert h.client.bad_signatures == 1
+        assert h.events_of("bad_frame")[-1] == "1 bad MAVLink frame(s)"
+    finally:
+        h.client._transport = h.pipe
+        h.close()
+
+
+def test_first_reader_pass_sends_a_heartbeat_at_once(h):
+    assert h.now() == 0.0
+    h.client._read_step(0.0)
+    assert len(h.sent_of("HEARTBEAT")) == 1
+    h.client._read_step(0.0)
+    assert len(h.sent_of("HEARTBEAT")) == 1
+
+
+def test_array_name_given_as_bytes(hc):
+    from types import SimpleNamespace
+
+    msg = SimpleNamespace(name=b"KDN_TLM\x00\x00", array_id=1, time_usec=(hc.client.last_tick + 3) * 10000,
+                          data=[0.5] * 21 + [0.0] * 37)
+    hc.client._on_array(msg)
+    assert hc.events_of("telemetry")[-1].theta_rad == (0.5, 0.5, 0.5)
+
+
+def _forged(src, link_id, key=bytes(32)):
+    """A frame signed with the wrong key, stamped near the end of MAVLink's 48-bit time."""
+    from protocol.mavlink.signing import setup_signing
+
+    mav = codec.new_mavlink(*src)
+    setup_signing(mav, key, link_id=link_id)
+    mav.signing.timestamp = (1 << 48) - 1000
+    return mav
+
+
+def test_a_forged_frame_does_not_lock_the_gimbal_out():
+    """pymavlink records a stream's timestamp before checking its signature; a frame with the
+    gimbal's ids, a wrong signature and a far-future timestamp must not make the gimbal's real
+    frames look like replays (MAVLink 2 signing: only a valid signature moves a stream on)."""
+    h = MavHarness(key=KEY)
+    try:
+        h.client.discover()
+        h.client.take_control()
+        forger = _forged(GIMBAL, 0)  # the gimbal signs on link 0
+        h.inject_bytes(bytes(forger.heartbeat_encode(26, 8, 0, 0, 4).pack(forger)))
+        # ... and one with the client's ids at the gimbal
+        client_forger = _forged((245, 190), 1)
+        h.server.feed(bytes(client_forger.heartbeat_encode(6, 8, 0, 0, 4).pack(client_forger)))
+        h.run(500)
+        assert h.events_of("link_lost") == []
+        assert h.client.bad_signatures == 1
+        assert h.server.bad_signatures == 1
+        h.client.save_gains()  # the gimbal still hears the client
+        assert h.client.connected
+    finally:
+        h.close()

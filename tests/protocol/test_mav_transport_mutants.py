@@ -125,7 +125,7 @@ def test_closed_transport_raises_and_closes_once(pair):
     listener.close()
     for call in (lambda: listener.read(0.01), lambda: listener.read_datagrams(0.01), lambda: listener.write(b"x"),
                  lambda: listener.send_to(b"x", ("127.0.0.1", 9))):
-        with pytest.raises(LinkLost, match="MAVLink connection closed"):
+        with pytest.raises(LinkLost, match=r"^MAVLink connection closed$"):
             call()
 
 
@@ -160,7 +160,10 @@ def test_pty_transport_writes_raw_and_reads_with_select():
     tty.setraw(slave)
     tty.setraw(master)
     try:
+        import termios
+
         t = MavTransport(f"{os.ttyname(slave)},57600")
+        assert termios.tcgetattr(slave)[4] == termios.B57600  # the line really runs at that speed
         assert t.baud == 57600 and not t.datagrams and t.destination is None and not t.listening
         assert MavTransport(os.ttyname(slave)).baud == 115200
         assert MavTransport(os.ttyname(slave), baud=9600).baud == 9600
@@ -184,10 +187,16 @@ def test_full_pty_drops_and_counts_instead_of_blocking():
     tty.setraw(master)
     try:
         t = MavTransport(os.ttyname(slave))
+        import select
+
         chunk = b"\x55" * 4096
         for _ in range(200):  # ~800 kB: far beyond what a pty buffers
             t.write(chunk)
         assert 0 < t.dropped_bytes < 200 * len(chunk)
+        got = 0
+        while select.select([master], [], [], 0.2)[0]:
+            got += len(os.read(master, 65536))
+        assert got + t.dropped_bytes == 200 * len(chunk)  # every byte either sent or counted
         t.close()
     finally:
         os.close(master)
@@ -227,6 +236,11 @@ def test_open_discovers_and_takes_control(opened):
     c.close()
     h.run(2)
     assert h.server.primary == (0, 0)
+
+
+def test_open_default_baud(opened):
+    client_mod.open_mavlink_client("udpin:127.0.0.1:1")
+    assert opened["conn"] == ("udpin:127.0.0.1:1", 115200)
 
 
 def test_open_without_control_reads_the_status(opened):
