@@ -27,6 +27,8 @@ import numpy as np
 from numba import njit
 
 from plant import fastfw_kernel as k
+from plant.fastmodel import S_OMEGA, S_THETA
+from plant.fastsense import sense
 from plant.firmware import Firmware
 from plant.simulator import _read
 from protocol.types import MODES
@@ -35,13 +37,35 @@ _MODE_INDEX = {m: i for i, m in enumerate(MODES)}
 
 
 @njit(cache=True)
-def sense_tick(P, S, SP, dt, z, F, I, pwm_max):
+def sense_tick(P, S, SP, dt, z, F, I, pwm_max, tlog, ti, rlog, ri):
     """One firmware sample on the simulator's state: ``Simulator.read_sensors`` (noise row
     ``z``), :func:`plant.fastfw_kernel.fw_core`, ``set_duty_permille``.  Returns 1 on the tick
-    that finishes a ``$CAL``."""
+    that finishes a ``$CAL``.
+
+    With ``ti`` >= 0 the tick's telemetry row goes into ``tlog[ti]``: tick, the 18 floats of
+    ``F[:F_ROW]`` (joint angles, attitude, angle references, joint rates, gyro, rate
+    references), the three duties; with ``ri`` >= 0 its truth row into ``rlog[ri]``: tick,
+    true joint angles, camera attitude, base attitude (``Simulator.true_attitudes_rad``), joint
+    rates.
+    """
     enc, gyro, acc, yaw = _read(P, S, SP, dt, z)
     done = k.fw_core(F, I, enc[0], enc[1], enc[2], gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], yaw)
     k.set_duty(S, I, pwm_max)
+    if ti >= 0:
+        tlog[ti, 0] = I[k.I_TICK]
+        for j in range(k.F_ROW):
+            tlog[ti, 1 + j] = F[j]
+        for j in range(3):
+            tlog[ti, 1 + k.F_ROW + j] = I[k.I_MOTOR + j]
+    if ri >= 0:
+        true = np.empty(12)
+        sense(P, S, dt, z, true)
+        rlog[ri, 0] = I[k.I_TICK]
+        for j in range(3):
+            rlog[ri, 1 + j] = S[S_THETA + j]
+            rlog[ri, 10 + j] = S[S_OMEGA + j]
+        for j in range(6):
+            rlog[ri, 4 + j] = true[6 + j]
     return done
 
 
@@ -59,7 +83,8 @@ def warm() -> None:
     fw.set_setpoint("JPOS", (0.1, 0.0, 0.0))
     fw.tick(sim.read_sensors())
     fw.push()
-    sense_tick(sim._P, sim._S, sim._SP, sim.dt_s, sim._z[0], fw.F, fw.I, sim._pwm_max)
+    log = np.empty((1, 22))
+    sense_tick(sim._P, sim._S, sim._SP, sim.dt_s, sim._z[0], fw.F, fw.I, sim._pwm_max, log, 0, log, 0)
 
 
 def make_firmware(params=None, *, fixed_point: bool = False, **kw) -> Firmware:

@@ -33,15 +33,15 @@ No thread, no wall clock: everything runs in the caller's thread.  Nothing is re
 from __future__ import annotations
 
 import math
-from bisect import bisect_left
 from collections.abc import Sequence
 
 import numpy as np
 
+from app.core.links.rowlog import RowLog
 from plant import fastmodel as fm
 from plant.device import SimulatedGimbal
 from plant.fastfw import FastFirmware, make_firmware, sense_tick
-from plant.fastfw_kernel import F_ROW, I_MOTOR, I_TICK
+from plant.fastfw_kernel import I_TICK
 from protocol.client import GimbalClient
 from protocol.errors import CommandRejected, LinkLost, ReplyTimeout, Unsupported
 from protocol.types import (
@@ -123,7 +123,7 @@ class DirectCollector:
     def _attach(self) -> None:
         if not self.attached:
             d = self.device
-            self._start, self._truth_start = len(d.telemetry_log), len(d.truth_log)
+            self._start, self._truth_start = len(d.tlog), len(d.rlog)
             self.attached = True
             d.collectors += 1
 
@@ -137,19 +137,19 @@ class DirectCollector:
         from app.core.experiments import Series
 
         d = self.device
-        rows, truth_rows = d.telemetry_log, d.truth_log
+        rows, truth_rows = d.tlog, d.rlog
         lo, tlo = self._start, self._truth_start
         if tick_from is not None:
-            lo = bisect_left(rows, tick_from, lo=lo, key=_tick)
-            tlo = bisect_left(truth_rows, tick_from, lo=tlo, key=_tick)
-        raw = np.array(rows[lo:], float).reshape(-1, 22)
+            lo = rows.search(tick_from, lo)
+            tlo = truth_rows.search(tick_from, tlo)
+        raw = rows.array(lo)
         ticks = raw[:, 0].astype(np.int64)
         a = _wire_angles(raw[:, _ROW_ANGLES])
         r = _wire_rates(raw[:, _ROW_RATES])
         duty = _wire_duties(raw[:, _ROW_DUTIES])
         truth = None
         if tlo < len(truth_rows):
-            traw = np.array(truth_rows[tlo:], float).reshape(-1, 13)
+            traw = truth_rows.array(tlo)
             tt = np.column_stack([_wire_angles(traw[:, _TRUTH_ANGLES]), _wire_rates(traw[:, _TRUTH_RATES])])
             # the sample order: joint angles, joint rates, camera, base; NaN on ticks without truth
             tt = tt[:, [0, 1, 2, 9, 10, 11, 3, 4, 5, 6, 7, 8]]
@@ -161,18 +161,15 @@ class DirectCollector:
 
     def latest(self) -> TelemetrySample | None:
         """The newest telemetry sample logged since attaching."""
-        rows = self.device.telemetry_log
+        rows = self.device.tlog
         if len(rows) <= self._start:
             return None
-        raw = np.array(rows[-1], float)
+        raw = rows.array(len(rows) - 1)[0]
         a = _wire_angles(raw[_ROW_ANGLES]).tolist()
         r = _wire_rates(raw[_ROW_RATES]).tolist()
         duty = _wire_duties(raw[_ROW_DUTIES]).tolist()
-        return TelemetrySample(rows[-1][0], tuple(a[0:3]), tuple(r[0:3]), tuple(r[3:6]), tuple(a[3:6]), tuple(duty))
-
-
-def _tick(row) -> int:
-    return row[0]
+        return TelemetrySample(rows.last_tick(), tuple(a[0:3]), tuple(r[0:3]), tuple(r[3:6]), tuple(a[3:6]),
+                               tuple(duty))
 
 
 class DirectGimbal(SimulatedGimbal):
@@ -193,8 +190,20 @@ class DirectGimbal(SimulatedGimbal):
         self.replies: list[bytes] = []
         self.emit_samples = True
         self.collectors = 0
-        self.telemetry_log: list[tuple] = []
-        self.truth_log: list[tuple] = []
+        #: the raw log of :class:`DirectCollector`: a telemetry row per telemetry tick (tick,
+        #: 18 floats, 3 duties) and a truth row (tick, joint angles, camera, base, joint rates)
+        self.tlog = RowLog(22, (0, 19, 20, 21))
+        self.rlog = RowLog(13)
+
+    @property
+    def telemetry_log(self) -> list[tuple]:
+        """The telemetry rows as tuples (tick, 18 floats, 3 duties)."""
+        return self.tlog.rows()
+
+    @property
+    def truth_log(self) -> list[tuple]:
+        """The truth rows as tuples (tick, joint angles, camera, base attitude, joint rates)."""
+        return self.rlog.rows()
 
     def submit(self, frame) -> None:
         (self._stops if frame.type == "STOP" else self._inbox).append(frame)
@@ -213,7 +222,7 @@ class DirectGimbal(SimulatedGimbal):
         enc, imu = fw.enc, fw.imu
         e0, e1, e2 = enc
         stops, inbox, outbox = self._stops, self._inbox, uart.outbox
-        telemetry_log, truth_log = self.telemetry_log, self.truth_log
+        telemetry_log, truth_log = self.tlog, self.rlog
         step_and_read, tick_fw, set_duty = sim.step_and_read, fw.tick, sim.set_duty_permille
         alpha, rate = imu.alpha_rad, imu.rate_rad_s  # updated in place by the estimator
         for _ in range(n):
@@ -270,10 +279,9 @@ class DirectGimbal(SimulatedGimbal):
         steps = self.steps_per_tick
         emit, log = self.emit_samples, self.collectors > 0
         F, I = fw.F, fw.I
-        row, motor = F[:F_ROW], I[I_MOTOR:I_MOTOR + 3]  # views: a telemetry row's floats, the duties
         pull, push = fw.pull, fw.push
         stops, inbox, outbox = self._stops, self._inbox, uart.outbox
-        telemetry_log, truth_log = self.telemetry_log, self.truth_log
+        tlog, rlog = self.tlog, self.rlog
         noise_row, simulate = sim.noise_row, fm.simulate
         ahead = False  # the arrays hold ticks the objects do not (pull before a look)
         stale = True   # the objects may hold changes the arrays do not (push before a tick)
@@ -294,8 +302,13 @@ class DirectGimbal(SimulatedGimbal):
                 if stale:
                     push()
                     stale = False
+                hz = fw.trate_hz
+                due = hz and not ((I.item(I_TICK) + 1) & 0xFFFFFFFF) % (TICK_HZ // hz)
+                ti = tlog.slot() if due and log else -1  # the kernel writes the tick's rows
+                ri = rlog.slot() if due and log and self.truth_enabled else -1
                 ahead = True
-                if sense_tick(sim._P, sim._S, sim._SP, sim.dt_s, noise_row(), F, I, sim._pwm_max):
+                if sense_tick(sim._P, sim._S, sim._SP, sim.dt_s, noise_row(), F, I, sim._pwm_max, tlog.buf, ti,
+                              rlog.buf, ri):
                     pull()
                     ahead = False
                     fw.run_cal_callbacks()
@@ -305,14 +318,11 @@ class DirectGimbal(SimulatedGimbal):
                     self.replies.extend(outbox)
                     outbox.clear()
                 tick = I.item(I_TICK)
-                hz = fw.trate_hz
-                if hz and not tick % (TICK_HZ // hz):
-                    if log:
-                        telemetry_log.append((tick, *row.tolist(), *motor.tolist()))
-                        if self.truth_enabled:
-                            camera, base = sim.true_attitudes_rad()
-                            theta, omega = sim.joint_state_lists()
-                            truth_log.append((tick, *theta, *camera, *base, *omega))
+                if due:
+                    if ti >= 0:
+                        tlog.commit()
+                    if ri >= 0:
+                        rlog.commit()
                     if emit:
                         if ahead:
                             pull()
