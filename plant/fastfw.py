@@ -71,7 +71,7 @@ def sense_tick(P, S, SP, dt, z, F, I, pwm_max, tlog, ti, rlog, ri):
 
 def kernels() -> tuple:
     """The compiled entry points (for ``plant.simulator.load_kernels``)."""
-    return (k.fw_tick, sense_tick)
+    return (k.fw_core, sense_tick)
 
 
 def warm() -> None:
@@ -114,9 +114,9 @@ class FastFirmware(Firmware):
     def tick(self, reading) -> tuple[int, int, int]:
         """``Firmware.tick``: one compiled sample, the objects updated from it."""
         self.push()
-        enc, gyro, acc = reading.encoder_counts, reading.gyro_lsb, reading.accel_m_s2
-        done = k.fw_tick(self.F, self.I, np.asarray(enc, np.int64), np.asarray(gyro, np.int64),
-                         np.asarray(acc, np.float64), float(reading.mag_yaw_rad))
+        (n0, n1, n2), (g0, g1, g2), (fx, fy, fz) = reading.encoder_counts, reading.gyro_lsb, reading.accel_m_s2
+        done = k.fw_core(self.F, self.I, int(n0), int(n1), int(n2), int(g0), int(g1), int(g2), float(fx), float(fy),
+                         float(fz), float(reading.mag_yaw_rad))
         self.pull()
         if done:
             self.run_cal_callbacks()

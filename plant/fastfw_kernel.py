@@ -325,13 +325,6 @@ def fw_core(F, I, n0, n1, n2, g0, g1, g2, fx, fy, fz, mag):
 
 
 @njit(cache=True)
-def fw_tick(F, I, counts, gyro, accel, mag):
-    """:func:`fw_core` on a reading given as arrays (3 counts, 3 gyro words, 3 accel)."""
-    return fw_core(F, I, counts[0], counts[1], counts[2], gyro[0], gyro[1], gyro[2],
-                   accel[0], accel[1], accel[2], mag)
-
-
-@njit(cache=True)
 def set_duty(S, I, pwm_max):
     """``Simulator.set_duty_permille(I[I_MOTOR:])``: the duty held by the motors, clamped."""
     for k in range(3):

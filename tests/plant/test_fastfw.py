@@ -246,3 +246,23 @@ def test_the_batch_links_fused_tick_is_the_reference_loop(monkeypatch):
     both("stop", ticks=20)
     assert events[0] == events[1] and repr(events[0]) == repr(events[1])
     assert any(e == "status" for e, _ in events[1]) and any(e == "telemetry" for e, _ in events[1])
+
+
+def test_the_direct_links_row_log_grows_searches_and_reads_back_typed_rows():
+    from app.core.links.rowlog import RowLog
+
+    log = RowLog(4, (0, 3), capacity=2)
+    for t in range(5):
+        if t % 2:
+            log.append((t * 10, -0.0, t + 0.5, -t))
+        else:
+            i = log.slot()
+            log.buf[i] = (t * 10, 1e300, -1.5, 7)
+            log.commit()
+    assert len(log) == 5 and log.buf.shape[0] == 8
+    rows = log.rows()
+    assert rows[1] == (10, -0.0, 1.5, -1) and repr(rows[1]) == "(10, -0.0, 1.5, -1)"
+    assert repr(rows[4]) == "(40, 1e+300, -1.5, 7)"
+    assert [log.search(t) for t in (-5, 0, 1, 10, 11, 40, 41)] == [0, 0, 1, 1, 2, 4, 5]
+    assert log.search(10, lo=3) == 3 and log.last_tick() == 40
+    assert log.array(3).tolist() == [[30.0, -0.0, 3.5, -3.0], [40.0, 1e300, -1.5, 7.0]]
