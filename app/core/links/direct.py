@@ -20,11 +20,16 @@ reply is decoded with ``protocol.uart.messages.decode_reply``.  NAKs raise
 The batch path (``kardan robust``, ``TestEngine`` on this link) does not build a sample
 object per tick either: ``DirectClient.series_collector()`` gives a
 :class:`DirectCollector`, which ``TestEngine`` attaches instead of its listener; while one
-is attached the device appends each telemetry tick's raw values to a list of tuples, and
-the collector rounds a span of them to the wire's LSBs in one vectorised pass when a test
-asks for its :class:`~app.core.experiments.Series` (the same floats as the per-sample path,
-checked by ``tests/app/core/test_robust.py``).  Typed samples are still built and handed to
+is attached the device writes each telemetry tick's raw values as a row of a float64
+table (``app.core.links.rowlog.RowLog``), and the collector rounds a span of them to the
+wire's LSBs in one vectorised pass when a test asks for its
+:class:`~app.core.experiments.Series` (the same floats as the per-sample path, checked by
+``tests/app/core/test_robust.py``).  Typed samples are still built and handed to
 listeners while any other listener is attached.
+
+The float firmware runs its compiled tick (``plant.fastfw.FastFirmware``: sensor read,
+firmware, duty write and the log rows in one numba call a tick, bit for bit the Python
+tick); IQ24, and float with ``KARDAN_FASTFW=0``, run the reference ``plant.firmware``.
 
 No thread, no wall clock: everything runs in the caller's thread.  Nothing is recorded
 (traits: not recordable, no UART budget).
