@@ -284,3 +284,64 @@ def test_a_timeout_without_retries_says_only_how_long():
         assert str(exc.value) == "no reply to $PING from host within 600 ms"
     finally:
         client.close()
+
+
+class BytewiseLockstep(LockstepScriptedPort):
+    """A lock-step device whose reads hand out one byte at a time."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.go.set()
+        self.tick = 0
+        self.produced = 0
+        self.lock = threading.Lock()
+        self.pending = bytearray()
+
+    def advance_ticks(self, n: int) -> int:
+        with self.lock:
+            for _ in range(n):
+                self.tick += 1
+                frame = t_frame(self.tick)
+                self.pending += frame
+                self.produced += len(frame)
+        return self.tick
+
+    def produced_bytes(self) -> int:
+        return self.produced
+
+    def read(self, n: int, timeout_s: float) -> bytes:
+        with self.lock:
+            if self.pending:
+                out = bytes(self.pending[:1])
+                del self.pending[:1]
+                return out
+        self.closed.wait(timeout_s)
+        return b""
+
+
+def test_lockstep_wait_returns_after_the_last_byte_is_handled():
+    port = BytewiseLockstep()
+    client = UartClient(port)
+    ticks = []
+    client.add_listener(lambda e, p: ticks.append(p.tick) if e == "telemetry" else None)
+    try:
+        for k in range(1, 4):
+            assert client.wait_ticks(1) == k
+            assert ticks == list(range(1, k + 1))  # the '\n' of the last $T was handled too
+    finally:
+        client.close()
+
+
+def test_last_status_is_none_until_a_status_arrives_and_the_reader_never_holds_the_process():
+    from protocol.types import StatusSample
+
+    host, dev = pipe_pair()
+    client = UartClient(host, timeout_s=1.0)
+    try:
+        assert client.last_status is None
+        assert client._reader.daemon  # an unclosed client must not keep the interpreter alive
+        dev.write(m.encode(StatusSample(100, "IDLE", False, 12.0, 0, 0)))
+        assert wait_until(lambda: client.last_status is not None)
+        assert client.last_status == StatusSample(100, "IDLE", False, 12.0, 0, 0)
+    finally:
+        client.close()

@@ -37,7 +37,10 @@ def r_frame(tick: int) -> bytes:
 
 # -- codec -------------------------------------------------------------------------------------------
 def test_checksum_of_a_long_body_is_the_xor_of_every_byte():
-    body = bytes((7 * k + 3) % 256 for k in range(300))  # three 128-byte blocks
+    import random
+
+    body = random.Random(3).randbytes(300)  # three 128-byte blocks, none XOR-ing to zero
+    assert 0 not in (xor(body[:128]), xor(body[128:256]), xor(body[256:]))
     assert checksum(body) == xor(body)
     assert checksum(body[:129]) == xor(body[:129])
 
@@ -272,3 +275,12 @@ def test_known_valid_frames_take_the_frame_decoders_fast_path(monkeypatch):
     monkeypatch.setattr(FrameDecoder, "_line", no_slow_path)
     lf_only = [f[:-2] + b"\n" for f in frames]  # '\r' is optional
     assert [f.raw for f in dec.feed(b"".join(frames + lf_only))] == frames + lf_only
+
+
+def test_a_too_long_tail_after_complete_frames_is_dropped_and_the_next_frame_decodes():
+    seen = []
+    dec = FrameDecoder(on_drop=lambda reason, raw: seen.append(reason))
+    ping = encode_frame("PING")
+    assert [f.type for f in dec.feed(ping + b"$" + b"A" * 200)] == ["PING"]  # the tail: no '\n' yet
+    assert [f.type for f in dec.feed(b"A\n" + ping)] == ["PING"]  # its end is outside any frame now
+    assert seen == ["too_long"] and dec.dropped_too_long == 1 and dec.dropped_total == 1
