@@ -287,7 +287,7 @@ def test_a_timeout_without_retries_says_only_how_long():
 
 
 class BytewiseLockstep(LockstepScriptedPort):
-    """A lock-step device whose reads hand out one byte at a time."""
+    """A lock-step device whose reads hand out one byte at a time, the last one 0.2 s late."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -311,12 +311,16 @@ class BytewiseLockstep(LockstepScriptedPort):
 
     def read(self, n: int, timeout_s: float) -> bytes:
         with self.lock:
-            if self.pending:
-                out = bytes(self.pending[:1])
-                del self.pending[:1]
-                return out
-        self.closed.wait(timeout_s)
-        return b""
+            out = bytes(self.pending[:1])
+            del self.pending[:1]
+            last = out and not self.pending
+        if not out:
+            self.closed.wait(timeout_s)
+        elif last:
+            # the final '\n' comes late: a wait that returned before it was handled would show
+            # (the client waits for it whatever the delay: no race for the original)
+            self.closed.wait(0.2)
+        return out
 
 
 def test_lockstep_wait_returns_after_the_last_byte_is_handled():
