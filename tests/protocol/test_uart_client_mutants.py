@@ -117,7 +117,7 @@ def test_link_lost_on_read_gives_the_errors_reason(exc, reason):
     port.go.set()
     try:
         assert wait_until(lambda: lost)
-        assert lost == [reason] and not client.connected
+        assert lost == [reason] and client.connected is False
         with pytest.raises(LinkLost, match=f"^{reason}$".replace("[", r"\[").replace("]", r"\]")):
             client.ping()
     finally:

@@ -146,6 +146,7 @@ def test_rejections_name_the_command_code_and_reason(type_, fields, code, detail
     ("R", ("1", "2", "3"), "$R needs 7 fields, got 3"),
     ("T", ("1", "2"), "$T needs 16 fields, got 2"),
     ("T", ("1", *("x",) * 15), "$T field is not an integer"),
+    ("TRUTH", ("1", "2"), "$TRUTH needs 13 fields, got 2"),
 ])
 def test_bad_replies_say_what_is_wrong(type_, fields, message):
     with pytest.raises(ProtocolError) as exc:
@@ -284,3 +285,19 @@ def test_a_too_long_tail_after_complete_frames_is_dropped_and_the_next_frame_dec
     assert [f.type for f in dec.feed(ping + b"$" + b"A" * 200)] == ["PING"]  # the tail: no '\n' yet
     assert [f.type for f in dec.feed(b"A\n" + ping)] == ["PING"]  # its end is outside any frame now
     assert seen == ["too_long"] and dec.dropped_too_long == 1 and dec.dropped_total == 1
+
+
+def test_truth_round_trip_and_a_status_of_an_unknown_mode():
+    from protocol.types import TruthSample
+
+    truth = TruthSample(2**32 + 5, (0.1, -0.2, 0.3), (1.0, -2.0, 3.0), (0.01, 0.02, -0.03), (0.0, 0.5, -0.5))
+    assert m.decode_reply(frame_of_raw(m.encode(truth))) == TruthSample(5, *(pytest.approx(v) for v in (
+        (0.1, -0.2, 0.3), (1.0, -2.0, 3.0), (0.01, 0.02, -0.03), (0.0, 0.5, -0.5))))  # tick modulo 2**32
+    with pytest.raises(ValueError) as exc:
+        m.encode(StatusSample(1, "FLY", True, 12.0, 0, 0))
+    assert str(exc.value) == "unknown mode 'FLY'"
+
+
+def frame_of_raw(raw: bytes) -> Frame:
+    (f,) = FrameDecoder().feed(raw)
+    return f
