@@ -451,6 +451,15 @@ def test_telemetry_rate(hc):
     hc.client.set_telemetry_rate(100)
     assert _commands(hc, 511)[-1].param2 == 10000
 
+    def respond(msg):
+        if msg.get_type() == "COMMAND_LONG" and msg.command == 511:
+            return [_ack(hc, 511, 2)]
+        return None
+
+    hc.responder = respond
+    with pytest.raises(CommandRejected, match=r"^TRATE rejected: DENIED"):
+        hc.client.set_telemetry_rate(10)
+
 
 def test_telemetry_rate_changes_the_stream(hc):
     hc.client.set_telemetry_rate(10)

@@ -236,3 +236,27 @@ def test_decode_nothing():
     assert out.tick.dtype == np.int64 and out.tick.shape == (0,)
     assert out.values.shape == (0, 21) and out.truth.shape == (0, 12)
     assert out.bad_frames == 0 and out.status == [] and out.messages == []
+
+
+def test_decode_array_names_and_empty_times():
+    from types import SimpleNamespace
+
+    from protocol.mavlink import decode
+
+    assert decode._name(SimpleNamespace(name=b"KDN_TLM\x00 x")) == "KDN_TLM"
+    assert decode._name(SimpleNamespace(name="KDN STS\x00")) == "KDN STS"
+    assert decode_frames([]).t_rx_s.shape == (0,)
+
+
+def test_parameter_table_of_the_docs():
+    from pathlib import Path
+
+    from protocol.mavlink import params
+
+    table = params.markdown_table().splitlines()
+    assert table[0] == "| index | name | range | units | meaning |"
+    assert table[1] == "|---|---|---|---|---|"
+    assert len(table) == 2 + 36
+    assert table[2] == "| 0 | `POS_YAW_P_K` | 0..1000 | 1 | position loop, yaw, positive direction: gain K |"
+    docs = (Path(__file__).resolve().parents[2] / "docs" / "mavlink.md").read_text()
+    assert params.markdown_table() in docs

@@ -542,3 +542,51 @@ def test_a_forged_frame_does_not_lock_the_gimbal_out():
         assert h.client.connected
     finally:
         h.close()
+
+
+def test_bad_frame_event_counts_only_this_pass():
+    h = MavHarness(key=KEY)
+    try:
+        h.client.discover()
+        forger = _forged((9, 9), 3)
+        h.inject_bytes(bytes(forger.heartbeat_encode(26, 8, 0, 0, 4).pack(forger)))
+        h.client._read_step(0.0)
+        assert h.events_of("bad_frame") == ["1 bad MAVLink frame(s)"]
+        frame = bytearray(h.inject(h.encoder().statustext_encode(4, b"x")))
+        h.client._read_step(0.0)
+        frame[-1] ^= 0xFF  # a broken signature (and a replayed timestamp)
+        h.inject_bytes(bytes(frame))
+        h.client._read_step(0.0)
+        assert h.events_of("bad_frame") == ["1 bad MAVLink frame(s)", "1 bad MAVLink frame(s)"]
+    finally:
+        h.close()
+
+
+def test_names_given_as_bytes_are_cut_at_the_nul_and_survive_bad_bytes(hc):
+    from types import SimpleNamespace
+
+    from protocol.mavlink.client_rx import _text
+
+    assert _text(b"Kardan\x00\xff junk") == "Kardan"
+    assert _text(bytearray(b" G\xff3 ")) == "G\ufffd3"
+    assert _text("abc\x00def\x00") == "abc"
+    msg = SimpleNamespace(name=b"KDN_TLM\x00\xff", array_id=1, time_usec=(hc.client.last_tick + 3) * 10000,
+                          data=[0.25] * 21 + [0.0] * 37)
+    hc.client._on_array(msg)
+    assert hc.events_of("telemetry")[-1].theta_rad == (0.25, 0.25, 0.25)
+
+
+def test_a_udp_transport_is_read_as_datagrams():
+    from protocol.mavlink.transport import MavTransport
+    from tests.support.mav_harness import LockStepClient
+    from tests.support.mavlink import free_udp_port
+
+    h = MavHarness()
+    t = MavTransport(f"udpin:127.0.0.1:{free_udp_port()}")
+    c = LockStepClient(h, t)
+    try:
+        assert c._datagrams is True
+        assert h.client._datagrams is False  # the pipe is one byte stream
+    finally:
+        c.close()
+        h.close()

@@ -294,3 +294,25 @@ def test_loopback_socket_sanity():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         assert s.getsockname()[1] > 0
+
+
+def test_a_socket_that_breaks_under_a_read_is_link_lost(pair):
+    _port, listener, _sender = pair
+    listener._sock.close()  # not through close(): the transport still thinks it is open
+    with pytest.raises(LinkLost, match=r"^MAVLink read failed: "):
+        listener.read_datagrams(0.01)
+
+
+def test_open_waits_10_s_for_a_gimbal_by_default(opened, monkeypatch):
+    from protocol.errors import ReplyTimeout
+
+    def muted(transport_, **kwargs):
+        h = MavHarness(client_key=kwargs.pop("signing_key"), **kwargs)
+        h.mute_gimbal = True
+        opened["h"] = h
+        return h.client
+
+    monkeypatch.setattr(client_mod, "MavlinkClient", muted)
+    with pytest.raises(ReplyTimeout, match=r"^no MAVLink gimbal heartbeat within 10 s$"):
+        client_mod.open_mavlink_client("udpin:127.0.0.1:1")
+    assert opened["h"].now() == pytest.approx(10.0, abs=0.02)
