@@ -10,6 +10,7 @@ signing).
 
 from __future__ import annotations
 
+import math
 import struct
 
 import numpy as np
@@ -260,3 +261,44 @@ def test_parameter_table_of_the_docs():
     assert table[2] == "| 0 | `POS_YAW_P_K` | 0..1000 | 1 | position loop, yaw, positive direction: gain K |"
     docs = (Path(__file__).resolve().parents[2] / "docs" / "mavlink.md").read_text()
     assert params.markdown_table() in docs
+
+
+# -- rotations (against scipy, an independent implementation) ----------------------------------------
+def test_matrix_from_quat_against_scipy():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        want = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()  # scipy: [x, y, z, w]
+        assert np.array(codec.matrix_from_quat(list(3.0 * q))) == pytest.approx(want, abs=1e-12)
+    assert codec.matrix_from_quat([1e-6, 0, 0, 0]) == codec.matrix_from_quat([1, 0, 0, 0])  # at the limit
+    for bad in ([0, 0, 0, 0], [5e-7, 0, 0, 0], [float("nan"), 1, 0, 0], [float("inf"), 0, 0, 0]):
+        with pytest.raises(ValueError, match="not a rotation quaternion"):
+            codec.matrix_from_quat(bad)
+
+
+def _m(q):
+    w, x, y, z = q
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
+@pytest.mark.parametrize("q", [
+    (0.9659258262890683, -0.25881904510252074, 0.0, 0.0),       # -30 deg about x: w > 0, x < 0
+    (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0),  # 180 deg: w = 0 keeps its axis sign
+    # 130 deg about (1, 0, 1)/sqrt(2): trace < 0, r00 == r22 > r11, y = 0 (only the z pivot works)
+    (math.cos(math.radians(65)), math.sin(math.radians(65)) / math.sqrt(2), 0.0,
+     math.sin(math.radians(65)) / math.sqrt(2)),
+    (0.2, -0.3, 0.8, -0.4),
+])
+def test_quat_from_matrix_branches_and_sign(q):
+    n = math.sqrt(sum(v * v for v in q))
+    q = tuple(v / n for v in q)
+    got = codec.quat_from_matrix(_m(q))
+    want = q if q[0] > 0 or (q[0] == 0 and got[0] == 0) else tuple(-v for v in q)
+    assert got == pytest.approx(want, abs=1e-12)
+    assert got[0] >= 0.0
+    if q[0] == 0.0:
+        assert got == pytest.approx(q, abs=1e-12)  # w = 0: returned as computed, not negated
