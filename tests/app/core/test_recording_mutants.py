@@ -10,7 +10,11 @@ Chunks are taken apart with ``struct``/``zlib`` (``test_kdlog_mutants.take_apart
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
+import subprocess
+import sys
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -20,6 +24,7 @@ from app.core import recording as rec
 from protocol.types import DeviceInfo, Gain, GainKey, all_gain_keys
 from protocol.uart.codec import encode_frame
 from tests.app.core.test_kdlog_mutants import EVENT, META, RX, TX, take_apart
+from tests.support.paths import REPO_ROOT
 from tests.support.wait import wait_until
 
 
@@ -431,3 +436,38 @@ def test_start_recording_without_reading_gains_and_of_a_mavlink_client(tmp_path,
     assert m.tlog_path == m.path.with_suffix(".tlog") and m.tlog_path.exists()
     m.close()
     assert m.tlog._f.closed
+
+
+KILLED_CHILD = """
+import sys
+from app.core import recording as rec
+
+class Clock:  # frozen: only the record count closes chunks
+    @staticmethod
+    def monotonic():
+        return 100.0
+
+rec.time = Clock
+r = rec.SessionRecorder(sys.argv[1], meta={"link": "child"}, max_chunk_records=4)
+for i in range(10):
+    r.write_frame("rx", b"frame-%d" % i, float(i))
+print("written", r.records_written, flush=True)
+sys.stdin.read()  # until killed
+"""
+
+
+def test_sigkill_loses_only_the_pending_records_and_the_file_reads_clean(tmp_path):
+    path = tmp_path / "k.kdlog"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_CHILD, str(path)], cwd=REPO_ROOT, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+    try:
+        line = proc.stdout.readline()  # the child has written its chunks: kill it now
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert line == "written 9\n"  # the head, then two chunks of four; two records pending
+    s = rec.open_session(path)
+    assert [(float(t), int(k)) for t, k in zip(s.t_s, s.kind, strict=True)] == [
+        (100.0, META), *((float(i), RX) for i in range(8))]
+    assert [s.payload(i) for i in range(1, 9)] == [b"frame-%d" % i for i in range(8)]
+    assert s.warnings == [] and s.torn_tail_bytes == 0 and not s.end_clean and s.meta["link"] == "child"
