@@ -360,6 +360,23 @@ def test_close_is_idempotent_detaches_and_ignores_later_records(tmp_path, clock)
     assert w.closed and rec.open_session(w.path).end_clean
 
 
+def test_close_stops_the_timer_thread(tmp_path, clock):
+    r = rec.SessionRecorder(tmp_path / "a.kdlog")
+    assert r._thread.is_alive()
+    r.close()
+    assert not r._thread.is_alive()  # stopped, not left to the 2 s join bound
+
+
+def test_a_tlog_that_cannot_be_made_closes_the_session_file(tmp_path, clock):
+    import threading
+
+    before = threading.active_count()
+    with pytest.raises(FileNotFoundError):
+        rec.SessionRecorder(tmp_path / "a.kdlog", tlog_path=tmp_path / "missing" / "a.tlog")
+    assert (tmp_path / "a.kdlog").read_bytes() == b"KDLOG\x00\x01\n"  # closed: its magic on disk
+    assert threading.active_count() == before  # no timer thread left behind
+
+
 def test_flush_with_nothing_pending_writes_no_empty_chunk(tmp_path, clock):
     r = rec.SessionRecorder(tmp_path / "a.kdlog")
     r.flush()
