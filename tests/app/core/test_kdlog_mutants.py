@@ -231,6 +231,14 @@ def test_a_table_of_only_empty_records_fills_its_body_exactly(tmp_path):
     assert _recs(s) == recs and s.warnings == []  # n x 16 == body_bytes is a valid chunk
 
 
+@pytest.mark.parametrize("junk", [b"j", b"KDC", b"\x00" * 16])
+def test_a_few_stray_bytes_before_a_chunk_cost_only_themselves(tmp_path, junk):
+    c1, c2, c3 = _three_chunks()
+    s = kdlog.open_session(write(tmp_path / "j.kdlog", chunk(c1), junk, chunk(c2), chunk(c3)))
+    assert _recs(s) == c1 + c2 + c3  # the chunk right after them is found again
+    assert (s.bad_chunks, s.bad_bytes) == (1, len(junk))
+
+
 def test_garbage_between_chunks_and_two_bad_chunks_in_a_row(tmp_path):
     c1, c2, c3 = _three_chunks()
     bad1 = chunk(c2, crc=1)

@@ -71,6 +71,7 @@ def _uart_session(tmp_path, *, truth=True):
           (50.031, RX, frame("R,1003," + ",".join(map(str, R_FIELDS[1003])))),
           (50.040, RX, frame("ACK,GAIN")),
           (50.045, RX, b"?"),  # a one-byte frame is still a received frame
+          (50.046, RX, b"caf\xe9\r\n"),  # not ASCII: shown with U+FFFD, not an exception
           (50.050, EVENT, b'{"type":"end"}')]
     return open_session(write(tmp_path / "u.kdlog", chunk(c1), chunk(c2)))
 
@@ -116,11 +117,13 @@ def test_events_are_the_json_records_commands_and_replies_in_file_order(tmp_path
     tel = st.decode_telemetry(_uart_session(tmp_path))
     got = [(e["type"], e.get("frame", e.get("key"))) for e in tel.events]
     assert got == [("session", None), ("tx", "$PING*10"), ("rx", frame("PONG,1,kardan-fw").decode().strip()),
-                   ("gain", "VEL.PITCH.P"), ("rx", frame("ACK,GAIN").decode().strip()), ("rx", "?"), ("end", None)]
+                   ("gain", "VEL.PITCH.P"), ("rx", frame("ACK,GAIN").decode().strip()), ("rx", "?"),
+                   ("rx", "caf\ufffd"), ("end", None)]
     t_mono = [e["t_mono_s"] for e in tel.events]
-    np.testing.assert_allclose(t_mono, [0.0, 0.005, 0.006, 0.027, 0.040, 0.045, 0.050], atol=1e-9)
+    np.testing.assert_allclose(t_mono, [0.0, 0.005, 0.006, 0.027, 0.040, 0.045, 0.046, 0.050], atol=1e-9)
     # device time: before the first sample is the first sample's 0; between samples interpolated
-    np.testing.assert_allclose([e["t_s"] for e in tel.events], [0.0, 0.0, 0.0, 0.024, 0.03, 0.03, 0.03], atol=1e-9)
+    np.testing.assert_allclose([e["t_s"] for e in tel.events], [0.0, 0.0, 0.0, 0.024, 0.03, 0.03, 0.03, 0.03],
+                               atol=1e-9)
     assert tel.events[0]["link"] == "crafted"
 
 
@@ -136,6 +139,13 @@ def test_an_empty_session_decodes_to_empty_columns(tmp_path):
     assert {k: v.size for k, v in tel.status.items()} == dict.fromkeys(st.STATUS_COLUMNS, 0)
     np.testing.assert_array_equal(tel.to_device_time(np.array([7.0, 8.0])), [0.0, 0.0])
     assert tel.events == [{"protocol": "uart", "t_s": 0.0, "t_mono_s": 0.0}]
+
+
+def test_a_session_of_telemetry_only_has_no_events(tmp_path):
+    recs = [(1.0 + 0.01 * k, RX, frame(f"T,{k}," + ",".join(["0"] * 15))) for k in range(3)]
+    tel = st.decode_telemetry(open_session(write(tmp_path / "t.kdlog", chunk(recs))))
+    assert tel.events == [] and len(tel) == 3
+    np.testing.assert_allclose(tel.columns["t_rx_s"], [0.0, 0.01, 0.02], atol=1e-9)
 
 
 # -- the protocol of a session ----------------------------------------------------------------
