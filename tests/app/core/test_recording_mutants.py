@@ -15,8 +15,10 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -25,7 +27,6 @@ from protocol.types import DeviceInfo, Gain, GainKey, all_gain_keys
 from protocol.uart.codec import encode_frame
 from tests.app.core.test_kdlog_mutants import EVENT, META, RX, TX, take_apart
 from tests.support.paths import REPO_ROOT
-from tests.support.wait import wait_until
 
 
 def test_the_head_record_names_the_format_version(tmp_path):
@@ -238,33 +239,80 @@ def test_a_chunk_is_written_when_max_chunk_records_are_pending(tmp_path, clock):
     one.close()
 
 
-def test_the_timer_flushes_a_quiet_link(tmp_path, clock):
-    r = rec.SessionRecorder(tmp_path / "a.kdlog", flush_interval_s=1 / 32)
+class SteppedEvent:
+    """The recorder's stop event: each ``wait`` of its timer returns only when the test steps
+    it, so the test knows exactly how many checks the timer has made (no wall-clock sleep)."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._waits = self._released = 0
+        self._set = False
+        self.timeouts: list[float] = []
+
+    def wait(self, timeout=None) -> bool:
+        with self._cv:
+            self._waits += 1
+            self.timeouts.append(timeout)
+            self._cv.notify_all()
+            self._cv.wait_for(lambda: self._released >= self._waits or self._set)
+            return self._set
+
+    def set(self) -> None:
+        with self._cv:
+            self._set = True
+            self._cv.notify_all()
+
+    def step(self) -> None:
+        """One check of the timer, returning once it is done (the timer waits again)."""
+        with self._cv:
+            assert self._cv.wait_for(lambda: self._waits > self._released, timeout=10.0)
+            n = self._released = self._waits
+            self._cv.notify_all()
+            assert self._cv.wait_for(lambda: self._waits > n, timeout=10.0)
+
+
+@pytest.fixture
+def timer(monkeypatch):
+    event = SteppedEvent()
+    monkeypatch.setattr(rec, "threading", SimpleNamespace(Event=lambda: event, Thread=threading.Thread,
+                                                          Lock=threading.Lock))
+    return event
+
+
+def test_the_timer_flushes_a_quiet_link(tmp_path, clock, timer):
+    r = rec.SessionRecorder(tmp_path / "a.kdlog")
     try:
         r.write_frame("rx", b"quiet", 1.0)
-        clock.now = 100 + 1 / 32  # exactly due; nothing more arrives: only the timer can write it
-        assert wait_until(lambda: len(chunks(r.path)) == 2, timeout_s=5.0)
+        timer.step()
+        assert len(chunks(r.path)) == 1  # not due yet
+        clock.now = 100.25  # exactly due; nothing more arrives: only the timer can write it
+        timer.step()
         assert payloads(r.path)[1] == [(1.0, RX, b"quiet")] and r.records_written == 2
+        # it checks at least twice an interval, so a record waits at most 1.5 intervals (< 0.5 s)
+        assert timer.timeouts and all(0 < t <= 0.125 for t in timer.timeouts)
     finally:
         r.close()
 
 
-def test_the_timer_writes_nothing_before_it_is_due(tmp_path, clock):
-    import threading
-    import time
-
-    r = rec.SessionRecorder(tmp_path / "a.kdlog", flush_interval_s=1 / 64)
+def test_the_timer_writes_nothing_before_it_is_due_nor_when_nothing_is_pending(tmp_path, clock, timer):
+    r = rec.SessionRecorder(tmp_path / "a.kdlog")
     try:
-        assert "kardan-recorder" in [t.name for t in threading.enumerate()]  # named for thread dumps
+        assert r._thread.name == "kardan-recorder"  # named for thread dumps
         r.write_frame("rx", b"pending", 1.0)
-        time.sleep(0.3)  # ~40 wake-ups of the timer; the frozen clock says nothing is due
-        assert len(chunks(r.path)) == 1
+        for _ in range(3):
+            timer.step()
+        assert len(chunks(r.path)) == 1 and r.records_written == 1
+        r.flush()
+        clock.now = 200.0
+        timer.step()  # due, but nothing is pending: no empty chunk
+        assert [len(c) for c in chunks(r.path)] == [1, 1]
     finally:
         r.close()
+    assert not r._thread.is_alive()
 
 
-def test_the_timer_keeps_running_after_a_failed_flush(tmp_path, clock, caplog):
-    r = rec.SessionRecorder(tmp_path / "a.kdlog", flush_interval_s=0.02)
+def test_the_timer_keeps_running_after_a_failed_flush(tmp_path, clock, timer, caplog):
+    r = rec.SessionRecorder(tmp_path / "a.kdlog")
     calls = []
     real = r.flush
 
@@ -278,8 +326,10 @@ def test_the_timer_keeps_running_after_a_failed_flush(tmp_path, clock, caplog):
     try:
         r.write_frame("rx", b"x", 1.0)
         clock.now = 101.0
-        assert wait_until(lambda: len(chunks(r.path)) == 2, timeout_s=5.0)  # the second try wrote it
-        assert len(calls) >= 2 and "session flush failed" in caplog.text
+        timer.step()
+        assert len(chunks(r.path)) == 1 and "session flush failed" in caplog.text
+        timer.step()  # the next check writes it
+        assert len(chunks(r.path)) == 2 and len(calls) == 2
     finally:
         r.flush = real
         r.close()
@@ -368,8 +418,6 @@ def test_close_stops_the_timer_thread(tmp_path, clock):
 
 
 def test_a_tlog_that_cannot_be_made_closes_the_session_file(tmp_path, clock):
-    import threading
-
     before = threading.active_count()
     with pytest.raises(FileNotFoundError):
         rec.SessionRecorder(tmp_path / "a.kdlog", tlog_path=tmp_path / "missing" / "a.tlog")
