@@ -239,6 +239,14 @@ def test_a_few_stray_bytes_before_a_chunk_cost_only_themselves(tmp_path, junk):
     assert (s.bad_chunks, s.bad_bytes) == (1, len(junk))
 
 
+def test_chunks_of_no_records_are_valid_anywhere(tmp_path):
+    # n_records 0, body_bytes 0, crc32 of nothing 0: a whole chunk (16 bytes), also as the last one
+    empty = HEADER.pack(b"KDCK", 0, 0, 0)
+    c1, c2, _ = _three_chunks()
+    s = kdlog.open_session(write(tmp_path / "z.kdlog", chunk(c1), empty, chunk(c2), empty, empty))
+    assert _recs(s) == c1 + c2 and s.warnings == [] and (s.torn_tail_bytes, s.bad_chunks) == (0, 0)
+
+
 def test_garbage_between_chunks_and_two_bad_chunks_in_a_row(tmp_path):
     c1, c2, c3 = _three_chunks()
     bad1 = chunk(c2, crc=1)

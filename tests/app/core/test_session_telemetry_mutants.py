@@ -177,6 +177,9 @@ def test_another_protocol_in_the_metadata_is_refused_naming_the_file(tmp_path):
         st.session_protocol(s)
     assert str(err.value) == f"{s.path}: can sessions are not supported (only uart, mavlink)"
     assert st.session_protocol(s, strict=False) == "mavlink"
+    # decoding itself goes by the frames (refusing is for export, replay and the summary)
+    t = _proto_session(tmp_path, b'{"protocol":"can"}', frame("T,7," + ",".join(["0"] * 15)))
+    assert st.decode_telemetry(t).columns["tick"].tolist() == [7]
 
 
 # -- gaps -------------------------------------------------------------------------------------
