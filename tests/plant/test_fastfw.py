@@ -266,3 +266,28 @@ def test_the_direct_links_row_log_grows_searches_and_reads_back_typed_rows():
     assert [log.search(t) for t in (-5, 0, 1, 10, 11, 40, 41)] == [0, 0, 1, 1, 2, 4, 5]
     assert log.search(10, lo=3) == 3 and log.last_tick() == 40
     assert log.array(3).tolist() == [[30.0, -0.0, 3.5, -3.0], [40.0, 1e300, -1.5, 7.0]]
+
+
+@pytest.mark.parametrize("kw", [
+    dict(encoder_counts=256, ema_theta=0.3, ema_omega=0.6, gyro_ema=1.0, vbat_v=14.0),
+    dict(encoder_counts=4096, gyro_lsb_rad_s=math.radians(500.0) / 32768, encoder_offset_rad=0.0, tick0=0xFFFFFF00),
+])
+def test_the_compiled_tick_takes_the_firmwares_constants(kw):
+    """Sensor and filter constants as ``kardan robust`` varies them (encoder bits, gyro scale),
+    and the 32-bit tick counter wrapping during an expiry."""
+    rng = random.Random(repr(kw))
+    ref, fast = firmware.Firmware(**kw), FastFirmware(**kw)
+    for tick in range(300):
+        if tick % 60 == 2:
+            mode = ("JPOS", "ATT", "JVEL", "RATE", "DUTY")[tick // 60]
+            vals = tuple(rng.uniform(-300, 300) if mode == "DUTY" else rng.uniform(-0.3, 0.3) for _ in range(3))
+            for fw in (ref, fast):
+                try:
+                    fw.set_setpoint(mode, vals)
+                except CommandRejected:
+                    pass
+        r = _random_reading(rng, tick * 0.01)
+        counts = tuple(n * kw["encoder_counts"] // 1024 for n in r.encoder_counts)
+        r = r._replace(encoder_counts=counts)
+        assert ref.tick(r) == fast.tick(r)
+        assert_same(ref, fast, tick)
