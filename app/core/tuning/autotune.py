@@ -57,15 +57,16 @@ DESIGN_LEGS = 2
 MEASURE_LEGS = 3
 #: device time a seed verification run takes (s), for the budget
 VERIFY_S = 68.0
-#: device time kept after the loop measurements: the hunting probes, two seed runs and a
-#: partial third one (s)
-RESERVE_S = 4 * 4.6 + 2 * VERIFY_S + 45.0
-#: what a climb step must leave: the hunting probes and two seed runs (s)
-KEEP_S = 4 * 4.6 + 2 * VERIFY_S
-#: a measured loop with every direction's Ms at or below CLIMB_MS is designed again on that
-#: measurement (at most CLIMB_STEPS times)
+#: device time kept after the loop measurements: the hunting probes and two seed runs (s; a
+#: partial third run with an axis kept is made only when what is left allows it)
+RESERVE_S = 4 * 4.6 + 2 * VERIFY_S
+#: a measured direction with Ms at or below CLIMB_MS, or missing a target, is designed again
+#: on that measurement (at most REFINE_STEPS more measurements per axis, :func:`refine_loops`)
 CLIMB_MS = 1.5
-CLIMB_STEPS = 2
+REFINE_STEPS = 3
+#: device time of one proposed-set loop measurement, and of an axis's first two (s)
+LOOP_S = 17.3
+AXIS_S = 12.1 + LOOP_S
 
 
 @dataclass
@@ -335,6 +336,82 @@ def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
     return found
 
 
+def td_limit(model, refined) -> float:
+    """The largest derivative time the design may use on a direction: a quarter of the
+    duty-step time constant (lead where the mechanical pole lags) or, when the loop
+    measurement found an extra delay, half of the refined lag and time constant together
+    (lead against what the loop lags by near the crossover; the loop fit trades one for the
+    other).  None on a direction that leads its model (pitch)."""
+    lag = refined.lag_s if refined.lag_s > 0 else 0.0
+    return max(model.tau_s / 4, (refined.tau_s + lag) / 2 if lag else 0.0)
+
+
+#: a step up multiplies K and K Ts/Ti by this factor
+STEP_UP = 1.25
+
+
+def _stiffer(new: dict, old: dict) -> bool:
+    return all(new[d].K >= old[d].K and new[d].K / new[d].Ti_s >= old[d].K / old[d].Ti_s for d in old) and new != old
+
+
+def step_up(model, gain: Gain, td_max_s: float | None) -> Gain:
+    """``gain`` with K and K Ts/Ti :data:`STEP_UP` times larger and the largest derivative
+    time of the design grid within ``td_max_s`` (lead for the larger gain), or ``gain`` when
+    that breaks the encoder-flicker bound."""
+    from app.core.tuning.design import FLICKER_RAD_S, TD_GRID_S, flicker_bound
+
+    td = max([t for t in TD_GRID_S if t <= (td_max_s or 0.0) + 1e-9] + [gain.Td_s])
+    up = Gain(round(gain.K * STEP_UP, 6), gain.Ti_s, td)
+    return gain if up.K * (1 + td / 0.01) * FLICKER_RAD_S > flicker_bound(model) else up
+
+
+def refine_loops(measure, axis, refined, gains, final, objective, td_max, *, reserve_s, budget_s):
+    """Up to :data:`REFINE_STEPS` more measurements of one axis while ``reserve_s`` of the
+    budget stays free.  The axis is designed again on its last measurement alone when a
+    direction misses its targets (down: the prediction from lines measured near the gain
+    holds) or every direction has room (Ms <= :data:`CLIMB_MS`; up: the prediction from a
+    measurement at lower gain is pessimistic at higher gain, as friction and the encoder make
+    the measured plant depend on the gain), and measured.  New gains that miss after gains
+    that met the targets: back to those, and stop.  Returns the gains and their measured
+    responses."""
+    from app.core.testkinds.loop import STAB_HZ
+    from app.core.tuning.loopfit import design_axis_measured
+
+    def missing(resp):
+        return any(misses(loop_metrics(r)) for r in resp.values()) or len(resp) < len(gains)
+
+    met = None if missing(final) else (gains, final)
+    for _ in range(REFINE_STEPS):
+        room = all(r.ms is not None and r.ms <= CLIMB_MS for r in final.values())
+        down = missing(final)
+        if len(final) < len(gains) or measure.used_s() + LOOP_S + reserve_s > budget_s:
+            break
+        nxt = gains
+        if room or down:
+            vel, _, _ = design_axis_measured(refined, {d: [(final[d], gains[d])] for d in final}, objective,
+                                             STAB_HZ[axis], td_max_s=td_max)
+            nxt = {d: g for d, (g, _) in vel.items()}
+        if not down and not _stiffer(nxt, gains):
+            # the lines, measured at this gain, see no room above it (they are pessimistic
+            # there): a step up measured instead
+            # (one set for both directions stays one set: the larger derivative bound)
+            same = len(set(gains.values())) == 1
+            nxt = {m.direction: step_up(m, gains[m.direction], max(td_max.values()) if same else td_max[m.direction])
+                   for m in refined}
+        if nxt == gains:
+            break
+        again = measure(axis, nxt, MEASURE_LEGS, "settle" if down else "climb")
+        if not missing(again):
+            gains, final = nxt, again
+            met = (gains, final)
+        elif met is not None:
+            gains, final = met  # the last gains that met the targets stay
+            break
+        else:
+            gains, final = nxt, again
+    return dict(gains), dict(final)
+
+
 def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list], objective: str,
                        t0: int, budget_s: float) -> None:
     """Stages 2 and 3 of the module docstring: fills ``out.proposed`` (VEL and POS of the tuned
@@ -355,36 +432,22 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
         measured = {d: [(first[d], vel0[d][0])] for d in first}
         # Td: at most a quarter of the duty-step time constant (the loop fit trades tau for lag),
         # or half the extra delay the loop measurement found (lead against a measured dead time)
-        td_max = {m.direction: max(m.tau_s / 4, r.lag_s / 2) for m, r in zip(pair, refined, strict=True)}
+        td_max = {m.direction: td_limit(m, r) for m, r in zip(pair, refined, strict=True)}
         vel, _, _ = design_axis_measured(refined, measured, objective, STAB_HZ[axis], td_max_s=td_max)
         gains = {d: g for d, (g, _) in vel.items()}
         final = measure(axis, gains, MEASURE_LEGS, "proposed")
         left = len(models) - len(finals) - 1  # axes still to measure after this one
-        for _ in range(CLIMB_STEPS):
-            # the prediction from a measurement at low gain is pessimistic at higher gain
-            # (friction, quantisation): a loop measured with room below VEL_RULE's Ms is
-            # designed again on that measurement alone, and measured
-            room = all(r.ms is not None and r.ms <= CLIMB_MS for r in final.values()) and len(final) == len(gains)
-            if not room or measure.used_s() + 17.6 * (1 + left) + 13.2 * left + KEEP_S > budget_s:
-                break
-            vel, _, _ = design_axis_measured(refined, {d: [(final[d], gains[d])] for d in final}, objective,
-                                             STAB_HZ[axis], td_max_s=td_max)
-            climbed = {d: g for d, (g, _) in vel.items()}
-            if climbed == gains:
-                break
-            again = measure(axis, climbed, MEASURE_LEGS, "climb")
-            if any(misses(loop_metrics(r)) for r in again.values()):
-                break  # the previous gains stay (measured, meeting the targets)
-            gains, final = climbed, again
-        # a direction that misses its targets: K and K Ts/Ti scaled down together, the factor
-        # computed on the measured response (L scales with C); measured again when the budget allows
+        gains, final = refine_loops(measure, axis, refined, gains, final, objective, td_max,
+                                    reserve_s=AXIS_S * left + RESERVE_S, budget_s=budget_s)
+        # what still misses gets K and K Ts/Ti scaled down together, the factor computed on the
+        # measured response (L scales with C); measured again when the budget allows
         factors = {d: backoff_factor(r) for d, r in final.items()}
         if any(f < 1.0 for f in factors.values()):
             for d, f in factors.items():
                 if f < 1.0:
                     gains[d] = scaled(gains[d], f)
                     out.backoff[f"VEL.{A}.{d}"] = f
-            if measure.used_s() + 17.6 * (1 + 1.7 * left) + RESERVE_S <= budget_s:
+            if measure.used_s() + LOOP_S + AXIS_S * left + RESERVE_S <= budget_s:
                 final = measure(axis, gains, MEASURE_LEGS, "backoff")
             else:
                 final = {d: scaled_response(r, factors[d]) for d, r in final.items()}

@@ -92,6 +92,20 @@ TRUST_K = 2.5
 MODEL_GROSS_RULE = {"pm_deg": 30.0, "gm_db": 4.0, "ms": 2.0}
 
 
+def _usable(measured):
+    return [(r, g) for r, g in measured if len(r.freq_hz) >= 3]
+
+
+def lines_pass(gain, usable, rule: dict) -> tuple[bool, float]:
+    """Whether ``gain`` meets ``rule``'s phase margin and Ms on every measured loop of ``usable``
+    as predicted for it (:func:`predicted_lines`), and the worst predicted Ms."""
+    pm, ms = math.inf, 0.0
+    for resp, g0 in usable:
+        p, s_ = line_margins(resp.freq_hz, predicted_lines(resp, g0, gain))
+        pm, ms = min(pm, p), max(ms, s_)
+    return pm >= rule["pm_deg"] and ms <= rule["ms"], ms
+
+
 def passing_candidates(model, measured, rule: dict | None = None, td_max_s: float | None = None):
     """The velocity PIs meeting ``rule`` (default :data:`app.core.tuning.design.VEL_RULE`) on
     every measured loop of ``measured`` (``[(LoopResponse, gain it was measured with)]``) as
@@ -103,20 +117,33 @@ def passing_candidates(model, measured, rule: dict | None = None, td_max_s: floa
 
     rule = VEL_RULE if rule is None else rule
     out, worst = [], None
-    usable = [(r, g) for r, g in measured if len(r.freq_hz) >= 3]
+    usable = _usable(measured)
     k_max = TRUST_K * max((g.K for _, g in usable), default=math.inf)
     for gain, m in velocity_candidates(model, MODEL_GROSS_RULE if usable else rule, td_max_s):
         if gain.K > k_max:
             continue  # the lines predict a loop only near the gain they were measured with
-        pm, ms = math.inf, 0.0
-        for resp, g0 in usable:
-            p, s_ = line_margins(resp.freq_hz, predicted_lines(resp, g0, gain))
-            pm, ms = min(pm, p), max(ms, s_)
-        if pm >= rule["pm_deg"] and ms <= rule["ms"]:
+        ok, ms = lines_pass(gain, usable, rule)
+        if ok:
             out.append((gain, m))
         elif worst is None or ms < worst[0]:
             worst = (ms, gain, m)
     return out if out or worst is None else [(worst[1], worst[2])]
+
+
+def passes_on(model, measured, gain, td_max_s: float | None) -> bool:
+    """Whether ``gain`` (designed on the other direction) is one of :func:`passing_candidates`
+    of ``model`` and its ``measured`` lines: the trust bound on K, the derivative bound, the
+    flicker bound, the gross rule on the model and the rule on the lines."""
+    from app.core.tuning.design import FLICKER_RAD_S as Q
+    from app.core.tuning.design import VEL_RULE, _passes, flicker_bound, margins, velocity_loop
+
+    usable = _usable(measured)
+    td_max_s = model.tau_s / 4 if td_max_s is None else td_max_s
+    if not usable or gain.K > TRUST_K * max(g.K for _, g in usable) or gain.Td_s > td_max_s + 1e-9:
+        return False
+    if gain.K * (1 + gain.Td_s / TICK_S) * Q > flicker_bound(model):
+        return False
+    return _passes(margins(velocity_loop(model, gain)), MODEL_GROSS_RULE) and lines_pass(gain, usable, VEL_RULE)[0]
 
 
 #: the position P the velocity PI's score assumes (1/s); the P itself is found on the
@@ -139,26 +166,61 @@ def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_s
     The axis's P from the model's rule (:func:`app.core.tuning.design.design_position`) is
     the floor of the search on the gimbal.  Returns ``({direction: (Gain, Margins)}, k_pos, {direction: Margins})`` like
     :func:`app.core.tuning.design.design_axis`."""
-    from app.core.tuning.design import _ki, design_position, stabilisation_gain
+    from app.core.tuning.design import _ki, margins, velocity_loop
 
     vel = {}
+    cands = {m.direction: passing_candidates(m, measured.get(m.direction, []),
+                                             td_max_s=(td_max_s or {}).get(m.direction)) for m in pair}
     for model in pair:
-        meas = measured.get(model.direction, [])
-        cands = passing_candidates(model, meas, td_max_s=(td_max_s or {}).get(model.direction))
-        if not cands:
+        if not cands[model.direction]:
             from app.core.tuning.design import design_velocity
 
             design_velocity(model, objective)  # raises with the rule in the message
+    if objective == "stabilise" and len(pair) == 2 and all(measured.get(m.direction) for m in pair):
+        common = common_candidates(pair, measured, cands, td_max_s or {})
+        if common:
+            best = _pick_stabilise(pair, common, f_stab_hz)
+            return _with_position(pair, {m.direction: (best, margins(velocity_loop(m, best))) for m in pair})
+    for model in pair:
+        meas = measured.get(model.direction, [])
         if objective == "track" or not meas:
             key = (lambda c: (_ki(c[0]), c[0].K)) if objective == "stabilise" else (lambda c: (c[0].K, _ki(c[0])))
-            vel[model.direction] = max(cands, key=key)
+            vel[model.direction] = max(cands[model.direction], key=key)
             continue
-        score = {c[0]: stabilisation_gain(model, c[0], K_POS_SCORE, f_stab_hz) for c in cands}
-        top = max(score.values())
-        # the single-frequency score is flat near its top: of the sets within SCORE_TIE of it,
-        # the stiffest (largest K), which holds a friction-dominated joint better
-        vel[model.direction] = max((c for c in cands if score[c[0]] >= SCORE_TIE * top),
-                                   key=lambda c: (c[0].K, score[c[0]]))
+        best = _pick_stabilise([model], [c[0] for c in cands[model.direction]], f_stab_hz)
+        vel[model.direction] = next(c for c in cands[model.direction] if c[0] == best)
+    return _with_position(pair, vel)
+
+
+def common_candidates(pair, measured, cands, td_max_s) -> list:
+    """The gains that are candidates of both directions (:func:`passing_candidates` of one,
+    :func:`passes_on` the other's model and lines)."""
+    out, seen = [], set()
+    # one set for both directions: its derivative may be the larger direction's bound
+    td = max((td_max_s.get(m.direction, m.tau_s / 4) for m in pair), default=None)
+    for m, other in (pair, pair[::-1]):
+        for gain, _ in passing_candidates(m, measured[m.direction], td_max_s=td) if td else cands[m.direction]:
+            if gain not in seen and passes_on(other, measured[other.direction], gain, td):
+                out.append(gain)
+            seen.add(gain)
+    return out
+
+
+def _pick_stabilise(models, gains, f_stab_hz: float):
+    """Of ``gains``, the one whose cascade (position P :data:`K_POS_SCORE`) has the most loop
+    gain at ``f_stab_hz`` on the weakest of ``models``, or rather the largest K of those
+    scoring at least :data:`SCORE_TIE` of the best (the single-frequency score is flat near
+    its top; the stiffest set holds a friction-dominated joint better)."""
+    from app.core.tuning.design import stabilisation_gain
+
+    score = {g: min(stabilisation_gain(m, g, K_POS_SCORE, f_stab_hz) for m in models) for g in gains}
+    top = max(score.values())
+    return max((g for g in gains if score[g] >= SCORE_TIE * top), key=lambda g: (g.K, score[g]))
+
+
+def _with_position(pair, vel):
+    from app.core.tuning.design import design_position
+
     try:
         k_pos, pos_m = design_position(pair, [vel[m.direction][0] for m in pair])
     except ValueError:
