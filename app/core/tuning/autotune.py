@@ -55,18 +55,27 @@ BACKOFF_STEPS = (0.9, 0.8, 0.7, 0.6, 0.5)
 #: legs per direction of the design (first) and of the proposed set's loop measurement
 DESIGN_LEGS = 2
 MEASURE_LEGS = 3
-#: device time a seed verification run takes (s), for the budget
-VERIFY_S = 68.0
-#: device time kept after the loop measurements: the hunting probes and two seed runs (s; a
-#: partial third run with an axis kept is made only when what is left allows it)
-RESERVE_S = 4 * 4.6 + 2 * VERIFY_S
+#: device time a verification run takes beyond its tests' own (s per test: moves, marks)
+VERIFY_OVERHEAD_S = 0.15
+#: hunting probes kept in the budget (a bisection over K_POS_LEVELS takes at most four)
+HUNT_PROBES = 4
+
+
+def reserve_s(specs) -> float:
+    """Device time kept after the loop measurements: the hunting probes and two runs of the
+    test file ``specs`` (s; a partial third run with an axis kept is made only when what is
+    left allows it)."""
+    from app.core.testkinds.hunt import HUNT
+
+    verify_s = sum(t.device_ticks() for t in specs) * 0.01 + VERIFY_OVERHEAD_S * len(specs)
+    return HUNT_PROBES * HUNT.device_ticks(TestSpec("hunt", params=dict(HUNT.param_keys))) * 0.01 + 2 * verify_s
 #: a measured direction with Ms at or below CLIMB_MS, or missing a target, is designed again
 #: on that measurement (at most REFINE_STEPS more measurements per axis, :func:`refine_loops`)
 CLIMB_MS = 1.5
 REFINE_STEPS = 3
-#: device time of one proposed-set loop measurement, and of an axis's first two (s)
-LOOP_S = 17.3
-AXIS_S = 12.1 + LOOP_S
+#: device time of a loop measurement of DESIGN_LEGS (s): what an axis still missing a target
+#: keeps for its own settle step while another settles
+SHORT_LOOP_S = 12.1
 
 
 @dataclass
@@ -254,6 +263,17 @@ class _Measure:
     def used_s(self) -> float:
         return ((self.client.last_tick or 0) - self.t0) * 0.01
 
+    def legs_left(self, until_s: float) -> int:
+        """Legs per direction of a measurement that ends by ``until_s`` of device time:
+        :data:`MEASURE_LEGS`, else :data:`DESIGN_LEGS` (a shorter, noisier one), else 0."""
+        from app.core.testkinds.loop import LOOP
+
+        for legs in (MEASURE_LEGS, DESIGN_LEGS):
+            spec = TestSpec("loop", axis="yaw", loop="vel", params={"legs": legs})
+            if self.used_s() + LOOP.device_ticks(spec) * 0.01 <= until_s:
+                return legs
+        return 0
+
     def __call__(self, axis: str, gains: dict[str, Gain], legs: int, stage: str) -> dict[str, Any]:
         from app.core.testkinds.loop import LOOP
 
@@ -365,26 +385,32 @@ def step_up(model, gain: Gain, td_max_s: float | None) -> Gain:
     return gain if up.K * (1 + td / 0.01) * FLICKER_RAD_S > flicker_bound(model) else up
 
 
-def refine_loops(measure, axis, refined, gains, final, objective, td_max, *, reserve_s, budget_s):
+def _missing(resp, gains) -> bool:
+    return any(misses(loop_metrics(r)) for r in resp.values()) or len(resp) < len(gains)
+
+
+def refine_loops(measure, axis, refined, gains, final, objective, td_max, *, climb, reserve_s, budget_s):
     """Up to :data:`REFINE_STEPS` more measurements of one axis while ``reserve_s`` of the
-    budget stays free.  The axis is designed again on its last measurement alone when a
-    direction misses its targets (down: the prediction from lines measured near the gain
-    holds) or every direction has room (Ms <= :data:`CLIMB_MS`; up: the prediction from a
-    measurement at lower gain is pessimistic at higher gain, as friction and the encoder make
-    the measured plant depend on the gain), and measured.  New gains that miss after gains
-    that met the targets: back to those, and stop.  Returns the gains and their measured
-    responses."""
+    budget stays free (``climb`` False: only while a loop misses a target).  A direction that
+    misses: the axis is designed again on that measurement alone (down: the prediction from
+    lines measured near the gain holds).  Every direction with room (Ms <= :data:`CLIMB_MS`):
+    designed again on it (up).  When that design is not stiffer, or the loops meet the
+    targets without room: a step up (:func:`step_up`) is measured, since the prediction from
+    a measurement is pessimistic at higher gain (friction and the encoder make the measured
+    plant depend on the gain).  New gains that miss after gains that met the targets: back
+    to those, and stop.  Returns the gains and their measured responses."""
     from app.core.testkinds.loop import STAB_HZ
     from app.core.tuning.loopfit import design_axis_measured
 
     def missing(resp):
-        return any(misses(loop_metrics(r)) for r in resp.values()) or len(resp) < len(gains)
+        return _missing(resp, gains)
 
     met = None if missing(final) else (gains, final)
     for _ in range(REFINE_STEPS):
         room = all(r.ms is not None and r.ms <= CLIMB_MS for r in final.values())
         down = missing(final)
-        if len(final) < len(gains) or measure.used_s() + LOOP_S + reserve_s > budget_s:
+        legs = measure.legs_left(budget_s - reserve_s)
+        if (not down and not climb) or len(final) < len(gains) or not legs:
             break
         nxt = gains
         if room or down:
@@ -400,7 +426,7 @@ def refine_loops(measure, axis, refined, gains, final, objective, td_max, *, res
                    for m in refined}
         if nxt == gains:
             break
-        again = measure(axis, nxt, MEASURE_LEGS, "settle" if down else "climb")
+        again = measure(axis, nxt, legs, "settle" if down else "climb")
         if not missing(again):
             gains, final = nxt, again
             met = (gains, final)
@@ -413,7 +439,7 @@ def refine_loops(measure, axis, refined, gains, final, objective, td_max, *, res
 
 
 def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list], objective: str,
-                       t0: int, budget_s: float) -> None:
+                       t0: int, budget_s: float, keep_s: float) -> None:
     """Stages 2 and 3 of the module docstring: fills ``out.proposed`` (VEL and POS of the tuned
     axes), ``out.margins`` (measured VEL, model POS), ``margins_model``, ``loops``, ``backoff``,
     ``hunts``."""
@@ -422,23 +448,31 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
     from app.core.tuning.loopfit import design_axis_measured, refine_model
 
     measure = _Measure(client, engine, out, t0)
-    refined_all, finals = {}, {}
+    refined_all, finals, gains_all, td_all = {}, {}, {}, {}
     for axis, pair in models.items():
-        A = axis.upper()
         vel0, _, _ = design_axis(pair, objective)
         first = measure(axis, {d: g for d, (g, _) in vel0.items()}, DESIGN_LEGS, "design")
         refined = [refine_model(m, first[m.direction], vel0[m.direction][0]) if m.direction in first else m
                    for m in pair]
         measured = {d: [(first[d], vel0[d][0])] for d in first}
-        # Td: at most a quarter of the duty-step time constant (the loop fit trades tau for lag),
-        # or half the extra delay the loop measurement found (lead against a measured dead time)
-        td_max = {m.direction: td_limit(m, r) for m, r in zip(pair, refined, strict=True)}
+        td_all[axis] = td_max = {m.direction: td_limit(m, r) for m, r in zip(pair, refined, strict=True)}
         vel, _, _ = design_axis_measured(refined, measured, objective, STAB_HZ[axis], td_max_s=td_max)
-        gains = {d: g for d, (g, _) in vel.items()}
-        final = measure(axis, gains, MEASURE_LEGS, "proposed")
-        left = len(models) - len(finals) - 1  # axes still to measure after this one
-        gains, final = refine_loops(measure, axis, refined, gains, final, objective, td_max,
-                                    reserve_s=AXIS_S * left + RESERVE_S, budget_s=budget_s)
+        gains_all[axis] = {d: g for d, (g, _) in vel.items()}
+        finals[axis] = measure(axis, gains_all[axis], MEASURE_LEGS, "proposed")
+        refined_all[axis] = refined
+    # what the budget leaves: first the axes with a loop that misses a target (down), then
+    # the others up, the lowest stabilisation frequency first (yaw: there the low-frequency
+    # gain is the residual's and the margin over the hardware set is the smallest)
+    order = sorted(models, key=lambda a: STAB_HZ[a])
+    for climb in (False, True):
+        todo = [a for a in order if climb or _missing(finals[a], gains_all[a])]
+        for i, axis in enumerate(todo):
+            gains_all[axis], finals[axis] = refine_loops(
+                measure, axis, refined_all[axis], gains_all[axis], finals[axis], objective, td_all[axis],
+                climb=climb, reserve_s=keep_s + (0.0 if climb else SHORT_LOOP_S * (len(todo) - i - 1)),
+                budget_s=budget_s)
+    for axis in models:
+        A, gains, final = axis.upper(), gains_all[axis], finals[axis]
         # what still misses gets K and K Ts/Ti scaled down together, the factor computed on the
         # measured response (L scales with C); measured again when the budget allows
         factors = {d: backoff_factor(r) for d, r in final.items()}
@@ -447,14 +481,15 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
                 if f < 1.0:
                     gains[d] = scaled(gains[d], f)
                     out.backoff[f"VEL.{A}.{d}"] = f
-            if measure.used_s() + LOOP_S + AXIS_S * left + RESERVE_S <= budget_s:
-                final = measure(axis, gains, MEASURE_LEGS, "backoff")
+            legs = measure.legs_left(budget_s - keep_s)
+            if legs:
+                final = measure(axis, gains, legs, "backoff")
             else:
                 final = {d: scaled_response(r, factors[d]) for d, r in final.items()}
                 out.scaled_from_measurement.extend(f"VEL.{A}.{d}" for d, f in factors.items() if f < 1.0)
         for d, g in gains.items():
             out.proposed[GainKey("VEL", A, d)] = g
-        refined_all[axis], finals[axis] = refined, final
+        finals[axis] = final
     k_pos = search_position(engine, client, out, tuple(models))
     for axis, refined in refined_all.items():
         A = axis.upper()
@@ -494,6 +529,7 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
     from plant.params import load_params
 
     p = load_params(params)
+    meta, specs = load_test_file(tests_path)  # before the measurements: a bad file costs nothing
     out = TuneOutcome()
     t0 = client.last_tick or client.wait_ticks(1)
     out.present = read_gains(client)
@@ -519,13 +555,12 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
             models.setdefault(spec.axis, []).append(model)
         out.models = {f"{m.axis}.{m.direction}": m.as_json() for pair in models.values() for m in pair}
         engine.progress = stage(0.1, 0.45, "measure loops")
-        measure_and_design(client, engine, out, models, objective, t0, budget_s)
+        measure_and_design(client, engine, out, models, objective, t0, budget_s, reserve_s(specs))
     except JobCancelled as exc:
         raise RuntimeError(f"tune cancelled: {exc.reason}") from None
     finally:
         engine.close()
         restore(client, out.present)
-    meta, specs = load_test_file(tests_path)
     docs = {}
 
     def verify(name, gains, lo, hi, tests=None):

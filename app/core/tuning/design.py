@@ -145,6 +145,25 @@ def velocity_candidates(model, rule: dict | None = None, td_max_s: float | None 
     the 5 Hz residual three times larger)."""
     rule = VEL_RULE if rule is None else rule
     td_max_s = model.tau_s / 4 if td_max_s is None else td_max_s
+    key = (model_key(model), tuple(sorted(rule.items())), round(td_max_s, 9))
+    if key not in _CANDIDATES:
+        if len(_CANDIDATES) > 64:
+            _CANDIDATES.clear()
+        _CANDIDATES[key] = _velocity_candidates(model, rule, td_max_s)
+    return list(_CANDIDATES[key])
+
+
+#: velocity_candidates' results by model, rule and derivative bound (a tune asks the same
+#: ones at every design step of an axis)
+_CANDIDATES: dict = {}
+
+
+def model_key(model) -> tuple:
+    """What the loop model of ``model`` depends on (a cache key)."""
+    return (model.K_rad_s, model.tau_s, model.delay_ticks, getattr(model, "lag_s", 0.0), model.d0)
+
+
+def _velocity_candidates(model, rule: dict, td_max_s: float) -> list[tuple[Gain, Margins]]:
     out = []
     plant = plant_response(model) * VEL_FILTER
     for g in LOOP_GAIN_GRID:
@@ -154,12 +173,31 @@ def velocity_candidates(model, rule: dict | None = None, td_max_s: float | None 
             # through the derivative (the next sample takes it back)
             if K * (1 + Td / TICK_S) * FLICKER_RAD_S > flicker_bound(model):
                 continue
-            for Ti in TI_GRID_S:
-                gain = Gain(round(K, 6), round(float(Ti), 6), Td)
-                m = margins(pi_response(gain) * plant)
+            gains = [Gain(round(K, 6), round(float(Ti), 6), Td) for Ti in TI_GRID_S]
+            L = np.array([pi_response(gain) for gain in gains]) * plant
+            for gain, m in zip(gains, margins_rows(L), strict=True):
                 if _passes(m, rule):
                     out.append((gain, m))
     return out
+
+
+def margins_rows(L: np.ndarray, w: np.ndarray = W) -> list[Margins]:
+    """:func:`margins` of every row of ``L`` (loop gains on ``w``), vectorised."""
+    mag = np.abs(L)
+    phase = np.unwrap(np.angle(L), axis=1)
+    ms = np.max(1.0 / np.abs(1.0 + L), axis=1)
+    rows = np.arange(L.shape[0])
+    cross = (mag[:, :-1] >= 1.0) & (mag[:, 1:] < 1.0)
+    k = cross.argmax(axis=1)
+    has = cross[rows, k]
+    pm = (np.degrees(phase[rows, k]) + 180.0 + 180.0) % 360.0 - 180.0
+    pm = np.where(has, pm, np.inf)
+    wc = np.where(has, w[k] / TICK_S / (2 * math.pi), np.nan)
+    rel = np.floor((phase + math.pi) / (2 * math.pi))
+    with np.errstate(divide="ignore"):
+        g = np.where(rel[:, :-1] != rel[:, 1:], -20 * np.log10(mag[:, :-1]), np.inf)
+    gm = g.min(axis=1)
+    return [Margins(float(a), float(b), float(c), float(d)) for a, b, c, d in zip(wc, pm, gm, ms, strict=True)]
 
 
 def _ki(gain: Gain) -> float:

@@ -106,6 +106,32 @@ def lines_pass(gain, usable, rule: dict) -> tuple[bool, float]:
     return pm >= rule["pm_deg"] and ms <= rule["ms"], ms
 
 
+def lines_pass_batch(gains, usable, rule: dict) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`lines_pass` of every gain of ``gains``, vectorised: ``(ok, worst Ms)`` arrays."""
+    n = len(gains)
+    if not n:
+        return np.zeros(0, bool), np.zeros(0)
+    K = np.array([g.K for g in gains])[:, None]
+    ki = np.array([g.K * TICK_S / g.Ti_s if g.Ti_s > 0 else 0.0 for g in gains])[:, None]
+    kd = np.array([g.K * g.Td_s / TICK_S for g in gains])[:, None]
+    pm, ms = np.full(n, np.inf), np.zeros(n)
+    for resp, g0 in usable:
+        z1 = np.exp(-1j * 2 * np.pi * np.asarray(resp.freq_hz) * TICK_S)[None, :]
+        L = np.asarray(resp.L)[None, :] * (K + ki / (1 - z1) + kd * (1 - z1)) / pi_response(g0, z1)
+        ms = np.maximum(ms, np.max(1.0 / np.abs(1.0 + L), axis=1))
+        mag = np.log(np.abs(L))
+        cross = (mag[:, :-1] >= 0.0) & (mag[:, 1:] < 0.0)
+        rows = np.arange(n)
+        k = cross.argmax(axis=1)
+        has = cross[rows, k]
+        x = mag[rows, k] / (mag[rows, k] - mag[rows, k + 1])
+        ph0 = np.angle(L[rows, k])
+        ph1 = ph0 + np.angle(L[rows, k + 1] / L[rows, k])
+        p = (np.degrees(ph0 + x * (ph1 - ph0)) + 180.0 + 180.0) % 360.0 - 180.0
+        pm = np.minimum(pm, np.where(has, p, np.inf))
+    return (pm >= rule["pm_deg"]) & (ms <= rule["ms"]), ms
+
+
 def passing_candidates(model, measured, rule: dict | None = None, td_max_s: float | None = None):
     """The velocity PIs meeting ``rule`` (default :data:`app.core.tuning.design.VEL_RULE`) on
     every measured loop of ``measured`` (``[(LoopResponse, gain it was measured with)]``) as
@@ -119,10 +145,12 @@ def passing_candidates(model, measured, rule: dict | None = None, td_max_s: floa
     out, worst = [], None
     usable = _usable(measured)
     k_max = TRUST_K * max((g.K for _, g in usable), default=math.inf)
-    for gain, m in velocity_candidates(model, MODEL_GROSS_RULE if usable else rule, td_max_s):
-        if gain.K > k_max:
-            continue  # the lines predict a loop only near the gain they were measured with
-        ok, ms = lines_pass(gain, usable, rule)
+    # the lines predict a loop only near the gain they were measured with
+    cands = [c for c in velocity_candidates(model, MODEL_GROSS_RULE if usable else rule, td_max_s) if c[0].K <= k_max]
+    if not usable:
+        return cands
+    oks, mss = lines_pass_batch([g for g, _ in cands], usable, rule)
+    for (gain, m), ok, ms in zip(cands, oks, mss, strict=True):
         if ok:
             out.append((gain, m))
         elif worst is None or ms < worst[0]:
@@ -130,20 +158,59 @@ def passing_candidates(model, measured, rule: dict | None = None, td_max_s: floa
     return out if out or worst is None else [(worst[1], worst[2])]
 
 
-def passes_on(model, measured, gain, td_max_s: float | None) -> bool:
-    """Whether ``gain`` (designed on the other direction) is one of :func:`passing_candidates`
-    of ``model`` and its ``measured`` lines: the trust bound on K, the derivative bound, the
-    flicker bound, the gross rule on the model and the rule on the lines."""
-    from app.core.tuning.design import FLICKER_RAD_S as Q
-    from app.core.tuning.design import VEL_RULE, _passes, flicker_bound, margins, velocity_loop
+def _bounds_ok(model, measured, gain, td_max_s: float | None) -> bool:
+    """The trust bound on K, the derivative bound and the flicker bound of ``model``."""
+    from app.core.tuning.design import FLICKER_RAD_S, flicker_bound
 
     usable = _usable(measured)
     td_max_s = model.tau_s / 4 if td_max_s is None else td_max_s
     if not usable or gain.K > TRUST_K * max(g.K for _, g in usable) or gain.Td_s > td_max_s + 1e-9:
         return False
-    if gain.K * (1 + gain.Td_s / TICK_S) * Q > flicker_bound(model):
-        return False
-    return _passes(margins(velocity_loop(model, gain)), MODEL_GROSS_RULE) and lines_pass(gain, usable, VEL_RULE)[0]
+    return gain.K * (1 + gain.Td_s / TICK_S) * FLICKER_RAD_S <= flicker_bound(model)
+
+
+def _gross_ok(model, gain) -> bool:
+    """:data:`MODEL_GROSS_RULE` on ``model``'s loop with ``gain`` (cached)."""
+    from app.core.tuning.design import _passes, margins, model_key, velocity_loop
+
+    key = (model_key(model), gain)
+    if key not in _GROSS:
+        if len(_GROSS) > 200_000:
+            _GROSS.clear()
+        _GROSS[key] = _passes(margins(velocity_loop(model, gain)), MODEL_GROSS_RULE)
+    return _GROSS[key]
+
+
+def _gross_batch(model, gains) -> list[bool]:
+    """:func:`_gross_ok` of every gain of ``gains`` (the loops computed in chunks)."""
+    from app.core.tuning.design import Z1, _passes, margins_rows, model_key, pi_response, plant_response, vel_filter
+
+    if len(_GROSS) > 200_000:
+        _GROSS.clear()
+    mk = model_key(model)
+    todo = [g for g in gains if (mk, g) not in _GROSS]
+    plant = plant_response(model) * vel_filter()
+    for i in range(0, len(todo), 256):
+        chunk = todo[i:i + 256]
+        L = np.array([pi_response(g, Z1) for g in chunk]) * plant
+        for g, m in zip(chunk, margins_rows(L), strict=True):
+            _GROSS[(mk, g)] = _passes(m, MODEL_GROSS_RULE)
+    return [_GROSS[(mk, g)] for g in gains]
+
+
+def passes_on(model, measured, gain, td_max_s: float | None) -> bool:
+    """Whether ``gain`` (designed on the other direction) is one of :func:`passing_candidates`
+    of ``model`` and its ``measured`` lines: the trust bound on K, the derivative bound, the
+    flicker bound, the rule on the lines and the gross rule on the model."""
+    from app.core.tuning.design import VEL_RULE
+
+    return (_bounds_ok(model, measured, gain, td_max_s) and lines_pass(gain, _usable(measured), VEL_RULE)[0]
+            and _gross_ok(model, gain))
+
+
+#: the gross check of :func:`passes_on` by model and gain (the same pairs recur at every
+#: design step of an axis)
+_GROSS: dict = {}
 
 
 #: the position P the velocity PI's score assumes (1/s); the P itself is found on the
@@ -168,6 +235,11 @@ def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_s
     :func:`app.core.tuning.design.design_axis`."""
     from app.core.tuning.design import _ki, margins, velocity_loop
 
+    if objective == "stabilise" and len(pair) == 2 and all(measured.get(m.direction) for m in pair):
+        common = common_candidates(pair, measured, td_max_s or {})
+        if common:
+            best = _pick_stabilise(pair, common, f_stab_hz)
+            return _with_position(pair, {m.direction: (best, margins(velocity_loop(m, best))) for m in pair})
     vel = {}
     cands = {m.direction: passing_candidates(m, measured.get(m.direction, []),
                                              td_max_s=(td_max_s or {}).get(m.direction)) for m in pair}
@@ -176,11 +248,6 @@ def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_s
             from app.core.tuning.design import design_velocity
 
             design_velocity(model, objective)  # raises with the rule in the message
-    if objective == "stabilise" and len(pair) == 2 and all(measured.get(m.direction) for m in pair):
-        common = common_candidates(pair, measured, cands, td_max_s or {})
-        if common:
-            best = _pick_stabilise(pair, common, f_stab_hz)
-            return _with_position(pair, {m.direction: (best, margins(velocity_loop(m, best))) for m in pair})
     for model in pair:
         meas = measured.get(model.direction, [])
         if objective == "track" or not meas:
@@ -192,17 +259,24 @@ def design_axis_measured(pair, measured: dict, objective: str = "stabilise", f_s
     return _with_position(pair, vel)
 
 
-def common_candidates(pair, measured, cands, td_max_s) -> list:
+def common_candidates(pair, measured, td_max_s) -> list:
     """The gains that are candidates of both directions (:func:`passing_candidates` of one,
-    :func:`passes_on` the other's model and lines)."""
+    :func:`passes_on` the other's model and lines); one set for both directions may take
+    the larger direction's derivative bound."""
+    from app.core.tuning.design import VEL_RULE
+
     out, seen = [], set()
-    # one set for both directions: its derivative may be the larger direction's bound
     td = max((td_max_s.get(m.direction, m.tau_s / 4) for m in pair), default=None)
     for m, other in (pair, pair[::-1]):
-        for gain, _ in passing_candidates(m, measured[m.direction], td_max_s=td) if td else cands[m.direction]:
-            if gain not in seen and passes_on(other, measured[other.direction], gain, td):
-                out.append(gain)
-            seen.add(gain)
+        gains = [g for g, _ in passing_candidates(m, measured[m.direction], td_max_s=td) if g not in seen]
+        seen.update(gains)
+        # (passing_candidates' fallback, the lowest Ms, may miss the rule on its own lines)
+        own, _ = lines_pass_batch(gains, _usable(measured[m.direction]), VEL_RULE)
+        meas = measured[other.direction]
+        gains = [g for g, ok in zip(gains, own, strict=True) if ok and _bounds_ok(other, meas, g, td)]
+        theirs, _ = lines_pass_batch(gains, _usable(meas), VEL_RULE)
+        gains = [g for g, ok in zip(gains, theirs, strict=True) if ok]
+        out += [g for g, ok in zip(gains, _gross_batch(other, gains), strict=True) if ok]
     return out
 
 
