@@ -7,15 +7,17 @@
    (:func:`app.core.tuning.design.design_axis`);
 3. measure: a ``loop`` test (JVEL, multisine) per axis with those PIs; the plant model is
    refined on the measured response and the cascade designed again on the refined model and
-   the measured lines together (:func:`app.core.tuning.loopfit.design_axis_measured`); the
+   the measured lines together (:func:`app.core.tuning.loopfit.design_axis_measured`; under
+   ``stabilise`` one set for both directions when one meets the rule on both); the
    proposed velocity PIs are measured once more: the margins reported are those measured
-   (``margins``; the model's in ``margins_model``).  A loop that misses PM >= 45 deg or
-   Ms <= 1.6 (or GM >= 6 dB where the band has a phase crossover) gets its K and integral
-   gain scaled by the largest of :data:`BACKOFF_STEPS` at which the measured response,
-   scaled so, meets them, and is measured again when the budget allows (otherwise the
-   scaled measured response is reported: ``scaled_from_measurement``); a loop measured with
-   room (every direction's Ms <= :data:`CLIMB_MS`) is designed again on that measurement
-   alone and measured, up to :data:`CLIMB_STEPS` times while the budget allows (``climb``);
+   (``margins``; the model's in ``margins_model``).  With what the budget leaves, the loops
+   are refined on their own measurements (:func:`refine_loops`: first the axes with a loop
+   that misses PM >= 45 deg, Ms <= 1.6 or GM >= 6 dB where the band has a phase crossover,
+   designed down; then, the lowest stabilisation frequency first, up: designed again on the
+   measurement, or a measured :func:`step_up`); a loop that still misses gets its K and
+   integral gain scaled by the largest of :data:`BACKOFF_STEPS` at which the measured
+   response, scaled so, meets them, and is measured again when the budget allows
+   (otherwise the scaled measured response is reported: ``scaled_from_measurement``);
    the position P of each axis is one level of :data:`K_POS_LEVELS` below the largest at
    which the axis does not hunt at rest after a small step (``hunt`` kind, :func:`search_position`);
 4. verify: the seed test file with the present set and with the proposed set, side by side
@@ -35,11 +37,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from app.core.jobs import JobCancelled
 from app.core.testkinds import DEG, TestSpec
 from app.core.tuning.guard import ExperimentAborted
+from app.core.tuning.refine import (
+    any_missing,
+    backoff_factor,
+    loop_metrics,
+    misses,
+    refine_loops,
+    scaled_response,
+    td_limit,
+)
 from protocol.types import AXES, Gain, GainKey, all_gain_keys
 
 #: start angles (rad) of the positive and negative runs, inside the joint limits with room;
@@ -50,11 +59,9 @@ LEVEL_RATES_RAD_S = (0.5, 0.9, 1.3)
 SEED_TESTS = "assets/tests/seed.toml"
 #: device-time budget of a whole tune (s; issue 11: the whole gimbal in at most 5 min)
 BUDGET_S = 300.0
-#: back-off factors of a measured loop that misses its targets (K and K Ts/Ti scaled)
-BACKOFF_STEPS = (0.9, 0.8, 0.7, 0.6, 0.5)
 #: legs per direction of the design (first) and of the proposed set's loop measurement
 DESIGN_LEGS = 2
-MEASURE_LEGS = 3
+MEASURE_LEGS = 2
 #: device time a verification run takes beyond its tests' own (s per test: moves, marks)
 VERIFY_OVERHEAD_S = 0.15
 #: hunting probes kept in the budget (a bisection over K_POS_LEVELS takes at most four)
@@ -69,10 +76,6 @@ def reserve_s(specs) -> float:
 
     verify_s = sum(t.device_ticks() for t in specs) * 0.01 + VERIFY_OVERHEAD_S * len(specs)
     return HUNT_PROBES * HUNT.device_ticks(TestSpec("hunt", params=dict(HUNT.param_keys))) * 0.01 + 2 * verify_s
-#: a measured direction with Ms at or below CLIMB_MS, or missing a target, is designed again
-#: on that measurement (at most REFINE_STEPS more measurements per axis, :func:`refine_loops`)
-CLIMB_MS = 1.5
-REFINE_STEPS = 3
 #: device time of a loop measurement of DESIGN_LEGS (s): what an axis still missing a target
 #: keeps for its own settle step while another settles
 SHORT_LOOP_S = 12.1
@@ -231,29 +234,6 @@ def read_gains(client) -> dict[GainKey, Gain]:
     return {k: client.get_gain(k) for k in all_gain_keys()}
 
 
-def loop_metrics(resp) -> dict:
-    """The ``margins`` entry of one measured direction (same keys as the model's)."""
-    def val(x):
-        return None if x is None or not math.isfinite(x) else round(float(x), 4)
-
-    return {"crossover_hz": val(resp.crossover_hz), "pm_deg": val(resp.phase_margin_deg),
-            "gm_db": val(resp.gain_margin_db), "ms": val(resp.ms), "bins_used": int(len(resp.freq_hz))}
-
-
-def misses(m: dict) -> list[str]:
-    """What a measured velocity loop (``loop_metrics``) misses of :data:`design.VEL_TARGET`."""
-    from app.core.tuning.design import VEL_TARGET as T
-
-    out = []
-    if m["pm_deg"] is not None and m["pm_deg"] < T["pm_deg"]:
-        out.append(f"PM {m['pm_deg']:.0f} deg < {T['pm_deg']:g}")
-    if m["ms"] is None or m["ms"] > T["ms"]:
-        out.append(f"Ms {m['ms']} > {T['ms']:g}")
-    if m["gm_db"] is not None and m["gm_db"] < T["gm_db"]:
-        out.append(f"GM {m['gm_db']:.1f} dB < {T['gm_db']:g}")
-    return out
-
-
 class _Measure:
     """Loop measurements of velocity PIs on the device (JVEL multisine, ``loop`` kind)."""
 
@@ -298,29 +278,6 @@ K_POS_LEVELS = (16.0, 20.0, 25.0, 32.0, 40.0, 50.0, 63.0, 80.0, 100.0, 125.0, 16
 HUNT_PROBE_S = 4.6
 
 
-def scaled_response(resp, factor: float):
-    """The measured loop ``resp`` with its PI scaled by ``factor`` (``L factor``), margins again."""
-    import dataclasses
-
-    from app.core.tuning.frf import margins as frd_margins
-
-    if factor == 1.0 or len(resp.freq_hz) < 3:
-        return resp
-    return frd_margins(dataclasses.replace(resp, L=np.asarray(resp.L) * factor))
-
-
-def backoff_factor(resp) -> float:
-    """1.0 when the measured loop ``resp`` meets the targets, else the largest of
-    :data:`BACKOFF_STEPS` at which the same response with the PI scaled meets them (the
-    smallest when none does)."""
-    if not misses(loop_metrics(resp)):
-        return 1.0
-    for f in BACKOFF_STEPS:
-        if not misses(loop_metrics(scaled_response(resp, f))):
-            return f
-    return BACKOFF_STEPS[-1]
-
-
 def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
     """Per axis the position P one level of :data:`K_POS_LEVELS` below the largest at which it
     does not hunt after a small step (``hunt`` test kind, all axes at once, the proposed
@@ -356,88 +313,6 @@ def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
     return found
 
 
-def td_limit(model, refined) -> float:
-    """The largest derivative time the design may use on a direction: a quarter of the
-    duty-step time constant (lead where the mechanical pole lags) or, when the loop
-    measurement found an extra delay, half of the refined lag and time constant together
-    (lead against what the loop lags by near the crossover; the loop fit trades one for the
-    other).  None on a direction that leads its model (pitch)."""
-    lag = refined.lag_s if refined.lag_s > 0 else 0.0
-    return max(model.tau_s / 4, (refined.tau_s + lag) / 2 if lag else 0.0)
-
-
-#: a step up multiplies K and K Ts/Ti by this factor
-STEP_UP = 1.25
-
-
-def _stiffer(new: dict, old: dict) -> bool:
-    return all(new[d].K >= old[d].K and new[d].K / new[d].Ti_s >= old[d].K / old[d].Ti_s for d in old) and new != old
-
-
-def step_up(model, gain: Gain, td_max_s: float | None) -> Gain:
-    """``gain`` with K and K Ts/Ti :data:`STEP_UP` times larger and the largest derivative
-    time of the design grid within ``td_max_s`` (lead for the larger gain), or ``gain`` when
-    that breaks the encoder-flicker bound."""
-    from app.core.tuning.design import FLICKER_RAD_S, TD_GRID_S, flicker_bound
-
-    td = max([t for t in TD_GRID_S if t <= (td_max_s or 0.0) + 1e-9] + [gain.Td_s])
-    up = Gain(round(gain.K * STEP_UP, 6), gain.Ti_s, td)
-    return gain if up.K * (1 + td / 0.01) * FLICKER_RAD_S > flicker_bound(model) else up
-
-
-def _missing(resp, gains) -> bool:
-    return any(misses(loop_metrics(r)) for r in resp.values()) or len(resp) < len(gains)
-
-
-def refine_loops(measure, axis, refined, gains, final, objective, td_max, *, climb, reserve_s, budget_s):
-    """Up to :data:`REFINE_STEPS` more measurements of one axis while ``reserve_s`` of the
-    budget stays free (``climb`` False: only while a loop misses a target).  A direction that
-    misses: the axis is designed again on that measurement alone (down: the prediction from
-    lines measured near the gain holds).  Every direction with room (Ms <= :data:`CLIMB_MS`):
-    designed again on it (up).  When that design is not stiffer, or the loops meet the
-    targets without room: a step up (:func:`step_up`) is measured, since the prediction from
-    a measurement is pessimistic at higher gain (friction and the encoder make the measured
-    plant depend on the gain).  New gains that miss after gains that met the targets: back
-    to those, and stop.  Returns the gains and their measured responses."""
-    from app.core.testkinds.loop import STAB_HZ
-    from app.core.tuning.loopfit import design_axis_measured
-
-    def missing(resp):
-        return _missing(resp, gains)
-
-    met = None if missing(final) else (gains, final)
-    for _ in range(REFINE_STEPS):
-        room = all(r.ms is not None and r.ms <= CLIMB_MS for r in final.values())
-        down = missing(final)
-        legs = measure.legs_left(budget_s - reserve_s)
-        if (not down and not climb) or len(final) < len(gains) or not legs:
-            break
-        nxt = gains
-        if room or down:
-            vel, _, _ = design_axis_measured(refined, {d: [(final[d], gains[d])] for d in final}, objective,
-                                             STAB_HZ[axis], td_max_s=td_max)
-            nxt = {d: g for d, (g, _) in vel.items()}
-        if not down and not _stiffer(nxt, gains):
-            # the lines, measured at this gain, see no room above it (they are pessimistic
-            # there): a step up measured instead
-            # (one set for both directions stays one set: the larger derivative bound)
-            same = len(set(gains.values())) == 1
-            nxt = {m.direction: step_up(m, gains[m.direction], max(td_max.values()) if same else td_max[m.direction])
-                   for m in refined}
-        if nxt == gains:
-            break
-        again = measure(axis, nxt, legs, "settle" if down else "climb")
-        if not missing(again):
-            gains, final = nxt, again
-            met = (gains, final)
-        elif met is not None:
-            gains, final = met  # the last gains that met the targets stay
-            break
-        else:
-            gains, final = nxt, again
-    return dict(gains), dict(final)
-
-
 def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list], objective: str,
                        t0: int, budget_s: float, keep_s: float) -> None:
     """Stages 2 and 3 of the module docstring: fills ``out.proposed`` (VEL and POS of the tuned
@@ -465,7 +340,7 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
     # gain is the residual's and the margin over the hardware set is the smallest)
     order = sorted(models, key=lambda a: STAB_HZ[a])
     for climb in (False, True):
-        todo = [a for a in order if climb or _missing(finals[a], gains_all[a])]
+        todo = [a for a in order if climb or any_missing(finals[a], gains_all[a])]
         for i, axis in enumerate(todo):
             gains_all[axis], finals[axis] = refine_loops(
                 measure, axis, refined_all[axis], gains_all[axis], finals[axis], objective, td_all[axis],

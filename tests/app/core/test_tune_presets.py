@@ -1,13 +1,16 @@
 """``kardan tune`` (issue 11 part 3) on the default preset and on presets it was never tuned on.
 
+``bench/bench_tune.py --sweep`` runs the same tunes over seeds 0-4 (docs/tuning.md).
+
 One ``run_tune`` per preset on the lock-step ``direct`` link (module-scoped: the four tunes
-are the slow part, about 15 s of wall time each), the present set Table 3.1's hardware
-column.  The tool is told nothing of the preset: it reads the motor constants of
-``assets/gimbal.toml`` and measures.  Asserted on the measured numbers: every velocity loop
-it proposes meets PM >= 45 deg and Ms <= 1.6 on the gimbal (or the tool says which does
-not), the proposed position steps settle without limit cycle, a verified set is nowhere
-worse than the hardware set's stabilisation residual, the present gains are back in RAM
-afterwards, and the whole gimbal takes at most 300 s of device time.
+are the slow part, 10-30 s of wall time each), the present set Table 3.1's hardware column.
+The tool is told nothing of the preset: it reads the motor constants of
+``assets/gimbal.toml`` and measures.  Asserted on the measured numbers, on every preset:
+all three axes tuned, every velocity loop it proposes measured with PM >= 45 deg,
+Ms <= 1.6 and GM >= 6 dB on the gimbal, the proposed position steps settle without limit
+cycle, the set verified: nowhere worse than the hardware set's stabilisation residual and
+at least 30 % better on one axis, the present gains back in RAM afterwards, and the whole
+gimbal in at most 300 s of device time.
 """
 
 from __future__ import annotations
@@ -74,23 +77,27 @@ def test_tune_stays_in_budget_and_writes_nothing_without_apply(tunes, name):
 
 
 @pytest.mark.parametrize("name", PRESETS)
-def test_proposed_velocity_loops_meet_the_measured_targets(tunes, name):
+def test_every_axis_is_tuned_and_every_velocity_loop_meets_the_measured_targets(tunes, name):
     out, _ = tunes[name]
-    tuned = [a for a in ("yaw", "roll", "pitch") if a not in out.kept_present]
-    for axis in tuned:
+    assert out.kept_present == [] and out.unmet == [], (out.kept_present, out.unmet)
+    for axis in ("YAW", "ROLL", "PITCH"):
         for d in ("P", "N"):
-            key = f"VEL.{axis.upper()}.{d}"
-            m = out.margins[key]
-            if any(u.startswith(key) for u in out.unmet):
-                continue  # the tool says this loop misses (reported, not hidden)
+            key = f"VEL.{axis}.{d}"
+            m = out.margins[key]  # measured on the gimbal: the proposed gains' own loop test
+            assert key not in out.scaled_from_measurement
             assert m["pm_deg"] is None or m["pm_deg"] >= 45.0, (key, m)
             assert m["ms"] is not None and m["ms"] <= 1.6, (key, m)
             assert m["gm_db"] is None or m["gm_db"] >= 6.0, (key, m)
             assert m["bins_used"] >= 8
-    # the proposal of a kept axis is its present set, and its tuned margins are not claimed
-    for axis in out.kept_present:
-        assert all(out.proposed[k] == out.present[k] for k in out.proposed if k.axis.lower() == axis)
-        assert not any(k.split(".")[1].lower() == axis for k in out.margins)
+        # stabilise: one set for both directions (the firmware switches the set with the
+        # sign of the rate reference; a different set kicks the duty at every reversal)
+        assert out.proposed[GainKey("VEL", axis, "P")] == out.proposed[GainKey("VEL", axis, "N")]
+        assert out.proposed[GainKey("VEL", axis, "P")] != out.present[GainKey("VEL", axis, "P")]
+    # the margins reported are those of a loop test run with exactly the proposed gains
+    for axis in ("yaw", "roll", "pitch"):
+        runs = [loop for loop in out.loops if loop["axis"] == axis
+                and all(out.proposed[GainKey("VEL", axis.upper(), d)] == Gain(*g) for d, g in loop["gains"].items())]
+        assert runs and runs[-1]["directions"] == {d: out.margins[f"VEL.{axis.upper()}.{d}"] for d in ("P", "N")}
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -128,22 +135,13 @@ def test_position_gain_is_one_level_below_the_largest_that_does_not_hunt(tunes, 
 
 
 def test_default_and_unseen_presets_beat_the_hardware_set_by_30_percent_on_an_axis(tunes):
-    """Section 3: no stabilisation residual worse than the hardware set's, at least 30 %
-    smaller on one axis: verified on the default (all three axes tuned), 4S and friction
-    presets.  On the 200 g payload roll and pitch win too, but the tuned yaw loses its
-    residual and the budget leaves no room for the run with yaw kept, so it is not verified
-    (docs/tuning.md)."""
+    """Section 3 on every preset, all three axes tuned: verified (every position step settles
+    in the 2 % band, overshoot <= 10 %, no limit cycle), no stabilisation residual more than
+    2 % worse than the hardware set's in the same run, at least 30 % smaller on one axis."""
     for name in PRESETS:
         out, _ = tunes[name]
-        failing = {row["axis"] for row in out.verify["tests"] if row["failures"]}  # empty when verified
-        changes = {row["axis"]: row["residual_change_pct"] for row in out.verify["tests"]
-                   if row["kind"] == "stabilise" and row["axis"] not in {*out.kept_present, *failing}}
-        assert changes and min(changes.values()) <= -30.0, (name, changes)
+        assert out.passed, (name, [(r["name"], r["failures"]) for r in out.verify["tests"] if r["failures"]])
+        changes = {row["axis"]: row["residual_change_pct"] for row in out.verify["tests"] if row["kind"] == "stabilise"}
+        assert set(changes) == {"yaw", "roll", "pitch"}, (name, changes)
+        assert min(changes.values()) <= -30.0, (name, changes)
         assert all(math.isfinite(c) and c <= 2.0 for c in changes.values()), (name, changes)
-        if name != "200 g camera":
-            assert out.passed, name
-    default, _ = tunes["default"]
-    assert default.kept_present == [] and not default.unmet  # yaw tuned too, every loop meets the targets
-    payload, _ = tunes["200 g camera"]
-    yaw = [row for row in payload.verify["tests"] if row["axis"] == "yaw" and row["failures"]]
-    assert payload.passed is False and yaw
