@@ -61,7 +61,7 @@ SEED_TESTS = "assets/tests/seed.toml"
 BUDGET_S = 300.0
 #: legs per direction of the design (first) and of the proposed set's loop measurement
 DESIGN_LEGS = 2
-MEASURE_LEGS = 2
+MEASURE_LEGS = 3
 #: device time a verification run takes beyond its tests' own (s per test: moves, marks)
 VERIFY_OVERHEAD_S = 0.15
 #: hunting probes kept in the budget (a bisection over K_POS_LEVELS takes at most four)
