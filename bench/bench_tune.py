@@ -29,8 +29,16 @@ def _seeds(text: str) -> list[int]:
     return [int(s) for s in text.split(",")]
 
 
+def _vals(out, key: str) -> list[float]:
+    """The proposed set's ``key`` over the position steps of the verification."""
+    return [row[key]["proposed"] for row in out.verify["tests"]
+            if row["kind"] == "step" and row["name"].startswith("pos") and row.get(key, {}).get("proposed") is not None]
+
+
 def sweep_row(name: str, seed: int, out) -> dict:
     """One line of the sweep from a :class:`app.core.tuning.autotune.TuneOutcome`."""
+    from protocol.types import GainKey
+
     vel = [m for k, m in out.margins.items() if k.startswith("VEL.")]
     change = {row["axis"]: row.get("residual_change_pct") for row in out.verify["tests"] if row["kind"] == "stabilise"}
     return {"preset": name, "seed": seed, "verified": out.passed, "kept": list(out.kept_present),
@@ -38,6 +46,14 @@ def sweep_row(name: str, seed: int, out) -> dict:
             "worst_pm_deg": min((m["pm_deg"] for m in vel if m["pm_deg"] is not None), default=None),
             "worst_ms": max((m["ms"] for m in vel if m["ms"] is not None), default=None),
             "unmet": list(out.unmet), "device_s": round(out.device_s, 1),
+            "k_pos": {a: out.proposed[GainKey("POS", a.upper(), "P")].K for a in ("yaw", "roll", "pitch")},
+            "vel": {f"{k.axis}.{k.direction}": [g.K, g.Ti_s, g.Td_s]
+                    for k, g in out.proposed.items() if k.loop == "VEL"},
+            "residual_deg": {row["axis"]: row["residual_peak_deg"] for row in out.verify["tests"]
+                             if row["kind"] == "stabilise"},
+            "pos_settling_s": [min(_vals(out, "settling_time_s"), default=None),
+                               max(_vals(out, "settling_time_s"), default=None)],
+            "pos_overshoot_max_pct": max(_vals(out, "overshoot_pct"), default=None),
             "failures": sorted({f"{row['name']}: {f}" for row in out.verify["tests"] for f in row["failures"]})}
 
 
