@@ -349,3 +349,78 @@ def test_last_status_is_none_until_a_status_arrives_and_the_reader_never_holds_t
         assert client.last_status == StatusSample(100, "IDLE", False, 12.0, 0, 0)
     finally:
         client.close()
+
+
+# -- fourth round: what the fresh sample of 800 (seed 19) left ---------------------------------------
+class NamelessPort(ScriptedPort):
+    name = property(lambda self: (_ for _ in ()).throw(AttributeError("name")))
+
+
+def test_a_transport_without_a_name_gives_the_client_the_name_uart():
+    client = UartClient(NamelessPort())
+    try:
+        assert client.name == "uart" and client._reader.name == "uart-reader:uart"
+    finally:
+        client.close()
+
+
+def test_an_undecodable_frame_reports_why():
+    port = ScriptedPort([encode_frame("FOO", ("1", "2"))])
+    client = UartClient(port)
+    bad = []
+    client.add_listener(lambda e, p: bad.append(p) if e == "bad_frame" else None)
+    port.go.set()
+    try:
+        assert wait_until(lambda: bad)
+        assert bad == ["unexpected $FOO frame with 2 fields"] and client.stats()["rx_bad"] == 1
+    finally:
+        client.close()
+
+
+def test_close_fails_a_waiting_command_with_link_closed():
+    host, _dev = pipe_pair()  # never answers
+    client = UartClient(host, timeout_s=30.0)
+    out = []
+
+    def ping():
+        try:
+            client.ping()
+        except LinkLost as exc:
+            out.append(str(exc))
+
+    th = threading.Thread(target=ping, daemon=True)
+    th.start()
+    assert wait_until(lambda: client.stats()["tx_frames"] == 1)
+    client.close()
+    th.join(10.0)  # far less than its 30 s: the close ended the wait
+    assert out == ["link host closed"]
+
+
+def test_no_coalescing_pause_while_a_reply_is_owed():
+    """Telemetry that arrives before a command's reply must not put the reader to sleep
+    (client docstring, "Coalescing"): the reply is taken at once, without a retry."""
+    host, dev = pipe_pair()
+
+    def device():
+        dec = FrameDecoder()
+        while True:
+            try:
+                data = dev.read(4096, 0.05)
+            except LinkLost:
+                return
+            if not data and dev.closed:
+                return
+            for frame in dec.feed(data):
+                if frame.type == "PING":
+                    dev.write(t_frame(1))
+                    wait_until(lambda: host.pending_bytes() == 0)  # the reader has the $T
+                    wait_until(lambda: False, timeout_s=0.05)  # and has handled it
+                    dev.write(m.encode_pong("fw"))
+
+    threading.Thread(target=device, daemon=True).start()
+    client = UartClient(host, timeout_s=1.0, coalesce_s=30.0)  # a pause no test run outlasts
+    try:
+        assert client.ping().firmware_id == "fw"
+        assert client.stats()["retries"] == 0 and client.last_tick == 1
+    finally:
+        client.close()

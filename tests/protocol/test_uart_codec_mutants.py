@@ -301,3 +301,59 @@ def test_truth_round_trip_and_a_status_of_an_unknown_mode():
 def frame_of_raw(raw: bytes) -> Frame:
     (f,) = FrameDecoder().feed(raw)
     return f
+
+
+# -- fourth round: what the fresh sample of 800 (seed 19) left ---------------------------------------
+@pytest.mark.parametrize("type_,fields,code,detail", [
+    ("MODE", ("I" * 25,), "FIELDS", "field longer than 24 characters"),
+    ("TRATE", ("5.0",), "FIELDS", "rate '5.0' is not an integer"),
+    ("SIM", ("BASE", "TILT", "0.1", "1"), "FIELDS", "unknown name 'TILT'"),
+])
+def test_the_last_rejection_reasons(type_, fields, code, detail):
+    f = Frame(type_, fields, b"")  # a field over 24 characters cannot be framed by encode_frame
+    with pytest.raises(CommandRejected) as exc:
+        m.decode_command(f)
+    assert (exc.value.command, exc.value.code, exc.value.detail) == (type_, code, detail)
+
+
+def test_a_bad_field_character_and_a_short_status_say_so():
+    with pytest.raises(FrameError) as exc:
+        encode_frame("MODE", ("a\tb",))
+    assert str(exc.value) == "field 'a\\tb' holds a character that is not allowed"
+    with pytest.raises(ProtocolError) as exc:
+        m.decode_reply(frame_of("S", "1", "2"))
+    assert str(exc.value) == "$S needs 6 fields, got 2"
+
+
+def test_decode_int_sentence_gives_integers_even_when_nothing_is_kept():
+    from protocol.uart.decode import T_SENTENCE, decode_int_sentence
+
+    for frames in ([encode_frame("PING")], [t_frame(1)[:-5] + b"00\r\n"], [t_frame(1, "1.5")]):
+        idx, values = decode_int_sentence(index_of(frames), T_SENTENCE)
+        assert idx.size == 0 and values.shape == (0, 16) and values.dtype == np.int64
+
+
+def test_status_frames_among_the_given_indices_only():
+    s1 = m.encode(StatusSample(100, "ATT", True, 16.8, 0, 0))
+    s2 = m.encode(StatusSample(200, "ATT", True, 16.7, 0, 0))
+    rows, bad = decode_status_frames(index_of([s1, t_frame(1), s2]), np.array([2]))
+    assert [r[1] for r in rows] == [200] and bad == 0
+
+
+def test_the_shortest_frames_of_a_telemetry_type_are_telemetry_and_bad():
+    short_t = encode_frame("T", ("5",))  # '$T,5*HH\r\n': a $T, of the wrong field count
+    short_s = encode_frame("S", ("5",))
+    out = decode_frames(index_of([t_frame(1), short_t, short_s, m.encode_ack("MODE")]))
+    assert out.tick.tolist() == [1] and out.bad_frames == 2 and out.other.tolist() == [3]
+
+
+def test_a_known_type_frame_of_129_bytes_is_too_long_and_of_128_kept():
+    dec = FrameDecoder()
+    assert len(dec.feed(encode_frame("PONG", ("1", "x")))) == 1  # PONG is known now
+    for size in (128, 129):
+        body = "PONG,1," + "x" * (size - 13)  # "$" body "*HH" "\r\n"
+        frame = encode_frame_unchecked(body)
+        assert len(frame) == size
+        frames = dec.feed(frame)
+        assert [f.raw for f in frames] == ([frame] if size == 128 else [])
+    assert dec.dropped_too_long == 1 and dec.dropped_total == 1
