@@ -424,3 +424,56 @@ def test_no_coalescing_pause_while_a_reply_is_owed():
         assert client.stats()["retries"] == 0 and client.last_tick == 1
     finally:
         client.close()
+
+
+# -- fifth round: what the fresh sample of 400 (seed 20) left ----------------------------------------
+def test_byte_counters_add_up_over_chunks_and_commands():
+    first, second = t_frame(1), t_frame(2) + t_frame(3)
+    port = ScriptedPort([first, second])
+    client = UartClient(port, timeout_s=1.0)
+    port.go.set()
+    try:
+        assert wait_until(lambda: client.last_tick == 3)
+        assert wait_until(lambda: client.stats()["rx_bytes"] == len(first) + len(second))
+    finally:
+        client.close()
+    assert client.connected is False  # closed: False, not just falsy
+    device = ReplyingDevice({})
+    client = UartClient(device.host, timeout_s=1.0)
+    try:
+        client.set_mode("IDLE")
+        client.stop()
+        assert client.stats()["tx_bytes"] == len(b"$MODE,IDLE*" + b"00\r\n") + len(b"$STOP*" + b"00\r\n")
+    finally:
+        client.close()
+
+
+def test_a_full_chunk_is_followed_by_the_next_read_at_once():
+    """Client docstring, "Coalescing": no pause after a full READ_CHUNK_BYTES chunk."""
+    from protocol.uart.client import READ_CHUNK_BYTES
+
+    filler = t_frame(1) * (READ_CHUNK_BYTES // len(t_frame(1)))
+    full = (filler + b"x" * READ_CHUNK_BYTES)[:READ_CHUNK_BYTES]  # bytes after the frames: skipped
+    port = ScriptedPort([full, b"\n" + t_frame(2)])
+    client = UartClient(port, coalesce_s=30.0)  # a pause no test run outlasts
+    port.go.set()
+    try:
+        assert wait_until(lambda: client.last_tick == 2)
+    finally:
+        client.close()
+
+
+def test_a_lockstep_grant_whose_telemetry_never_comes_times_out_saying_so():
+    class Mute(LockstepScriptedPort):
+        def produced_bytes(self) -> int:
+            return 100  # bytes it claims to have made readable, never delivered
+
+    port = Mute()
+    port.go.set()
+    client = UartClient(port)
+    try:
+        with pytest.raises(ReplyTimeout) as exc:
+            client.wait_ticks(1, timeout_s=0.2)
+        assert str(exc.value) == "no telemetry of the granted ticks from scripted"
+    finally:
+        client.close()

@@ -357,3 +357,14 @@ def test_a_known_type_frame_of_129_bytes_is_too_long_and_of_128_kept():
         frames = dec.feed(frame)
         assert [f.raw for f in frames] == ([frame] if size == 128 else [])
     assert dec.dropped_too_long == 1 and dec.dropped_total == 1
+
+
+# -- fifth round: what the fresh sample of 400 (seed 20) left ----------------------------------------
+def test_gain_reply_numbers_carry_six_decimals_and_a_bad_truth_switch_names_sim():
+    from protocol.types import Gain, GainKey
+
+    reply = m.encode_gain_reply(GainKey("VEL", "PITCH", "P"), Gain(0.05, 1.6, 0.0))
+    assert reply == encode_frame("GAIN", ("VEL", "PITCH", "P", "0.0500000", "1.600000", "0.000000"))
+    with pytest.raises(CommandRejected) as exc:
+        m.decode_command(frame_of("SIM", "TRUTH", "2"))
+    assert (exc.value.command, exc.value.code, exc.value.detail) == ("SIM", "FIELDS", "unknown name '2'")
