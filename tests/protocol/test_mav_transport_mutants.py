@@ -224,6 +224,17 @@ def opened(monkeypatch):
         made["h"].close()
 
 
+def _mute_opened_gimbal(opened, monkeypatch) -> None:
+    """open_mavlink_client gets a harness whose gimbal says nothing."""
+    def muted(transport_, **kwargs):
+        h = MavHarness(client_key=kwargs.pop("signing_key"), **kwargs)
+        h.mute_gimbal = True
+        opened["h"] = h
+        return h.client
+
+    monkeypatch.setattr(client_mod, "MavlinkClient", muted)
+
+
 def test_open_discovers_and_takes_control(opened):
     c = client_mod.open_mavlink_client("udpin:127.0.0.1:1", baud=57600, heartbeat_timeout_s=2.0)
     h = opened["h"]
@@ -277,13 +288,7 @@ def test_open_writes_a_tlog(opened, tmp_path):
 def test_open_failure_closes_and_raises(opened, monkeypatch):
     from protocol.errors import ReplyTimeout
 
-    def muted(transport_, **kwargs):
-        h = MavHarness(client_key=kwargs.pop("signing_key"), **kwargs)
-        h.mute_gimbal = True
-        opened["h"] = h
-        return h.client
-
-    monkeypatch.setattr(client_mod, "MavlinkClient", muted)
+    _mute_opened_gimbal(opened, monkeypatch)
     with pytest.raises(ReplyTimeout):
         client_mod.open_mavlink_client("udpin:127.0.0.1:1", discovery_timeout_s=0.4)
     assert opened["h"].pipe.closed
@@ -306,13 +311,7 @@ def test_a_socket_that_breaks_under_a_read_is_link_lost(pair):
 def test_open_waits_10_s_for_a_gimbal_by_default(opened, monkeypatch):
     from protocol.errors import ReplyTimeout
 
-    def muted(transport_, **kwargs):
-        h = MavHarness(client_key=kwargs.pop("signing_key"), **kwargs)
-        h.mute_gimbal = True
-        opened["h"] = h
-        return h.client
-
-    monkeypatch.setattr(client_mod, "MavlinkClient", muted)
+    _mute_opened_gimbal(opened, monkeypatch)
     with pytest.raises(ReplyTimeout, match=r"^no MAVLink gimbal heartbeat within 10 s$"):
         client_mod.open_mavlink_client("udpin:127.0.0.1:1")
     assert opened["h"].now() == pytest.approx(10.0, abs=0.02)
