@@ -686,3 +686,22 @@ def test_real_client_reads_on_a_daemon_thread_of_its_own():
         c.close()
     assert not c._reader.is_alive()
     assert t.closed.is_set()
+
+
+def test_anyone_may_steer_while_nobody_has_control(h):
+    h.client.discover()
+    assert h.client.control_ids == ((0, 0), (0, 0)) and h.client.in_control is False
+    h.client.set_setpoint("ATT", (0.0, 0.0, 0.1))
+    assert len(h.sent_of("GIMBAL_MANAGER_SET_ATTITUDE")) == 1
+    assert h.device.firmware.mode == "ATT"
+
+
+def test_mode_att_is_named_in_its_refusal(hc):
+    def respond(msg):
+        if msg.get_type() == "COMMAND_LONG" and msg.command == 400:
+            return [_ack(hc, 400, 2)]
+        return None
+
+    hc.responder = respond
+    with pytest.raises(CommandRejected, match=r"^MODE ATT rejected: DENIED"):
+        hc.client.set_mode("ATT")

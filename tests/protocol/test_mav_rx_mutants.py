@@ -138,7 +138,7 @@ def test_read_loop_runs_passes_until_closed(hc):
 
 def test_link_lost_wakes_a_waiting_command(hc):
     hc.mute_gimbal = True
-    with pytest.raises(LinkLost, match="gimbal heartbeat lost"):
+    with pytest.raises(LinkLost, match=r"^gimbal heartbeat lost$"):
         hc.client.wait_ticks(1000, timeout_s=20)
     assert hc.events_of("link_lost")
 

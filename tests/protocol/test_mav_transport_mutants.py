@@ -315,3 +315,43 @@ def test_open_waits_10_s_for_a_gimbal_by_default(opened, monkeypatch):
     with pytest.raises(ReplyTimeout, match=r"^no MAVLink gimbal heartbeat within 10 s$"):
         client_mod.open_mavlink_client("udpin:127.0.0.1:1")
     assert opened["h"].now() == pytest.approx(10.0, abs=0.02)
+
+
+def test_send_errors_soft_and_hard(pair):
+    import errno
+
+    _port, listener, _sender = pair
+
+    class Sock:
+        def __init__(self, code):
+            self.code = code
+
+        def sendto(self, data, addr):
+            raise OSError(self.code, os.strerror(self.code))
+
+    real = listener._sock
+    try:
+        for code in (errno.EAGAIN, errno.ECONNREFUSED, errno.ENOBUFS, errno.EHOSTUNREACH, errno.ENETUNREACH):
+            listener._sock = Sock(code)
+            listener.send_to(b"x", ("127.0.0.1", 9))  # a peer that cannot be reached now: not an error
+        listener._sock = Sock(errno.EPERM)
+        with pytest.raises(LinkLost, match=r"^MAVLink write failed: "):
+            listener.send_to(b"x", ("127.0.0.1", 9))
+    finally:
+        listener._sock = real
+
+
+def test_serial_write_failure_is_link_lost():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        t = MavTransport(os.ttyname(slave))
+        os.close(t._raw_fd)  # the line goes away under the transport
+        with pytest.raises(LinkLost, match=r"^MAVLink write failed: "):
+            t.write(b"x")
+        with pytest.raises(LinkLost, match=r"^MAVLink read failed: "):
+            t.read(0.01)
+        t.close()
+    finally:
+        os.close(master)
+        os.close(slave)
