@@ -230,7 +230,7 @@ def test_close_closes_owned_writers(hc):
 
 def test_wait_after_close_raises_link_lost(hc):
     hc.client.close()
-    with pytest.raises(LinkLost, match="client closed"):
+    with pytest.raises(LinkLost, match=r"^client closed$"):
         hc.client._wait(lambda: False, 1.0)
 
 

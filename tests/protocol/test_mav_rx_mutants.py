@@ -244,12 +244,13 @@ def test_truth_and_status_arrays(hc):
     hc.inject(_array(hc, "KDN_STS", 2, [9.0, 0.0, 12.0, 0.0, 0.0], 502))
     hc.inject(_array(hc, "KDN_STS", 2, [-1.0, 0.0, 12.0, 0.0, 0.0], 503))
     hc.inject(_array(hc, "KDN_STS", 2, [5.0, 0.0, 12.0, 0.0, 0.0], 504))
+    hc.inject(_array(hc, "KDN_STS", 2, [6.0, 0.0, 12.0, 0.0, 0.0], 505))  # one past DUTY
     hc.run(1)
     assert hc.events_of("truth")[-1] == TruthSample(500, (0.0, 1.0, 2.0), (3.0, 4.0, 5.0), (6.0, 7.0, 8.0),
                                                     (9.0, 10.0, 11.0))
-    sts = hc.events_of("status")[-4:]
+    sts = hc.events_of("status")[-5:]
     assert sts[0] == StatusSample(501, "ATT", True, 11.5, 7, 2)
-    assert [s.mode for s in sts[1:]] == ["?", "?", "DUTY"]
+    assert [s.mode for s in sts[1:]] == ["?", "?", "DUTY", "?"]
     assert sts[1].motors_on is False
 
 
@@ -590,3 +591,62 @@ def test_a_udp_transport_is_read_as_datagrams():
     finally:
         c.close()
         h.close()
+
+
+def test_reader_passes_its_timeout_to_the_transport(hc):
+    asked = []
+
+    class Slow:
+        datagrams = False
+
+        def read(self, timeout_s):
+            asked.append(timeout_s)
+            return b""
+
+        def write(self, data):
+            pass
+
+        def close(self):
+            pass
+
+    hc.client._transport = Slow()
+    hc.client._read_step(0.25)
+    assert asked == [0.25]
+
+
+def test_a_serial_transport_is_one_byte_stream():
+    import os
+    import tty
+
+    from protocol.mavlink.transport import MavTransport
+    from tests.support.mav_harness import LockStepClient
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    h = MavHarness()
+    try:
+        c = LockStepClient(h, MavTransport(os.ttyname(slave)))
+        assert c._datagrams is False
+        c.close()
+    finally:
+        h.close()
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_forged_frame_does_not_reopen_a_known_stream_to_replays():
+    from protocol.mavlink.signing import setup_signing
+
+    genuine = codec.new_mavlink(*GIMBAL)
+    setup_signing(genuine, KEY)
+    a = bytes(genuine.heartbeat_encode(26, 8, 0, 0, 4).pack(genuine))
+    b = bytes(genuine.heartbeat_encode(26, 8, 0, 0, 4).pack(genuine))
+    forger = _forged(GIMBAL, 0)
+    f = bytes(forger.heartbeat_encode(26, 8, 0, 0, 4).pack(forger))
+    decoder = codec.new_mavlink(0, 0)
+    setup_signing(decoder, KEY)
+    p = codec.MavParser(decoder)
+    assert len(p.feed(a + b)) == 2
+    assert p.feed(f) == [] and p.bad_signatures == 1
+    assert p.feed(a) == []  # still a replay: the stream kept its newest timestamp
+    assert p.bad_signatures == 2
