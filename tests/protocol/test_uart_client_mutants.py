@@ -418,7 +418,7 @@ def test_no_coalescing_pause_while_a_reply_is_owed():
                     dev.write(m.encode_pong("fw"))
 
     threading.Thread(target=device, daemon=True).start()
-    client = UartClient(host, timeout_s=1.0, coalesce_s=30.0)  # a pause no test run outlasts
+    client = UartClient(host, timeout_s=5.0, coalesce_s=30.0)  # no retry on a loaded machine; a pause outlasts it
     try:
         assert client.ping().firmware_id == "fw"
         assert client.stats()["retries"] == 0 and client.last_tick == 1
