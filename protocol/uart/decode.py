@@ -79,6 +79,7 @@ TELEMETRY_TYPES: tuple[bytes, ...] = (b"T", b"R", b"S", b"TRUTH")
 N_VALUES = len(T_SENTENCE.divisors) + len(R_SENTENCE.divisors)  # 21
 #: longest integer field accepted (int64 holds 18 digits whatever their value)
 MAX_INT_DIGITS = 18
+_INT_LIMIT = 10**MAX_INT_DIGITS  # the smallest magnitude with one digit too many
 
 
 class FrameIndex:
@@ -184,7 +185,8 @@ def decode_int_sentence(index: FrameIndex, sentence: IntSentence,
     if not text.translate(None, b"0123456789-,\n") and text.count(b",") == (n_fields - 1) * len(lines):
         try:
             values = np.loadtxt(io.BytesIO(text), delimiter=",", dtype=np.int64, ndmin=2)
-            if values.shape == (len(lines), n_fields):
+            # int64 also holds 19 digits: the same MAX_INT_DIGITS limit as the slow path
+            if values.shape == (len(lines), n_fields) and (np.abs(values) < _INT_LIMIT).all():
                 return idx, values
         except (ValueError, OverflowError):  # a stray '-' or a field too big for int64
             pass

@@ -368,3 +368,18 @@ def test_gain_reply_numbers_carry_six_decimals_and_a_bad_truth_switch_names_sim(
     with pytest.raises(CommandRejected) as exc:
         m.decode_command(frame_of("SIM", "TRUTH", "2"))
     assert (exc.value.command, exc.value.code, exc.value.detail) == ("SIM", "FIELDS", "unknown name '2'")
+
+
+def test_a_field_of_19_digits_is_dropped_whatever_else_is_in_the_buffer():
+    """decode.py: a field that is not a plain integer of at most 18 digits is dropped; the
+    numpy path (int64 holds 19 digits) kept it in a clean buffer while the line-by-line path
+    dropped it in a buffer with an odd frame (fixed in session 4)."""
+    ok = t_frame(1)
+    big = encode_frame("T", ("2", "1" + "0" * 18, *("0",) * 14))
+    neg = encode_frame("T", ("3", "-" + "9" * 19, *("0",) * 14))
+    odd = t_frame(4, "+5")
+    most = encode_frame("T", ("5", "9" * 18, *("0",) * 14))
+    for frames in ([ok, big, neg, most], [ok, big, neg, most, odd]):
+        out = decode_frames(index_of(frames))
+        assert out.tick.tolist() == [1, 5] and out.bad_frames == len(frames) - 2
+        assert out.values[1, 0] == pytest.approx(999999999999999999 / 1e4)
