@@ -77,15 +77,19 @@ def _stiffer(new: dict, old: dict) -> bool:
     return all(new[d].K >= old[d].K and new[d].K / new[d].Ti_s >= old[d].K / old[d].Ti_s for d in old) and new != old
 
 
-def step_up(model, gain: Gain, td_max_s: float | None) -> Gain:
+def step_up(models, gain: Gain, td_max_s: float | None) -> Gain:
     """``gain`` with K and K Ts/Ti :data:`STEP_UP` times larger and the largest derivative
-    time of the design grid within ``td_max_s`` (lead for the larger gain), or ``gain`` when
-    that breaks the encoder-flicker bound."""
+    time of the design grid within ``td_max_s`` (lead for the larger gain), or with its own
+    Td when the larger one breaks the encoder-flicker bound of one of ``models`` (the
+    directions that use it), or ``gain`` itself when that breaks it too."""
     from app.core.tuning.design import FLICKER_RAD_S, TD_GRID_S, flicker_bound
 
     td = max([t for t in TD_GRID_S if t <= (td_max_s or 0.0) + 1e-9] + [gain.Td_s])
-    up = Gain(round(gain.K * STEP_UP, 6), gain.Ti_s, td)
-    return gain if up.K * (1 + td / 0.01) * FLICKER_RAD_S > flicker_bound(model) else up
+    for t in dict.fromkeys((td, gain.Td_s)):
+        up = Gain(round(gain.K * STEP_UP, 6), gain.Ti_s, t)
+        if all(up.K * (1 + t / 0.01) * FLICKER_RAD_S <= flicker_bound(m) for m in models):
+            return up
+    return gain
 
 
 def any_missing(resp, gains) -> bool:
@@ -127,9 +131,11 @@ def refine_loops(measure, axis, refined, gains, final, objective, td_max, *, cli
             # the lines, measured at this gain, see no room above it (they are pessimistic
             # there), or a designed climb missed: a step up measured instead (one set for
             # both directions stays one set: the larger derivative bound)
-            same = len(set(gains.values())) == 1
-            nxt = {m.direction: step_up(m, gains[m.direction], max(td_max.values()) if same else td_max[m.direction])
-                   for m in refined}
+            if len(set(gains.values())) == 1:
+                up = step_up(refined, next(iter(gains.values())), max(td_max.values()))
+                nxt = {d: up for d in gains}
+            else:
+                nxt = {m.direction: step_up([m], gains[m.direction], td_max[m.direction]) for m in refined}
         if nxt == gains:
             break
         again = measure(axis, nxt, legs, "settle" if down else "climb")
