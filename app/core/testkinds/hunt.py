@@ -10,10 +10,8 @@ as the step kind's ``limit_cycle``): a joint whose angle swings over more than t
 and crosses its mean twice hunts.  ``kardan tune`` runs it at rising position gains to find
 where each axis starts hunting.
 
-Bounded: every hold is at most ``step_rad`` <= 0.35 rad (20 deg) from the start (a move at
-most twice that), and the start pose must leave room for them inside the joint limits
-(checked before moving, else the pattern's span is centred in the range); JPOS keeps every
-joint inside its limits.
+Bounded: the steps are at most 0.35 rad (20 deg) and the start pose must leave room for them
+inside the joint limits (checked before moving); JPOS keeps every joint inside its limits.
 """
 
 from __future__ import annotations
