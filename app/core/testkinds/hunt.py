@@ -1,9 +1,7 @@
 """``hunt``: does the position loop hunt at rest after a move? (all three axes at once)
 
-From the present pose held in JPOS, every axis of ``axes`` moves at once to the start plus
-``m * step_rad`` for each ``m`` of ``pattern`` in turn, holding ``hold_s`` at each (the
-default ``(1, 0)``: a step of ``+step_rad`` and back; ``(1, -1, 0)``: steps of one, two and
-one ``step_rad``, the middle one the other way).  Over
+From the present pose held in JPOS, every axis of ``axes`` steps by ``+step_rad`` at once,
+holds ``hold_s``, steps back by ``-step_rad`` (to where it started) and holds again.  Over
 the last second of each hold the residual oscillation of each joint
 (:func:`app.core.metrics.residual_oscillation`, resolution one encoder count, the same test
 as the step kind's ``limit_cycle``): a joint whose angle swings over more than two counts
@@ -39,7 +37,7 @@ MAX_STEP_RAD = 0.35
 class HuntKind(TestKind):
     name = "hunt"
     summary = "position-loop hunting at rest after a small step, all axes at once"
-    param_keys = {"axes": ("yaw", "roll", "pitch"), "step_rad": 10.0 / DEG, "hold_s": 1.5, "pattern": (1.0, 0.0)}
+    param_keys = {"axes": ("yaw", "roll", "pitch"), "step_rad": 10.0 / DEG, "hold_s": 1.5}
     summary_keys = ("hunting",)
 
     def validate(self, spec: TestSpec) -> None:
@@ -51,36 +49,31 @@ class HuntKind(TestKind):
             raise TestDefinitionError(f"hunt: step_rad must be within 0..{MAX_STEP_RAD:g} rad")
         if not 1.2 <= float(p["hold_s"]) <= 5.0:
             raise TestDefinitionError("hunt: hold_s must be within 1.2..5 s (the residual is the last second)")
-        p["pattern"] = tuple(float(m) for m in p["pattern"])
-        if not 1 <= len(p["pattern"]) <= 4 or any(abs(m) > 1.0 for m in p["pattern"]):
-            raise TestDefinitionError("hunt: pattern must be 1..4 multiples of step_rad within -1..1")
 
     def default_name(self, spec: TestSpec) -> str:
         return f"hunt {' '.join(spec.params['axes'])}"
 
     def device_ticks(self, spec: TestSpec) -> int:
-        return (1 + len(spec.params["pattern"])) * ticks(spec.params["hold_s"]) + 2
+        return 3 * ticks(spec.params["hold_s"]) + 2
 
     def run(self, engine, spec: TestSpec) -> TestResult:
         client, p = engine.client, spec.params
         step, hold = float(p["step_rad"]), ticks(p["hold_s"])
         start = np.array(engine.series(engine.now()).theta[-1], float)
         idx = [axis_index(a) for a in p["axes"]]
-        pattern = p["pattern"]
         for i in idx:
             lo, hi = DEFAULT_JOINT_LIMITS_RAD[AXES[i]]
-            if not all(lo + 0.05 < start[i] + m * step < hi - 0.05 for m in pattern):
-                # no room: start where the pattern's span is centred in the range
-                start[i] = (lo + hi) / 2 - step * (max(pattern + (0.0,)) + min(pattern + (0.0,))) / 2
+            if not lo + 0.05 < start[i] + step < hi - 0.05:
+                start[i] = (lo + hi) / 2 - step / 2  # no room: start from the middle of the range
         client.set_setpoint("JPOS", tuple(start))
         engine.wait(hold)
         tick0 = engine.now()
         engine.mark("test_start", spec, tick_step=tick0)
         holds = []
-        for m in pattern:
+        for sign in (1.0, 0.0):
             sp = start.copy()
             for i in idx:
-                sp[i] += m * step
+                sp[i] += sign * step
             client.set_setpoint("JPOS", tuple(sp))
             t_from = engine.now()
             holds.append((t_from, engine.wait(hold)))

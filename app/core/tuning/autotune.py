@@ -66,14 +66,6 @@ MEASURE_LEGS = 3
 VERIFY_OVERHEAD_S = 0.15
 #: hunting probes kept in the budget (a bisection over K_POS_LEVELS takes at most four)
 HUNT_PROBES = 4
-#: a probe's moves in multiples of the hunt kind's 10 deg: +10, -20 and +10 deg (back to the
-#: start), so the edge is that of a 10 and of a 20 deg step at once (a 10 deg step alone
-#: found P that hunted after the seed's 45 deg steps)
-HUNT_PATTERN = (1.0, -1.0, 0.0)
-#: levels of K_POS_LEVELS below the largest calm one that the P keeps, per axis: yaw none
-#: (its 1.215 Hz residual is at the hardware set's and P is its lever; the 20 deg step is its
-#: margin), roll and pitch one (their residuals are far below the hardware set's)
-HUNT_MARGIN_LEVELS = {"yaw": 0, "roll": 1, "pitch": 1}
 
 
 def reserve_s(specs) -> float:
@@ -83,8 +75,7 @@ def reserve_s(specs) -> float:
     from app.core.testkinds.hunt import HUNT
 
     verify_s = sum(t.device_ticks() for t in specs) * 0.01 + VERIFY_OVERHEAD_S * len(specs)
-    probe = TestSpec("hunt", params=dict(HUNT.param_keys, pattern=HUNT_PATTERN))
-    return HUNT_PROBES * HUNT.device_ticks(probe) * 0.01 + 2 * verify_s
+    return HUNT_PROBES * HUNT.device_ticks(TestSpec("hunt", params=dict(HUNT.param_keys))) * 0.01 + 2 * verify_s
 #: device time of a loop measurement of DESIGN_LEGS (s): what an axis still missing a target
 #: keeps for its own settle step while another settles
 SHORT_LOOP_S = 12.1
@@ -284,14 +275,13 @@ class _Measure:
 
 #: position gains the hunting search tries (1/s), and the probe's device time (s)
 K_POS_LEVELS = (16.0, 20.0, 25.0, 32.0, 40.0, 50.0, 63.0, 80.0, 100.0, 125.0, 160.0)
-HUNT_PROBE_S = 6.1
+HUNT_PROBE_S = 4.6
 
 
 def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
-    """Per axis the position P :data:`HUNT_MARGIN_LEVELS` levels of :data:`K_POS_LEVELS` below
-    the largest at which it does not hunt after steps of 10 and 20 deg (``hunt`` test kind,
-    :data:`HUNT_PATTERN`, all axes at once, the proposed velocity PIs in place): a bisection
-    per axis, about four probes.  An axis that hunts at every level gets the
+    """Per axis the position P one level of :data:`K_POS_LEVELS` below the largest at which it
+    does not hunt after a small step (``hunt`` test kind, all axes at once, the proposed
+    velocity PIs in place): a bisection per axis, about four probes.  An axis that hunts at every level gets the
     lowest (and an entry in ``out.unmet``)."""
     from app.core.gains import apply_and_confirm
 
@@ -306,8 +296,7 @@ def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
             for d in ("P", "N"):
                 client.set_gain(GainKey("POS", a.upper(), d), Gain(K_POS_LEVELS[k], 0.0, 0.0))
         levels = ", ".join(f"{a} {K_POS_LEVELS[k]:g}" for a, k in probing.items())
-        spec = TestSpec("hunt", name=f"tune: hunting at P {levels}",
-                        params={"axes": tuple(probing), "pattern": HUNT_PATTERN})
+        spec = TestSpec("hunt", name=f"tune: hunting at P {levels}", params={"axes": tuple(probing)})
         result = _checked(engine.run(spec))
         out.hunts.append({a: {"k_pos": K_POS_LEVELS[k], **result.metrics["axes"][a]} for a, k in probing.items()})
         for a, k in probing.items():
@@ -319,8 +308,8 @@ def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
     for a in axes:
         if lo[a] < 0:
             out.unmet.append(f"POS.{a.upper()}: hunts at every P tried (down to {K_POS_LEVELS[0]:g})")
-        # below the largest calm one by the axis's margin: the probe's steps are not every move
-        found[a] = K_POS_LEVELS[max(lo[a] - HUNT_MARGIN_LEVELS.get(a, 1), 0)]
+        # one level below the largest calm one: the probe's 10 deg step is not every move
+        found[a] = K_POS_LEVELS[max(lo[a] - 1, 0)]
     return found
 
 

@@ -117,9 +117,8 @@ def test_verdict_rows_match_the_section_3_rule(tunes, name):
 
 
 @pytest.mark.parametrize("name", PRESETS)
-def test_position_gain_is_the_axis_margin_below_the_largest_that_does_not_hunt(tunes, name):
-    """Yaw: the largest level calm after the probe's 10 and 20 deg steps; roll, pitch: one below."""
-    from app.core.tuning.autotune import HUNT_MARGIN_LEVELS, K_POS_LEVELS
+def test_position_gain_is_one_level_below_the_largest_that_does_not_hunt(tunes, name):
+    from app.core.tuning.autotune import K_POS_LEVELS
 
     out, _ = tunes[name]
     for axis in ("yaw", "roll", "pitch"):
@@ -131,7 +130,7 @@ def test_position_gain_is_the_axis_margin_below_the_largest_that_does_not_hunt(t
         if axis in out.kept_present or not calm:
             continue
         k_pos = out.proposed[GainKey("POS", axis.upper(), "P")].K
-        assert k_pos == K_POS_LEVELS[max(K_POS_LEVELS.index(max(calm)) - HUNT_MARGIN_LEVELS[axis], 0)]
+        assert k_pos == K_POS_LEVELS[max(K_POS_LEVELS.index(max(calm)) - 1, 0)]
         assert out.proposed[GainKey("POS", axis.upper(), "N")].K == k_pos
 
 
