@@ -137,7 +137,7 @@ def test_payload_parallel_axis():
         p.with_payload(-1)
 
 
-def test_end_stops_load_and_default_when_the_table_is_left_out():
+def test_end_stops_load_and_default_when_the_table_is_left_out(tmp_path):
     p = load_params()
     assert p.end_stops[2] == EndStop(-1.63, 1.03, 500.0, 1.0)
     assert load_params("seed-faithful").end_stops == p.end_stops
@@ -148,8 +148,12 @@ def test_end_stops_load_and_default_when_the_table_is_left_out():
     assert params_from_dict(doc).end_stops[1] == DEFAULT_END_STOPS[1]
     del doc["end_stops"]
     assert params_from_dict(doc).end_stops == DEFAULT_END_STOPS
-    if SHARED.exists():  # the shared seed file (no end stops table) still loads
-        assert load_params(SHARED).end_stops == DEFAULT_END_STOPS
+    # a file of the shared schema (no end stops table, as ../shared/seed/proposed-params.toml)
+    text = (ROOT / "assets" / "gimbal.toml").read_text()
+    bare = tmp_path / "shared-schema.toml"
+    bare.write_text(text[:text.index("[end_stops.yaw]")])
+    assert "end_stops" not in tomllib.loads(bare.read_text())
+    assert load_params(bare).end_stops == DEFAULT_END_STOPS
 
 
 @pytest.mark.parametrize("data", [
