@@ -135,7 +135,7 @@ class SimulatedGimbal:
     def _make_firmware(params, **kw) -> Firmware:
         """The firmware this device runs: the reference ``Firmware`` (the batch link's device
         runs the compiled float tick, ``plant.fastfw``)."""
-        return Firmware.from_params(params, **kw) if params is not None else Firmware(**kw)
+        return Firmware.from_params(params, **kw)
 
     # -- configuration --------------------------------------------------------------------
     @property

@@ -246,10 +246,10 @@ class AttitudeEstimator:
         r = self.rate_rad_s
         r[0], r[1], r[2] = p_yaw, p_roll, p_pitch
         fx, fy, fz = accel_m_s2
+        tilt = self.tilt_from_accel(fx, fy, fz)
         a = self.alpha_rad
         if not self._started:
             self._started = True
-            tilt = self.tilt_from_accel(fx, fy, fz)
             if tilt is not None:
                 a[1], a[2] = tilt
             a[0] = wrap(mag_yaw_rad)
@@ -262,12 +262,10 @@ class AttitudeEstimator:
         d1, d2, d3 = jinv_apply(a[1] + h * q[1], a[2] + h * q[2], p_yaw, p_roll, p_pitch)
         q[0], q[1], q[2] = d1, d2, d3
         yaw, roll, pitch = a[0] + ts * d1, a[1] + ts * d2, a[2] + ts * d3
-        # the accelerometer tilt of tilt_from_accel, inline (once a tick)
-        g = self.g
-        if not abs(math.sqrt(fx * fx + fy * fy + fz * fz) - g) > ACCEL_TRUST * g:
+        if tilt is not None:
             kt = self.k_tilt * ts
-            roll += kt * (math.atan2(-fy, math.sqrt(fx * fx + fz * fz)) - roll)
-            pitch += kt * wrap(math.atan2(fx, -fz) - pitch)
+            roll += kt * (tilt[0] - roll)
+            pitch += kt * wrap(tilt[1] - pitch)
         yaw += self.k_yaw * ts * wrap(mag_yaw_rad - yaw)
         # one step moves less than a turn: a compare-and-shift wraps, cheaper than a modulo
         pi = math.pi

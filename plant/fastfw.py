@@ -91,8 +91,6 @@ def make_firmware(params=None, *, fixed_point: bool = False, **kw) -> Firmware:
     """A firmware for ``params`` (``Firmware.from_params``; keyword defaults if None): the
     compiled :class:`FastFirmware` in float, the reference in IQ24 or with ``KARDAN_FASTFW=0``."""
     cls = Firmware if fixed_point or os.environ.get("KARDAN_FASTFW", "1") == "0" else FastFirmware
-    if params is None:
-        return cls(fixed_point=fixed_point, **kw)
     return cls.from_params(params, fixed_point=fixed_point, **kw)
 
 
@@ -121,12 +119,6 @@ class FastFirmware(Firmware):
         if done:
             self.run_cal_callbacks()
         return tuple(self.motor_permille)
-
-    def run_cal_callbacks(self) -> None:
-        """What ``Firmware.tick`` does on the sample that finishes a calibration."""
-        callbacks, self._cal_callbacks = self._cal_callbacks, []
-        for cb in callbacks:
-            cb()
 
     def push(self) -> None:
         """Objects -> arrays (one list per array, in the layout's order: cheaper than slices)."""

@@ -148,7 +148,10 @@ class Firmware:
 
     @classmethod
     def from_params(cls, params, **kw) -> Firmware:
-        """A firmware for a ``plant.params.GimbalParams`` (gyro scale, supply, encoder)."""
+        """A firmware for a ``plant.params.GimbalParams`` (gyro scale, supply, encoder); with
+        ``params`` None, the keyword defaults."""
+        if params is None:
+            return cls(**kw)
         s = params.sensors
         kw.setdefault("gyro_lsb_rad_s", math.radians(s.gyro_full_scale_dps) / (1 << s.gyro_bits))
         kw.setdefault("vbat_v", params.V_batt)
@@ -205,9 +208,7 @@ class Firmware:
         e2.update(enc[2])
         imu = self.imu
         if imu.update(gyro, acc, float(reading.mag_yaw_rad)):
-            callbacks, self._cal_callbacks = self._cal_callbacks, []
-            for cb in callbacks:
-                cb()
+            self.run_cal_callbacks()
         # the camera rate the velocity loop sees in ATT/RATE: (3.8)-style EMA of the gyro
         g, f, w = imu.rate_rad_s, self._phi_f, self.gyro_ema
         f0, f1, f2 = f
@@ -230,6 +231,12 @@ class Firmware:
             duty = self._closed_loop(mode)
         self.motor_permille = list(duty)
         return duty
+
+    def run_cal_callbacks(self) -> None:
+        """Run (once) what waits for the calibration that finished on this sample."""
+        callbacks, self._cal_callbacks = self._cal_callbacks, []
+        for cb in callbacks:
+            cb()
 
     def tick_age(self) -> int:
         """Ticks since the last setpoint (32-bit safe)."""

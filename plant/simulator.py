@@ -340,8 +340,9 @@ class Simulator:
         fm.simulate(self._P, self._S, int(n), self.dt_s, self.friction)
 
     # -- outputs ----------------------------------------------------------------------
-    def _true(self) -> np.ndarray:
-        out = np.empty(12)
+    def _true(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The true camera rate, ..., camera and base attitude (``fastsense.sense``'s 12), in ``out``."""
+        out = np.empty(12) if out is None else out
         fs.sense(self._P, self._S, self.dt_s, self._z[0], out)
         return out
 
@@ -360,9 +361,7 @@ class Simulator:
 
     def true_attitudes_rad(self) -> tuple[list[float], list[float]]:
         """(camera attitude, base attitude), each (yaw, roll, pitch) w.r.t. ground, from one evaluation."""
-        out = self._true_out  # reused: this runs with every telemetry sample that carries truth
-        fs.sense(self._P, self._S, self.dt_s, self._z[0], out)
-        t = out.tolist()
+        t = self._true(self._true_out).tolist()  # reused: this runs with every sample that carries truth
         return t[6:9], t[9:12]
 
     def joint_state_lists(self) -> tuple[list[float], list[float]]:
@@ -376,13 +375,8 @@ class Simulator:
 
     def read_sensors(self) -> SensorReading:
         """Sample every sensor now, with noise (seeded) and quantisation."""
-        i = self._zi
-        if i >= len(self._z):
-            self._z = self._rng.standard_normal((1024, 10))
-            i = 0
-        self._zi = i + 1
         S = self._S
-        enc, gyro, acc, yaw = _read(self._P, S, self._SP, self.dt_s, self._z[i])
+        enc, gyro, acc, yaw = _read(self._P, S, self._SP, self.dt_s, self.noise_row())
         return SensorReading(S.item(_S_T), enc, gyro, acc, yaw)
 
     def noise_row(self) -> np.ndarray:

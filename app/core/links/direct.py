@@ -177,6 +177,12 @@ class DirectCollector:
                                tuple(duty))
 
 
+def _status(fw, tick: int) -> StatusSample:
+    """The once-a-second status sample of the firmware ``fw`` (the fields ``$S`` carries)."""
+    return StatusSample(tick, fw.mode, fw.motors_on, round(fw.vbat_mv / 1000.0 / VOLTAGE_LSB_V) * VOLTAGE_LSB_V,
+                        fw.rx_bad & 0xFFFFFFFF, fw.tx_drop & 0xFFFFFFFF)
+
+
 class DirectGimbal(SimulatedGimbal):
     """A ``SimulatedGimbal`` whose tick hands typed telemetry to ``sink`` instead of UART bytes.
 
@@ -267,9 +273,7 @@ class DirectGimbal(SimulatedGimbal):
                 if emit:
                     self._telemetry(tick)
             if tick % TICK_HZ == 0:
-                sink("status", StatusSample(tick, fw.mode, fw.motors_on,
-                                            round(fw.vbat_mv / 1000.0 / VOLTAGE_LSB_V) * VOLTAGE_LSB_V,
-                                            fw.rx_bad & 0xFFFFFFFF, fw.tx_drop & 0xFFFFFFFF))
+                sink("status", _status(fw, tick))
         return fw.tick_count
 
     def _advance_compiled(self, n: int) -> int:
@@ -340,9 +344,7 @@ class DirectGimbal(SimulatedGimbal):
                             pull()
                             ahead = False
                         stale = True
-                    sink("status", StatusSample(tick, fw.mode, fw.motors_on,
-                                                round(fw.vbat_mv / 1000.0 / VOLTAGE_LSB_V) * VOLTAGE_LSB_V,
-                                                fw.rx_bad & 0xFFFFFFFF, fw.tx_drop & 0xFFFFFFFF))
+                    sink("status", _status(fw, tick))
         finally:
             if ahead:
                 pull()
