@@ -154,6 +154,7 @@ class Job:
         self._done = threading.Event()
         self._progress_listeners: list[Callable[[Job], None]] = []
         self._hold: Callable[[], None] | None = None  # the lane's safe hold, sent once
+        self._cancelled_in_motion: bool | None = None  # set by end_motion()
 
     @property
     def reason(self) -> str | None:
@@ -174,6 +175,23 @@ class Job:
         hold, self._hold = self._hold, None
         if hold is not None and self.token.cancelled and self.reason != STOP_REASON:
             hold()
+
+    def end_motion(self) -> None:
+        """The job's motion is over; what is left (writing its files) cannot move the gimbal.
+
+        Holds at once after a Cancel (:meth:`hold_if_cancelled`).  A cancel that comes later
+        (a STOP still switches the motors off) no longer makes the job ``cancelled``: it ends
+        ``done`` with its outcome, and its ``job_end`` says ``late_cancel``."""
+        self.hold_if_cancelled()
+        if self._cancelled_in_motion is None:
+            self._cancelled_in_motion = self.token.cancelled
+
+    @property
+    def cancelled_in_motion(self) -> bool:
+        """True if the job was cancelled before its motion ended (or before it ended at all)."""
+        if self._cancelled_in_motion is None:
+            return self.token.cancelled
+        return self._cancelled_in_motion
 
     def wait(self, timeout_s: float | None = None) -> bool:
         """Block until the job has ended; False on timeout."""
@@ -271,7 +289,7 @@ class JobLane:
         self._emit("job_started", job)
         try:
             job.result = fn(guarded, job)
-            job.state = "cancelled" if job.token.cancelled else "done"
+            job.state = "cancelled" if job.cancelled_in_motion else "done"
         except JobCancelled:
             job.state = "cancelled"
         except Exception as exc:  # the lane reports, never dies
@@ -287,8 +305,10 @@ class JobLane:
             job.hold_if_cancelled()
         job._hold = None
         job.end_tick = client.last_tick
-        job._mark("job_end", self._recorders(job), status=job.state, reason=job.reason, error=job.error,
-                  tick=job.end_tick)
+        late = job.reason if job.state != "cancelled" and job.token.cancelled else None
+        job._mark("job_end", self._recorders(job), status=job.state,
+                  reason=job.reason if job.state == "cancelled" else None, error=job.error, tick=job.end_tick,
+                  **({"late_cancel": late} if late else {}))
         job._done.set()
         self._emit("job_ended", job)
         if on_done is not None:

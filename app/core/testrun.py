@@ -67,7 +67,7 @@ def run_tests(client, specs: list[TestSpec], *, link: str, recorder=None, log_di
     try:
         results = engine.run_all(specs)
         if job is not None:
-            job.hold_if_cancelled()  # at once: writing the finished tests' PNGs below takes seconds
+            job.end_motion()  # holds at once after a Cancel: writing the PNGs below takes seconds
     finally:
         engine.close()
     session = Path(recorder.path)
@@ -76,8 +76,10 @@ def run_tests(client, specs: list[TestSpec], *, link: str, recorder=None, log_di
     if own:
         if job is not None:
             job.recorders.remove(recorder)
+            late = job.reason if job.token.cancelled and not outcome.cancelled else None
             job._mark("job_end", [recorder], status="cancelled" if outcome.cancelled else "done",
-                      reason=outcome.cancelled, error=None, tick=client.last_tick)
+                      reason=outcome.cancelled, error=None, tick=client.last_tick,
+                      **({"late_cancel": late} if late else {}))
         recorder.close()
     return outcome
 

@@ -307,7 +307,9 @@ class TestsPanel(QWidget):
         if outcome.cancelled:
             verdict = "STOPPED" if outcome.cancelled == "STOP" else "CANCELLED"
         self.progress.setFormat(verdict)
-        self.status_label.setText(f"{verdict}: {n_pass}/{len(outcome.results)} tests passed — {outcome.session.name}")
+        late = f" ({job.reason} after the tests had ended)" if job.token.cancelled and not outcome.cancelled else ""
+        self.status_label.setText(f"{verdict}{late}: {n_pass}/{len(outcome.results)} tests passed — "
+                                  f"{outcome.session.name}")
         self._to_runs_panel(outcome)
 
     def _show_results(self, outcome) -> None:

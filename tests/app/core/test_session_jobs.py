@@ -170,3 +170,35 @@ def test_cancel_holds_before_the_finished_tests_are_written_out(session, tmp_pat
     assert [r.cancelled for r in job.result.results] == [None, "cancelled"]
     assert seen["mode_when_writing"] == "JPOS"  # held before the outputs, not still in the test's JVEL
     assert device.firmware.mode == "JPOS" and device.firmware.motors_on
+
+
+def test_a_stop_after_the_motion_keeps_the_finished_runs_verdict(session, tmp_path, monkeypatch):
+    """STOP while the finished run writes its files: motors off, but the job is ``done``
+    with the run's outcome (not ``cancelled`` beside a JSON that says passed), and the
+    recording says the STOP came late."""
+    import app.core.testrun as testrun
+
+    device = _device(session)
+    real_write = testrun.write_outputs
+
+    def write_outputs(*args, **kwargs):
+        assert session.stop().wait(5)
+        return real_write(*args, **kwargs)
+
+    monkeypatch.setattr(testrun, "write_outputs", write_outputs)
+    specs = [TestSpec("step", axis="roll", loop="pos", amplitude_rad=0.2, duration_s=0.8, pre_s=0.3, name="short")]
+    job = start_test_run(session, specs, link="sim", log_dir=tmp_path / "runs", plots=False)
+    assert job.wait(60)
+    assert job.state == "done" and job.reason == STOP_REASON
+    outcome = job.result
+    assert outcome.cancelled is None and outcome.passed
+    assert not device.firmware.motors_on  # the STOP itself still acted
+    ends = [e for e in _events(outcome.session) if e["type"] == "job_end"]
+    assert ends and all(e["status"] == "done" and e.get("late_cancel") == STOP_REASON for e in ends)
+
+
+def test_a_stop_during_the_motion_still_cancels(session, tmp_path):
+    job, _ = _run_with(session, tmp_path, 0.2, lambda _j: session.stop().wait(5))
+    assert job.state == "cancelled" and job.cancelled_in_motion
+    ends = [e for e in _events(job.result.session) if e["type"] == "job_end"]
+    assert ends and all(e["status"] == "cancelled" and "late_cancel" not in e for e in ends)
