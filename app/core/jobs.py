@@ -213,6 +213,12 @@ class Job:
     def add_progress_listener(self, listener: Callable[[Job], None]) -> None:
         self._progress_listeners.append(listener)
 
+    def mark_end(self, recorders, status: str, *, reason: str | None, error: str | None, tick) -> None:
+        """``job_end`` in ``recorders``; a cancel that did not make it ``cancelled`` (it came
+        after :meth:`end_motion`) is named in ``late_cancel``."""
+        late = {"late_cancel": self.reason} if status != "cancelled" and self.token.cancelled else {}
+        self._mark("job_end", recorders, status=status, reason=reason, error=error, tick=tick, **late)
+
     def _mark(self, type_: str, recorders, **fields) -> None:
         for rec in recorders:
             try:
@@ -305,10 +311,8 @@ class JobLane:
             job.hold_if_cancelled()
         job._hold = None
         job.end_tick = client.last_tick
-        late = job.reason if job.state != "cancelled" and job.token.cancelled else None
-        job._mark("job_end", self._recorders(job), status=job.state,
-                  reason=job.reason if job.state == "cancelled" else None, error=job.error, tick=job.end_tick,
-                  **({"late_cancel": late} if late else {}))
+        job.mark_end(self._recorders(job), job.state, reason=job.reason if job.state == "cancelled" else None,
+                     error=job.error, tick=job.end_tick)
         job._done.set()
         self._emit("job_ended", job)
         if on_done is not None:

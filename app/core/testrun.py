@@ -76,10 +76,8 @@ def run_tests(client, specs: list[TestSpec], *, link: str, recorder=None, log_di
     if own:
         if job is not None:
             job.recorders.remove(recorder)
-            late = job.reason if job.token.cancelled and not outcome.cancelled else None
-            job._mark("job_end", [recorder], status="cancelled" if outcome.cancelled else "done",
-                      reason=outcome.cancelled, error=None, tick=client.last_tick,
-                      **({"late_cancel": late} if late else {}))
+            job.mark_end([recorder], "cancelled" if outcome.cancelled else "done", reason=outcome.cancelled,
+                         error=None, tick=client.last_tick)
         recorder.close()
     return outcome
 

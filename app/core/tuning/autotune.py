@@ -76,9 +76,13 @@ def reserve_s(specs) -> float:
 
     verify_s = sum(t.device_ticks() for t in specs) * 0.01 + VERIFY_OVERHEAD_S * len(specs)
     return HUNT_PROBES * HUNT.device_ticks(TestSpec("hunt", params=dict(HUNT.param_keys))) * 0.01 + 2 * verify_s
-#: device time of a loop measurement of DESIGN_LEGS (s): what an axis still missing a target
-#: keeps for its own settle step while another settles
-SHORT_LOOP_S = 12.1
+
+
+def loop_s(legs: int) -> float:
+    """Device time of one velocity-loop measurement with ``legs`` legs per direction (s)."""
+    from app.core.testkinds.loop import LOOP
+
+    return LOOP.device_ticks(TestSpec("loop", axis="yaw", loop="vel", params={"legs": legs})) * 0.01
 
 
 @dataclass
@@ -246,11 +250,8 @@ class _Measure:
     def legs_left(self, until_s: float) -> int:
         """Legs per direction of a measurement that ends by ``until_s`` of device time:
         :data:`MEASURE_LEGS`, else :data:`DESIGN_LEGS` (a shorter, noisier one), else 0."""
-        from app.core.testkinds.loop import LOOP
-
         for legs in (MEASURE_LEGS, DESIGN_LEGS):
-            spec = TestSpec("loop", axis="yaw", loop="vel", params={"legs": legs})
-            if self.used_s() + LOOP.device_ticks(spec) * 0.01 <= until_s:
+            if self.used_s() + loop_s(legs) <= until_s:
                 return legs
         return 0
 
@@ -273,9 +274,8 @@ class _Measure:
         return by_dir
 
 
-#: position gains the hunting search tries (1/s), and the probe's device time (s)
+#: position gains the hunting search tries (1/s)
 K_POS_LEVELS = (16.0, 20.0, 25.0, 32.0, 40.0, 50.0, 63.0, 80.0, 100.0, 125.0, 160.0)
-HUNT_PROBE_S = 4.6
 
 
 def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
@@ -341,10 +341,11 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
     order = sorted(models, key=lambda a: STAB_HZ[a])
     for climb in (False, True):
         todo = [a for a in order if climb or any_missing(finals[a], gains_all[a])]
+        # settling down, each axis still to come keeps a short (DESIGN_LEGS) measurement
         for i, axis in enumerate(todo):
             gains_all[axis], finals[axis] = refine_loops(
                 measure, axis, refined_all[axis], gains_all[axis], finals[axis], objective, td_all[axis],
-                climb=climb, reserve_s=keep_s + (0.0 if climb else SHORT_LOOP_S * (len(todo) - i - 1)),
+                climb=climb, reserve_s=keep_s + (0.0 if climb else loop_s(DESIGN_LEGS) * (len(todo) - i - 1)),
                 budget_s=budget_s)
     for axis in models:
         A, gains, final = axis.upper(), gains_all[axis], finals[axis]
