@@ -23,20 +23,6 @@ from tests.support.mav_harness import GCS, GIMBAL, MavHarness, connected
 NAN = float("nan")
 
 
-@pytest.fixture
-def h():
-    harness = MavHarness()
-    yield harness
-    harness.close()
-
-
-@pytest.fixture
-def hc():
-    harness = connected()
-    yield harness
-    harness.close()
-
-
 def _params(msg):
     return [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
 

@@ -16,20 +16,12 @@ import pytest
 
 from protocol.errors import CommandRejected, ReplyTimeout
 from protocol.types import Gain, GainKey
-from tests.support.mav_harness import connected
 
 NAMES = [f"{loop}_{axis}_{d}_{term}" for loop in ("POS", "VEL") for axis in ("YAW", "ROL", "PIT")
          for d in ("P", "N") for term in ("K", "TI", "TD")]
 FACTORY = {"POS_YAW_P_K": 40.0, "POS_PIT_N_K": 40.0, "VEL_YAW_P_K": 1.0, "VEL_ROL_P_K": 0.8, "VEL_ROL_N_K": 0.4,
            "VEL_PIT_P_K": 0.2, "VEL_PIT_N_K": 0.2, "VEL_PIT_P_TI": 0.05, "VEL_YAW_N_TI": 0.05, "POS_ROL_P_TI": 0.0,
            "VEL_ROL_N_TD": 0.0}
-
-
-@pytest.fixture
-def hc():
-    harness = connected()
-    yield harness
-    harness.close()
 
 
 def _reads(h):

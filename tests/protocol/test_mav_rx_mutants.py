@@ -19,23 +19,9 @@ import pytest
 from protocol.errors import LinkLost, ReplyTimeout
 from protocol.mavlink import codec
 from protocol.types import ReferenceSample, StatusSample, TelemetrySample, TruthSample
-from tests.support.mav_harness import GIMBAL, MavHarness, connected
+from tests.support.mav_harness import GIMBAL, MavHarness
 
 KEY = bytes(range(32))
-
-
-@pytest.fixture
-def h():
-    harness = MavHarness()
-    yield harness
-    harness.close()
-
-
-@pytest.fixture
-def hc():
-    harness = connected()
-    yield harness
-    harness.close()
 
 
 def _array(h, name, array_id, data, tick, src=GIMBAL):
@@ -431,6 +417,24 @@ def test_unsigned_client_sends_unsigned_frames(hc):
     assert codec.MavParser().feed(hc.pipe.writes[-1])
 
 
+class _Datagrams:
+    """A datagram carrier that hands out the given (bytes, source address) chunks, one a read."""
+
+    datagrams = True
+
+    def __init__(self, chunks):
+        self.chunks = chunks
+
+    def read_datagrams(self, timeout_s):
+        return [self.chunks.pop(0)] if self.chunks else []
+
+    def write(self, data):
+        pass
+
+    def close(self):
+        pass
+
+
 def test_datagrams_are_parsed_per_source_address(hc):
     """On UDP every source address has its own parser: a torn frame from one never costs
     another's frame."""
@@ -438,23 +442,8 @@ def test_datagrams_are_parsed_per_source_address(hc):
     a = bytes(_array(hc, "KDN_TLM", 1, [1.0] * 21, base).pack(hc.encoder()))
     b = bytes(_array(hc, "KDN_TLM", 1, [2.0] * 21, base + 1).pack(hc.encoder()))
 
-    class Datagrams:
-        datagrams = True
-
-        def __init__(self, chunks):
-            self.chunks = chunks
-
-        def read_datagrams(self, timeout_s):
-            return [self.chunks.pop(0)] if self.chunks else []
-
-        def write(self, data):
-            pass
-
-        def close(self):
-            pass
-
     hc.mute_gimbal = True
-    hc.client._transport = Datagrams([(a[:20], ("127.0.0.1", 1)), (b, ("127.0.0.1", 2)), (a[20:], ("127.0.0.1", 1))])
+    hc.client._transport = _Datagrams([(a[:20], ("127.0.0.1", 1)), (b, ("127.0.0.1", 2)), (a[20:], ("127.0.0.1", 1))])
     hc.client._datagrams = True
     for _ in range(3):
         hc.client._read_step(0.0)
@@ -471,20 +460,7 @@ def test_datagram_parsers_share_the_signing_state():
         h.client.discover()
         unsigned = bytes(_array(h, "KDN_TLM", 1, [1.0] * 21, 10**6).pack(h.encoder()))
 
-        class Datagrams:
-            datagrams = True
-            chunks = [(unsigned, ("127.0.0.1", 9))]
-
-            def read_datagrams(self, timeout_s):
-                return [self.chunks.pop(0)] if self.chunks else []
-
-            def write(self, data):
-                pass
-
-            def close(self):
-                pass
-
-        h.client._transport = Datagrams()
+        h.client._transport = _Datagrams([(unsigned, ("127.0.0.1", 9))])
         h.client._datagrams = True
         h.client._read_step(0.0)
         assert h.client.last_tick < 10**6
