@@ -46,3 +46,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install -q -e ".[dev]"
   echo "$want" > "$stamp"
 fi
+# numba compiles the simulator's kernels once per checkout (20-40 s): do it here, not in the
+# first connect of the window or inside the first test
+if ! .venv/bin/python -c "import sys; from plant.simulator import _kernels_cached; sys.exit(0 if _kernels_cached() else 1)" 2>/dev/null; then
+  echo "bootstrap: compiling the simulator's kernels (once per checkout)" >&2
+  .venv/bin/python -c "from plant.simulator import load_kernels; load_kernels()"
+fi

@@ -22,6 +22,16 @@ settings.register_profile("kardan", derandomize=True, deadline=None, print_blob=
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "kardan"))
 
 
+def pytest_sessionstart(session):
+    """Fill numba's cache before the first test, outside every test's timeout: on a fresh
+    clone the simulator's and the compiled firmware's kernels take 20-40 s to compile, and in
+    random order any test that opens a simulated gimbal may be the first (CI once saw a
+    session fixture's 20 s ``wait_idle`` spent on the compile)."""
+    from plant.simulator import load_kernels
+
+    load_kernels()
+
+
 @pytest.fixture
 def make_mavlink_gimbal():
     """Factory: ``make(seed)`` serves a real-time simulated gimbal on ``udpin:127.0.0.1:<port>``
