@@ -62,10 +62,18 @@ def test_client_delivers_truth_samples(live_gimbal):
 
     port, _device, _server = live_gimbal
     truths, ticks = [], set()
+
+    def listen(event, payload) -> None:
+        if event == "telemetry":
+            ticks.add(payload.tick)
+        elif event == "truth" and ticks:
+            # from the first telemetry heard on: the listener joins a running stream, and the
+            # tick whose KDN_TLM came just before it joined would otherwise bring its truth alone
+            truths.append(payload)
+
     client = open_mavlink_client(f"udpout:127.0.0.1:{port}", take_control=False)
     try:
-        client.add_listener(lambda e, p: truths.append(p) if e == "truth" else
-                            ticks.add(p.tick) if e == "telemetry" else None)
+        client.add_listener(listen)
         client.wait_ticks(30)
     finally:
         client.close()
