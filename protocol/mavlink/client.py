@@ -77,13 +77,17 @@ class MavlinkClient(ClientReceiver, GimbalClient):
         Accept only this gimbal; None = the first one heard.
     heartbeat_timeout_s
         ``link_lost`` fires when the gimbal's heartbeat has been missing this long.
+    listeners
+        Added before the reader thread starts, so they see every frame from the first
+        (a ``.tlog`` writer: our first HEARTBEAT and the gimbal's answer to it).
     """
 
     protocol_name = "mavlink"
 
     def __init__(self, transport, *, system_id: int = 245, component_id: int = 190,
                  target_system: int | None = None, target_component: int | None = None,
-                 heartbeat_timeout_s: float = 3.0, signing_key: bytes | None = None) -> None:
+                 heartbeat_timeout_s: float = 3.0, signing_key: bytes | None = None,
+                 listeners: Sequence = ()) -> None:
         super().__init__()
         self.system_id = system_id
         self.component_id = component_id
@@ -98,6 +102,8 @@ class MavlinkClient(ClientReceiver, GimbalClient):
         self._init_receiver(transport, signing_key)
         self._device_information = None   # GIMBAL_DEVICE_INFORMATION, once read
         self._manager_information = None  # GIMBAL_MANAGER_INFORMATION (None for a plain device)
+        for listener in listeners:
+            self.add_listener(listener)
         self._reader.start()
 
     def _require_target(self) -> tuple[int, int]:
@@ -440,14 +446,21 @@ def open_mavlink_client(conn_str: str, *, system_id: int = 245, component_id: in
     if signing_key is None:
         signing_key = default_signing_key()
     transport = codec.MavTransport(conn_str, baud=baud)
-    client = MavlinkClient(transport, system_id=system_id, component_id=component_id,
-                           target_system=target_system, target_component=target_component,
-                           heartbeat_timeout_s=heartbeat_timeout_s, signing_key=signing_key)
+    writer = None
     try:
-        if tlog_path:
-            writer = codec.TlogWriter(tlog_path)
-            client._owned.append(writer)
-            client.add_listener(writer)
+        writer = codec.TlogWriter(tlog_path) if tlog_path else None
+        client = MavlinkClient(transport, system_id=system_id, component_id=component_id,
+                               target_system=target_system, target_component=target_component,
+                               heartbeat_timeout_s=heartbeat_timeout_s, signing_key=signing_key,
+                               listeners=[writer] if writer else [])
+    except BaseException:
+        transport.close()
+        if writer is not None:
+            writer.close()
+        raise
+    if writer is not None:
+        client._owned.append(writer)
+    try:
         client.discover(discovery_timeout_s)
         if take_control:
             client.take_control()

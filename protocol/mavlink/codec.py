@@ -338,21 +338,29 @@ class TlogWriter:
         self._lock = threading.Lock()
         # raw events carry monotonic times; tlogs want wall-clock microseconds
         self._mono_to_unix_s = time.time() - time.monotonic()
+        self._last_us = 0
         self.frames = 0
 
     def write_frame(self, data: bytes, t_unix_s: float | None = None) -> None:
-        t = time.time() if t_unix_s is None else t_unix_s
-        with self._lock:
-            if self._f.closed:
-                return
-            self._f.write(struct.pack(">Q", int(t * 1e6)) + bytes(data))
-            self.frames += 1
+        self._write(data, time.time() if t_unix_s is None else t_unix_s, in_order=False)
 
     def __call__(self, event: str, payload) -> None:
         if event != "raw":
             return
         _direction, data, t_mono_s = payload
-        self.write_frame(data, t_mono_s + self._mono_to_unix_s)
+        # a live client stamps on two threads (requests on the caller's, replies on its
+        # reader's): a reply may come here just before the request stamped a moment earlier
+        self._write(data, t_mono_s + self._mono_to_unix_s, in_order=True)
+
+    def _write(self, data: bytes, t_unix_s: float, *, in_order: bool) -> None:
+        stamp_us = int(t_unix_s * 1e6)
+        with self._lock:
+            if self._f.closed:
+                return
+            if in_order:  # never before the raw event written last
+                stamp_us = self._last_us = max(self._last_us, stamp_us)
+            self._f.write(struct.pack(">Q", stamp_us) + bytes(data))
+            self.frames += 1
 
     def close(self) -> None:
         with self._lock:

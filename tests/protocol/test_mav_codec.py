@@ -209,3 +209,26 @@ def test_tlog_written_is_read_by_pymavlink(tmp_path):
     conn.close()
     assert [g[0] for g in got] == ["HEARTBEAT", "PARAM_VALUE", "COMMAND_LONG"]
     assert got[1][1] == pytest.approx(1_700_000_000.5)
+
+
+def test_tlog_stamps_of_raw_events_never_go_back(tmp_path):
+    """A live client stamps raw events on two threads (requests on the caller's, replies on
+    the reader's): one stamped before the raw event written last gets that one's stamp.
+    ``write_frame`` with a time given keeps it."""
+    import struct
+
+    path = tmp_path / "order.tlog"
+    frames = _frames()
+    with codec.TlogWriter(path) as log:
+        log._mono_to_unix_s = 1_700_000_000.0
+        log("raw", ("rx", frames[0], 2.0))
+        log("raw", ("tx", frames[1], 1.0))
+        log.write_frame(frames[2], 1_600_000_000.25)
+        log("raw", ("rx", frames[0], 3.0))
+    data, stamps = path.read_bytes(), []
+    for f in (*frames, frames[0]):
+        stamps.append(struct.unpack(">Q", data[:8])[0])
+        assert data[8:8 + len(f)] == f
+        data = data[8 + len(f):]
+    assert not data
+    assert stamps == [1_700_000_002_000_000, 1_700_000_002_000_000, 1_600_000_000_250_000, 1_700_000_003_000_000]

@@ -240,7 +240,8 @@ def test_open_discovers_and_takes_control(opened):
     h = opened["h"]
     assert opened["conn"] == ("udpin:127.0.0.1:1", 57600)
     assert opened["kwargs"] == {"system_id": 245, "component_id": 190, "target_system": None,
-                                "target_component": None, "heartbeat_timeout_s": 2.0, "signing_key": None}
+                                "target_component": None, "heartbeat_timeout_s": 2.0, "signing_key": None,
+                                "listeners": []}
     assert c.device_info.system_id == 1
     assert h.server.primary == (245, 190)
     assert c.release_on_close is True
@@ -283,6 +284,40 @@ def test_open_writes_a_tlog(opened, tmp_path):
     assert len(data) > 100
     frames = codec.MavParser().feed(data[8:])  # after the first record's 8-byte time stamp
     assert frames and frames[0].get_type() in ("HEARTBEAT", "COMMAND_LONG")
+    assert opened["kwargs"]["listeners"] and opened["h"].pipe.writes  # the writer was there before any read
+
+
+def test_constructor_listeners_hear_the_readers_first_heartbeat():
+    """A tlog writer added after the reader thread started could miss our first HEARTBEAT
+    and the gimbal's answer to it (seen under load); ``listeners`` are in place before."""
+    import threading
+
+    class Line:
+        datagrams = False
+
+        def __init__(self):
+            self.first = threading.Event()
+            self.sent = []
+
+        def write(self, data):
+            self.sent.append(bytes(data))
+            self.first.set()
+
+        def read(self, timeout_s):
+            self.first.wait(timeout_s)
+            return b""
+
+        def close(self):
+            pass
+
+    line, raw = Line(), []
+    c = client_mod.MavlinkClient(line, listeners=[lambda e, p: raw.append(p) if e == "raw" else None])
+    try:
+        assert line.first.wait(WAIT_S)
+        assert raw and raw[0][:2] == ("tx", line.sent[0])
+        assert codec.MavParser().feed(raw[0][1])[0].get_type() == "HEARTBEAT"
+    finally:
+        c.close()
 
 
 def test_open_failure_closes_and_raises(opened, monkeypatch):
@@ -346,12 +381,15 @@ def test_serial_write_failure_is_link_lost():
     tty.setraw(slave)
     try:
         t = MavTransport(os.ttyname(slave))
-        os.close(t._raw_fd)  # the line goes away under the transport
+        # the line goes away under the transport: its other end hangs up.  (Closing the
+        # transport's own fd instead left pyserial to close that number again when collected,
+        # by then another test's file: "Bad file descriptor" in a later test.)
+        os.close(master)
         with pytest.raises(LinkLost, match=r"^MAVLink write failed: "):
             t.write(b"x")
         with pytest.raises(LinkLost, match=r"^MAVLink read failed: "):
             t.read(0.01)
         t.close()
+        assert not t._conn.port.is_open
     finally:
-        os.close(master)
         os.close(slave)
