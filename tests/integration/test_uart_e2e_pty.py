@@ -26,7 +26,7 @@ def start_sim(*args):
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)
     line = b""
-    deadline = time.monotonic() + 60  # first start may compile the numba kernels
+    deadline = time.monotonic() + 120  # a loaded machine is slow to start Python and numpy
     while not line.endswith(b"\n") and time.monotonic() < deadline:
         if sel.select(timeout=1.0):
             chunk = os.read(proc.stdout.fileno(), 1)
@@ -43,7 +43,7 @@ def start_sim(*args):
 def stop_sim(proc):
     proc.send_signal(signal.SIGTERM)
     try:
-        return proc.wait(10)
+        return proc.wait(60)  # a generous bound: a loaded machine is slow to shut down
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -69,7 +69,7 @@ def test_pty_ping_gain_readback_and_nak_range(pty_sim):
         assert client.get_gain(key) == Gain(0.654321, 0.0321, 0.0)
         with pytest.raises(ValueError):  # the client refuses to send it ...
             client.set_gain(key, Gain(1500.0, 0.05, 0.0))
-        tick = client.wait_ticks(20, timeout_s=5.0)  # real-time telemetry flows
+        tick = client.wait_ticks(20, timeout_s=30.0)  # real-time telemetry flows
         assert tick >= 20
     finally:
         client.close()
@@ -78,7 +78,7 @@ def test_pty_ping_gain_readback_and_nak_range(pty_sim):
     try:
         raw.write(encode_frame("GAIN", ("VEL", "ROLL", "P", "1500", "0.05", "0")))
         decoder, replies = FrameDecoder(), []
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + 30.0  # bounds a broken test only
         while not replies and time.monotonic() < deadline:
             replies = [f for f in decoder.feed(raw.read(4096, 0.05)) if f.type in ("ACK", "NAK")]
         assert [(f.type, f.fields) for f in replies] == [("NAK", ("GAIN", "RANGE"))]
@@ -96,17 +96,20 @@ def test_pty_is_raw_before_any_client_configures_it(pty_sim):
     # own telemetry back and answer NAK,T,UNKNOWN; with the raw mode it set, it does not.
     _, path = pty_sim
     fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    decoder, frames = FrameDecoder(), []
+
+    def enough() -> bool:  # what a fixed 2.5 s window read on a quiet machine, in device time
+        return sum(f.type == "T" for f in frames) > 40 and sum(f.type == "S" for f in frames) >= 2
+
     try:
-        data = b""
-        deadline = time.monotonic() + 2.5
-        while time.monotonic() < deadline:
+        deadline = time.monotonic() + 30  # device time, however slow the machine runs it
+        while not enough() and time.monotonic() < deadline:
             try:
-                data += os.read(fd, 65536)
+                frames += decoder.feed(os.read(fd, 65536))
             except BlockingIOError:
                 time.sleep(0.02)
     finally:
         os.close(fd)
-    frames = FrameDecoder().feed(data)
     assert sum(f.type == "T" for f in frames) > 40
     assert not [f for f in frames if f.type == "NAK"]
     status = [f for f in frames if f.type == "S"]

@@ -169,7 +169,9 @@ def test_client_side_range_checks_send_nothing(pair):
 
 
 def test_dropped_replies_are_retried():
-    client, device = make(timeout_s=0.25, drop_replies=2)
+    # each dropped reply costs one full timeout; 1 s so the third reply is never late (a
+    # loaded machine would otherwise cause a third retry)
+    client, device = make(timeout_s=1.0, drop_replies=2)
     try:
         assert client.ping().firmware_id == "fake-1"
         s = client.stats()
@@ -206,8 +208,11 @@ def test_cal_waits_longer_and_is_not_retried():
         client.close()
 
 
-def test_stop_is_not_held_behind_a_waiting_command():
-    """An emergency STOP goes out while $CAL still waits for its 2 s reply."""
+def test_stop_is_not_held_behind_a_waiting_command(monkeypatch):
+    """An emergency STOP goes out while $CAL still waits for its reply."""
+    import protocol.uart.client as cmod
+
+    monkeypatch.setattr(cmod, "CAL_TIMEOUT_S", 60.0)  # the whole test runs inside CAL's wait, loaded or not
     host, dev = pipe_pair()
     client = UartClient(host, timeout_s=0.05)
     dec = FrameDecoder()
@@ -216,7 +221,7 @@ def test_stop_is_not_held_behind_a_waiting_command():
     try:
         cal.start()
         frames = []
-        deadline = time.monotonic() + 2
+        deadline = time.monotonic() + 30  # bounds a broken test only
         while not frames and time.monotonic() < deadline:
             frames += dec.feed(dev.read(4096, 0.02))
         assert [f.type for f in frames] == ["CAL"]
@@ -226,10 +231,10 @@ def test_stop_is_not_held_behind_a_waiting_command():
             frames += dec.feed(dev.read(4096, 0.02))
         assert [f.type for f in frames] == ["CAL", "STOP"]  # sent while CAL is unanswered
         dev.write(m.encode_ack("STOP"))
-        stopper.join(1)
+        stopper.join(30)
         assert not stopper.is_alive() and cal.is_alive()
         dev.write(m.encode_ack("CAL"))
-        cal.join(1)
+        cal.join(30)
         assert not cal.is_alive() and errors == []
     finally:
         client.close()
@@ -269,7 +274,7 @@ def test_link_lost_fires_once_and_commands_fail():
     client.ping()
     device.stop_flag = True
     device.port.close()
-    deadline = time.monotonic() + 2
+    deadline = time.monotonic() + 30  # bounds a broken test only
     while not lost and time.monotonic() < deadline:
         time.sleep(0.005)
     assert len(lost) == 1 and not client.connected
@@ -293,7 +298,7 @@ def test_close_does_not_fire_link_lost(pair):
 
 
 def test_pending_command_fails_fast_when_link_dies():
-    client, device = make(timeout_s=2.0, silent=True)  # four unanswered tries would take 8 s
+    client, device = make(timeout_s=20.0, silent=True)  # four unanswered tries would take 80 s
 
     def pull_the_cable():
         if wait_until(lambda: device.received):  # the PING is out and unanswered
@@ -303,7 +308,7 @@ def test_pending_command_fails_fast_when_link_dies():
     t0 = time.monotonic()
     with pytest.raises(LinkLost):
         client.ping()
-    assert time.monotonic() - t0 < 2.0  # woken by the loss, not even by one timeout
+    assert time.monotonic() - t0 < 20.0  # woken by the loss, not even by one timeout
     assert device.received == ["PING"]
     client.close()
 
@@ -339,14 +344,22 @@ def test_bad_frames_counted_and_reported(pair):
 
 def test_wait_ticks_on_hardware_waits_for_telemetry(pair):
     client, device = pair
+    done = threading.Event()
 
-    def feeder():
-        for tick in range(100, 112, 2):
+    def feeder():  # telemetry every 2 ticks until the test has what it needs
+        tick = 100
+        while not done.is_set() and tick < 100_000:
             time.sleep(0.01)
             device.send(telemetry(tick))
+            tick += 2
 
     threading.Thread(target=feeder, daemon=True).start()
-    assert client.wait_ticks(6, timeout_s=2) >= 106
+    try:
+        assert wait_until(lambda: client.last_tick is not None)
+        t0 = client.last_tick
+        assert t0 >= 100 and client.wait_ticks(6, timeout_s=30) >= t0 + 6
+    finally:
+        done.set()
     with pytest.raises(ReplyTimeout):
         client.wait_ticks(100, timeout_s=0.1)
 

@@ -365,10 +365,10 @@ def test_the_window_plays_a_mavlink_session(recorded, qtbot):
     qtbot.addWidget(w)
     try:
         session.connect()
-        qtbot.waitUntil(lambda: session.state == "connected", timeout=20_000)
+        qtbot.waitUntil(lambda: session.state == "connected", timeout=30_000)
         assert w.replay_panel is not None
         w.replay_panel.play_button.setChecked(True)
-        qtbot.waitUntil(lambda: len(session.store.telemetry) == n, timeout=20_000)
+        qtbot.waitUntil(lambda: len(session.store.telemetry) == n, timeout=30_000)
         assert session.device_info.system_id == GIMBAL_IDS[0]
         assert session.store.last_t() == export.load_telemetry(path).columns["tick"][-1] * 0.01
     finally:

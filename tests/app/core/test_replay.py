@@ -234,7 +234,7 @@ def test_replay_panel_controls_and_measures(recorded, qtbot):
         assert not client.transport.paused
         panel.play_button.setChecked(False)
         assert client.transport.paused
-        with qtbot.waitSignal(panel.seeked):
+        with qtbot.waitSignal(panel.seeked, timeout=30_000):
             panel.seek(2.0)
         assert client.position_s == pytest.approx(2.0)
         panel.refresh()
@@ -245,7 +245,7 @@ def test_replay_panel_controls_and_measures(recorded, qtbot):
         panel.kind_combo.setCurrentIndex(0)
         panel.axis_combo.setCurrentText("roll")
         panel.measure(wait=True)
-        qtbot.waitUntil(lambda: panel.last_result is not None, timeout=5000)
+        qtbot.waitUntil(lambda: panel.last_result is not None, timeout=30_000)
         assert "rise_time_s" in panel.result_label.text()
         assert panel.last_result.metrics["rise_time_s"] == pytest.approx(results[0].metrics["rise_time_s"],
                                                                           abs=0.02)

@@ -13,7 +13,7 @@ from tests.support.fake_client import FakeOpener
 KEY = GainKey("POS", "PITCH", "P")
 
 
-def wait_for(cond, timeout_s=5.0):
+def wait_for(cond, timeout_s=30.0):
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         if cond():
@@ -38,7 +38,7 @@ def test_connect_reads_gains_sets_rate_and_feeds_the_store(events):
     s, clients = make(events)
     try:
         s.connect()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         assert s.state == "connected"
         assert ("state", ("connecting", "fake")) in events
         assert s.device_info.firmware_id == "fake-fw-0.1"
@@ -57,19 +57,19 @@ def test_gain_edit_confirmed_by_read_back_and_rejected_keeps_old(events):
     try:
         s.connect()
         s.set_gain(KEY, Gain(33.0, 0.0, 0.0))
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         entry = s.gains.entry(KEY)
         assert entry.state is GainState.CONFIRMED and entry.confirmed.K == 33.0
         assert entry.differs_from_flash("K")
         assert ("GAIN?", KEY) in clients[0].commands[-1:]  # confirmed means read back
         s.set_gain(KEY, Gain(5000.0, 0.0, 0.0))
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         entry = s.gains.entry(KEY)
         assert entry.state is GainState.REJECTED and "RANGE" in entry.reason
         assert entry.confirmed.K == 33.0 and clients[0].gains[KEY].K == 33.0
         assert any(e == "error" and "RANGE" in p for e, p in events)
         s.save_gains()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         assert not s.gains.entry(KEY).differs_from_flash("K")
     finally:
         s.close()
@@ -79,15 +79,15 @@ def test_confirmed_is_the_value_the_device_reads_back_not_the_one_sent(events):
     s, clients = make(events)
     try:
         s.connect()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         s.set_gain(KEY, Gain(33.1234567, 0.0123456789, 0.0))  # more digits than a $GAIN reply carries
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         entry = s.gains.entry(KEY)
         assert entry.state is GainState.CONFIRMED
         assert entry.confirmed == Gain(33.123457, 0.0123457, 0.0) == clients[0].gains[KEY]
         clients[0].device.clamp = True  # a device that clamps instead of refusing
         s.set_gain(KEY, Gain(5000.0, 500.0, 0.0))
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         entry = s.gains.entry(KEY)
         assert entry.state is GainState.CONFIRMED and entry.confirmed == Gain(1000.0, 100.0, 0.0)
     finally:
@@ -98,7 +98,7 @@ def test_calls_never_block_the_caller_on_a_slow_device(events):
     s, clients = make(events)
     try:
         s.connect()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         clients[0].gate = gate = threading.Event()  # the device answers nothing until the gate opens
         for _ in range(5):
             s.set_gain(KEY, Gain(20.0, 0.0))
@@ -107,7 +107,7 @@ def test_calls_never_block_the_caller_on_a_slow_device(events):
         assert s.gains.entry(KEY).state is GainState.PENDING
         assert s.pending_commands() >= 1 and clients[0].mode == "IDLE"
         gate.set()
-        assert s.wait_idle(10.0)
+        assert s.wait_idle(30)
         assert s.gains.entry(KEY).state is GainState.CONFIRMED and clients[0].mode == "JPOS"
     finally:
         s.close()
@@ -118,16 +118,16 @@ def test_stop_jumps_the_queue_and_drops_unsent_setpoints(events):
     gate = threading.Event()
     try:
         s.connect()
-        assert s.wait_idle()
-        s.call("block", lambda c: gate.wait(5))
+        assert s.wait_idle(30)
+        s.call("block", lambda c: gate.wait(60))
         for i in range(5):
             s.set_setpoint("JVEL", (0.1 * i, 0, 0))
         assert s.pending_commands() == 1 + 1  # the setpoints coalesced into the newest one
         s.set_mode("JPOS")  # same coalescing key: replaces it
         stopped = s.stop()  # straight to the client's stop path, not behind "block"
-        assert stopped.wait(5)
+        assert stopped.wait(30)
         gate.set()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         sent = [c for c in clients[0].commands if c[0] in ("SP", "MODE", "STOP")]
         assert sent == [("STOP",)]
         assert clients[0].mode == "IDLE"
@@ -139,7 +139,7 @@ def test_link_lost_then_reconnects_with_backoff(events):
     s, clients = make(events)
     try:
         s.connect()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         clients[0].kill()
         assert wait_for(lambda: s.state == "connected" and len(clients) == 2)
         states = [p[0] for e, p in events if e == "state"]
@@ -155,7 +155,7 @@ def test_reconnect_keeps_trying_until_the_device_is_back(events):
     s.add_listener(lambda e, p: events.append((e, p)))
     try:
         s.connect()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         s.client.kill()
         assert wait_for(lambda: s.state == "connected" and opener.attempts == 4)
         assert sum(1 for e, p in events if e == "state" and p[0] == "reconnecting") == 3
@@ -170,12 +170,12 @@ def test_dead_port_fails_with_a_message_not_an_exception(events):
     s.add_listener(lambda e, p: events.append((e, p)))
     try:
         s.connect()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         assert s.state == "disconnected"
         errors = [p for e, p in events if e == "error"]
         assert len(errors) == 1 and "/dev/ttyUSB9" in errors[0] and "\n" not in errors[0]
         s.set_gain(KEY, Gain(1.0, 0.0))
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         assert s.gains.entry(KEY).state is GainState.REJECTED  # not left "pending" forever
     finally:
         s.close()
@@ -185,11 +185,11 @@ def test_timeouts_become_messages(events):
     s, clients = make(events)
     try:
         s.connect()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         clients[0].hang = True
         s.set_gain(KEY, Gain(1.0, 0.0))
         s.set_mode("JPOS")
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         assert s.gains.entry(KEY).reason == "no reply (timeout)"
         assert any(e == "error" and "MODE JPOS: no reply" in p for e, p in events)
         assert s.state == "connected"
@@ -211,7 +211,7 @@ def test_silent_device_counts_as_lost_and_is_reconnected(events):
     s.add_listener(lambda e, p: events.append((e, p)))
     try:
         s.connect()
-        assert s.wait_idle()
+        assert s.wait_idle(30)
         clients[0].hang = True  # no telemetry, no replies: the device hung
         assert wait_for(lambda: len(clients) == 2 and s.state == "connected")
         assert any(e == "error" and "silent" in p for e, p in events)

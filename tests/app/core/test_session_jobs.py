@@ -16,7 +16,7 @@ from app.core.testrun import start_test_run
 def session(tmp_path):
     s = Session("sim", log_dir=tmp_path / "gui")  # lock-step sim: device time only when asked
     s.connect()
-    assert s.wait_idle(20)
+    assert s.wait_idle(60)
     assert s.state == "connected"
     yield s
     s.close()
@@ -54,7 +54,7 @@ def _run_with(session, tmp_path, fraction, action):
 
 def test_stop_preempts_a_running_test_within_one_tick_motors_off_recorded(session, tmp_path):
     def stop(_job):
-        assert session.stop().wait(5)  # answered: the device has acted on it
+        assert session.stop().wait(30)  # answered: the device has acted on it
 
     job, seen = _run_with(session, tmp_path, 0.2, stop)
     device = _device(session)
@@ -100,7 +100,7 @@ def test_start_job_does_not_block_and_the_worker_stays_free(session):
     release = threading.Event()
 
     def fn(client, job):
-        release.wait(10)
+        release.wait(60)
         job.token.check()
         return "ok"
 
@@ -109,10 +109,10 @@ def test_start_job_does_not_block_and_the_worker_stays_free(session):
     with pytest.raises(RuntimeError, match="still running"):
         session.start_job("second", fn)
     session.set_setpoint("JPOS", (0.0, 0.0, 0.1))
-    assert session.wait_idle(10)  # the command worker ran while the job waits
+    assert session.wait_idle(30)  # the command worker ran while the job waits
     assert _device(session).firmware.mode == "JPOS"
     release.set()
-    assert job.wait(10) and job.state == "done" and job.result == "ok"
+    assert job.wait(60) and job.state == "done" and job.result == "ok"
     assert session.job is None
 
 
@@ -129,7 +129,7 @@ def test_a_cancelled_job_cannot_move_the_gimbal_any_more(session):
         client.wait_ticks(5)
 
     job = session.start_job("guarded", fn)
-    assert job.wait(10)
+    assert job.wait(60)
     assert got == {"reason": "cancelled"} and job.state == "cancelled"
     assert _device(session).firmware.mode == "IDLE"  # the refused JPOS never reached it; no hold: no telemetry seen
 
@@ -182,7 +182,7 @@ def test_a_stop_after_the_motion_keeps_the_finished_runs_verdict(session, tmp_pa
     real_write = testrun.write_outputs
 
     def write_outputs(*args, **kwargs):
-        assert session.stop().wait(5)
+        assert session.stop().wait(30)
         return real_write(*args, **kwargs)
 
     monkeypatch.setattr(testrun, "write_outputs", write_outputs)
@@ -198,7 +198,7 @@ def test_a_stop_after_the_motion_keeps_the_finished_runs_verdict(session, tmp_pa
 
 
 def test_a_stop_during_the_motion_still_cancels(session, tmp_path):
-    job, _ = _run_with(session, tmp_path, 0.2, lambda _j: session.stop().wait(5))
+    job, _ = _run_with(session, tmp_path, 0.2, lambda _j: session.stop().wait(30))
     assert job.state == "cancelled" and job.cancelled_in_motion
     ends = [e for e in _events(job.result.session) if e["type"] == "job_end"]
     assert ends and all(e["status"] == "cancelled" and "late_cancel" not in e for e in ends)

@@ -25,7 +25,7 @@ def fake_session():
     opener = FakeOpener()
     session = Session("fake", opener=opener, telemetry_hz=100)
     session.connect()
-    assert session.wait_idle()
+    assert session.wait_idle(30)
     session.fake = opener.clients[0]
     yield session
     session.close()

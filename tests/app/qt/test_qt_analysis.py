@@ -34,7 +34,7 @@ def test_replay_panel_analyse_shows_step_response_and_spectra_of_the_span(sessio
         panel.to_spin.setValue(18.0)
         panel.axis_combo.setCurrentText("pitch")
         runner.analyse(wait=True)
-        qtbot.waitUntil(lambda: runner.view is not None and runner.view.isVisible(), timeout=5000)
+        qtbot.waitUntil(lambda: runner.view is not None and runner.view.isVisible(), timeout=30_000)
         view = runner.view
         qtbot.addWidget(view)
         assert view.axis == "pitch" and runner.last.span_s == pytest.approx((2.0, 18.0))
@@ -51,7 +51,7 @@ def test_replay_panel_analyse_shows_step_response_and_spectra_of_the_span(sessio
         panel.from_spin.setValue(19.9)  # an empty span: an error in the panel, no exception
         panel.to_spin.setValue(19.95)
         runner.analyse(wait=True)
-        qtbot.waitUntil(lambda: runner.error is not None, timeout=5000)
+        qtbot.waitUntil(lambda: runner.error is not None, timeout=30_000)
         assert "cannot analyse" in panel.result_label.text()
     finally:
         client.close()

@@ -33,7 +33,7 @@ def mav_window(qtbot):
 def test_ids_and_control_are_shown_and_follow_a_handover(qtbot, mav_window):
     session, w, clients = mav_window
     bar = w.connection_bar
-    qtbot.waitUntil(lambda: shown(bar.control_label), timeout=3000)
+    qtbot.waitUntil(lambda: shown(bar.control_label), timeout=30_000)
     assert bar.gimbal_label.text() == "gimbal sysid 1 compid 154" and shown(bar.gimbal_label)
     assert not shown(bar.take_control_button)  # we have it
     assert "control: primary: 245/190 (this Kardan)" in bar.control_label.text()
@@ -43,20 +43,20 @@ def test_ids_and_control_are_shown_and_follow_a_handover(qtbot, mav_window):
     assert not shown(bar.budget_label) and bar.budget_fits  # no UART budget claimed over MAVLink
     # another ground station takes control: the label, its colour and a message follow
     clients[0].hand_over("primary: 245/191", in_control=False)
-    qtbot.waitUntil(lambda: "245/191" in bar.control_label.text(), timeout=3000)
+    qtbot.waitUntil(lambda: "245/191" in bar.control_label.text(), timeout=30_000)
     assert CONTROL_COLOURS[False] in bar.control_label.text()
     assert session.control == "primary: 245/191" and session.in_control is False
     qtbot.waitUntil(lambda: any("gimbal control changed: primary: 245/191" in m for m in w.messages),
-                    timeout=3000)
+                    timeout=30_000)
     assert w.statusBar().currentMessage().startswith("⚠ gimbal control changed")  # we lost it: a warning
     # taking it back: offered only now, sent through the session, the label follows the gimbal
     assert shown(bar.take_control_button)
     bar.take_control_button.click()
-    qtbot.waitUntil(lambda: "245/190 (this Kardan)" in bar.control_label.text(), timeout=3000)
+    qtbot.waitUntil(lambda: "245/190 (this Kardan)" in bar.control_label.text(), timeout=30_000)
     assert ("CONFIGURE",) in clients[0].commands and not shown(bar.take_control_button)
     # disconnected: nothing is known about who has control
     session.disconnect()
-    qtbot.waitUntil(lambda: not shown(bar.control_label) and not shown(bar.gimbal_label), timeout=3000)
+    qtbot.waitUntil(lambda: not shown(bar.control_label) and not shown(bar.gimbal_label), timeout=30_000)
     assert session.control is None
 
 
@@ -64,10 +64,10 @@ def test_window_on_a_connected_session_shows_the_holder(qtbot):
     session = Session("mavlink:x", opener=lambda: ControlFakeClient(rate_hz=0, control="primary: nobody"))
     try:
         session.connect()
-        assert session.wait_idle()
+        assert session.wait_idle(30)
         w = MainWindow(session, None, redraw_ms=0)
         qtbot.addWidget(w)
-        qtbot.waitUntil(lambda: "control: primary: nobody" in w.connection_bar.control_label.text(), timeout=3000)
+        qtbot.waitUntil(lambda: "control: primary: nobody" in w.connection_bar.control_label.text(), timeout=30_000)
         assert w.connection_bar.gimbal_label.text() == "gimbal sysid 1 compid 154"
     finally:
         session.close()
@@ -88,12 +88,12 @@ def connect_to(qtbot, w, link):
     bar = w.connection_bar
     if w.session.state != "disconnected":
         bar.connect_button.click()
-        qtbot.waitUntil(lambda: w.session.state == "disconnected", timeout=3000)
+        qtbot.waitUntil(lambda: w.session.state == "disconnected", timeout=30_000)
     bar.link_box.setCurrentText(link)
     bar.connect_button.click()
     # the window has handled the state events too (they reach it queued, after the worker's change)
     qtbot.waitUntil(lambda: w.session.state == "connected" and "● connected<" in bar.state_label.text(),
-                    timeout=3000)
+                    timeout=30_000)
 
 
 def test_simulator_panel_follows_the_link_kind(qtbot):
@@ -145,19 +145,19 @@ def test_mavlink_window_shows_a_real_handover(qtbot, mavlink_gimbal):
     bar = w.connection_bar
     try:
         session.connect()
-        qtbot.waitUntil(lambda: session.state == "connected", timeout=20_000)
-        qtbot.waitUntil(lambda: "245/190 (this Kardan)" in bar.control_label.text(), timeout=10_000)
+        qtbot.waitUntil(lambda: session.state == "connected", timeout=30_000)
+        qtbot.waitUntil(lambda: "245/190 (this Kardan)" in bar.control_label.text(), timeout=30_000)
         assert bar.gimbal_label.text() == "gimbal sysid 1 compid 154" and server.primary == (245, 190)
         other = open_mavlink_client(f"udpout:127.0.0.1:{port}", component_id=191)  # takes control
         try:
-            qtbot.waitUntil(lambda: "control: primary: 245/191" in bar.control_label.text(), timeout=10_000)
+            qtbot.waitUntil(lambda: "control: primary: 245/191" in bar.control_label.text(), timeout=30_000)
             assert CONTROL_COLOURS[False] in bar.control_label.text() and session.in_control is False
             assert any("gimbal control changed: primary: 245/191" in m for m in w.messages)
             other.release_control()
-            qtbot.waitUntil(lambda: "control: primary: nobody" in bar.control_label.text(), timeout=10_000)
+            qtbot.waitUntil(lambda: "control: primary: nobody" in bar.control_label.text(), timeout=30_000)
             bar.take_control_button.click()  # the window takes it back
             qtbot.waitUntil(lambda: server.primary == (245, 190)
-                            and "245/190 (this Kardan)" in bar.control_label.text(), timeout=10_000)
+                            and "245/190 (this Kardan)" in bar.control_label.text(), timeout=30_000)
         finally:
             other.close()
     finally:

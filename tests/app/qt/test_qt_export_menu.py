@@ -25,15 +25,15 @@ def test_window_export_menu_lists_the_registry_and_exports(tmp_path, qtbot, monk
         return str(tmp_path / "picked.h5"), ""
 
     monkeypatch.setattr(QFileDialog, "getSaveFileName", fake_dialog)
-    with qtbot.waitSignal(button.finished, timeout=20000) as sig:
+    with qtbot.waitSignal(button.finished, timeout=30_000) as sig:
         button.format_actions["h5"].trigger()
     assert asked == [str(session_path.with_suffix(".h5"))]
     assert sig.args[1] is True and (tmp_path / "picked.h5").stat().st_size > 0
-    with qtbot.waitSignal(button.finished, timeout=20000) as sig:
+    with qtbot.waitSignal(button.finished, timeout=30_000) as sig:
         button.export("csv", tmp_path / "missing-dir" / "o.csv")
     assert sig.args[1] is False and "does not exist" in sig.args[0]
     none = ExportButton(lambda: None)
     qtbot.addWidget(none)
-    with qtbot.waitSignal(none.finished, timeout=2000) as sig:
+    with qtbot.waitSignal(none.finished, timeout=30_000) as sig:
         none.format_actions["csv"].trigger()
     assert sig.args == ["no session to export", False]

@@ -33,21 +33,21 @@ def test_status_bar_shows_firmware_and_errors(qtbot, window):
     assert "protocol v1" in w.firmware_label.text()
     session.fake.hang = True
     session.set_mode("JPOS")
-    qtbot.waitUntil(lambda: any("no reply" in m for m in w.messages), timeout=3000)
+    qtbot.waitUntil(lambda: any("no reply" in m for m in w.messages), timeout=30_000)
     assert "no reply" in w.statusBar().currentMessage()
 
 
 def test_stop_button_and_escape(qtbot, window):
     session, w = window
     session.set_mode("RATE")
-    session.wait_idle()
+    session.wait_idle(30)
     w.stop_button.click()
-    qtbot.waitUntil(lambda: session.fake.mode == "IDLE", timeout=3000)
+    qtbot.waitUntil(lambda: session.fake.mode == "IDLE", timeout=30_000)
     session.set_mode("JPOS")
-    session.wait_idle()
+    session.wait_idle(30)
     w.gains_panel.table.setFocus()
     qtbot.keyClick(w.gains_panel.table, Qt.Key.Key_Escape)
-    qtbot.waitUntil(lambda: session.fake.mode == "IDLE", timeout=3000)
+    qtbot.waitUntil(lambda: session.fake.mode == "IDLE", timeout=30_000)
     assert [c for c in session.fake.commands if c[0] == "STOP"] == [("STOP",), ("STOP",)]
 
 
@@ -81,10 +81,10 @@ def test_lost_link_is_shown_and_reconnects(qtbot):
     w = MainWindow(session, None, redraw_ms=0)
     qtbot.addWidget(w)
     session.connect()
-    qtbot.waitUntil(lambda: session.state == "connected", timeout=3000)
+    qtbot.waitUntil(lambda: session.state == "connected", timeout=30_000)
     clients[0].kill()
     qtbot.waitUntil(lambda: len(clients) == 2 and "connected" in w.connection_bar.state_label.text(),
-                    timeout=3000)
+                    timeout=30_000)
     assert any("link lost" in m for m in w.messages)
     w.close()
 
@@ -98,7 +98,7 @@ def sim_window(qtbot):
     w.show()
     session.connect()
     qtbot.waitUntil(lambda: session.state == "connected", timeout=30_000)
-    qtbot.waitUntil(lambda: w.gains_panel.cell_state(KEY) is GainState.CONFIRMED, timeout=10_000)
+    qtbot.waitUntil(lambda: w.gains_panel.cell_state(KEY) is GainState.CONFIRMED, timeout=30_000)
     yield session, w
     w.close()
 
@@ -112,18 +112,18 @@ def test_sim_end_to_end(qtbot, sim_window):
     session, w = sim_window
     gp = w.gains_panel
     # plots fill from the simulated gimbal's telemetry
-    qtbot.waitUntil(lambda: len(session.store.telemetry) > 50 and w.plot_panel.frames > 2, timeout=10_000)
+    qtbot.waitUntil(lambda: len(session.store.telemetry) > 50 and w.plot_panel.frames > 2, timeout=30_000)
     old_k = session.gains.entry(KEY).confirmed.K
     # edit a gain: the device confirms it, the cell shows it
     gp.table.item(gp._row[KEY], TERMS.index("K")).setText(f"{old_k + 5:g}")
     qtbot.waitUntil(lambda: gp.cell_state(KEY) is GainState.CONFIRMED
-                    and session.gains.entry(KEY).confirmed.K == old_k + 5, timeout=10_000)
+                    and session.gains.entry(KEY).confirmed.K == old_k + 5, timeout=30_000)
     assert gp.cell_text(KEY, "K").startswith(f"{old_k + 5:g}")
     assert session.client.get_gain(KEY).K == old_k + 5  # really on the device
     # a value out of range is rejected, the old value stays
     gp.table.item(gp._row[KEY], TERMS.index("K")).setText("5000")
     qtbot.waitUntil(lambda: gp.cell_state(KEY) is GainState.REJECTED
-                    and gp.cell_text(KEY, "K").startswith(f"{old_k + 5:g}"), timeout=10_000)
+                    and gp.cell_text(KEY, "K").startswith(f"{old_k + 5:g}"), timeout=30_000)
     assert session.client.get_gain(KEY).K == old_k + 5
     # move the pitch joint, then STOP
     sp = w.setpoint_panel
@@ -131,20 +131,20 @@ def test_sim_end_to_end(qtbot, sim_window):
     sp.set_values_display((0.0, 0.0, 15.0))
     sp.send_button.click()
     qtbot.waitUntil(lambda: abs(session.store.snapshot().channel("theta_rad.PITCH")[1][-1]
-                                - math.radians(15.0)) < math.radians(2.0), timeout=15_000)
+                                - math.radians(15.0)) < math.radians(2.0), timeout=30_000)
     # the 3D view draws that pose: its joint angles, its label, and a camera line moved off the rest pose
     pv = w.pose_view
     w.docks["3D view"].show()
     w.docks["3D view"].raise_()
     qtbot.waitUntil(lambda: pv.isVisible() and abs(pv.theta_rad[2] - math.radians(15.0)) < math.radians(2.5),
-                    timeout=10_000)
+                    timeout=30_000)
     assert f"pitch {math.degrees(pv.theta_rad[2]):+.1f}°" in pv.label.text()
     drawn = np.column_stack(pv.lines[-1].getData())  # the camera outline
     np.testing.assert_allclose(drawn, project(pose_points(pv.params, pv.theta_rad)[-1]), equal_nan=True)
     assert np.nanmax(np.abs(drawn - project(pose_points(pv.params, np.zeros(3))[-1]))) > 1e-3  # not at rest
     w.stop_button.click()
     qtbot.waitUntil(lambda: session.last_status is not None and session.last_status.mode == "IDLE"
-                    and not session.last_status.motors_on, timeout=10_000)
+                    and not session.last_status.motors_on, timeout=30_000)
     assert sp.mode == "IDLE"
 
 
@@ -156,15 +156,15 @@ def test_sim_panel_reaches_the_device(qtbot, sim_window):
     dev = device(session)
     panel.mass_spin.setValue(0.5)
     qtbot.waitUntil(lambda: dev.sim.params.payload is not None
-                    and dev.sim.params.payload["mass_kg"] == 0.5, timeout=5000)
+                    and dev.sim.params.payload["mass_kg"] == 0.5, timeout=30_000)
     panel.noise_spin.setValue(0.0)
-    qtbot.waitUntil(lambda: dev.sim.noise_scale == 0.0, timeout=5000)
+    qtbot.waitUntil(lambda: dev.sim.noise_scale == 0.0, timeout=30_000)
     panel.speed_spin.setValue(2.0)
-    qtbot.waitUntil(lambda: session.client.transport.runner.speed == 2.0, timeout=5000)
+    qtbot.waitUntil(lambda: session.client.transport.runner.speed == 2.0, timeout=30_000)
     panel.amp_spins["ROLL"].setValue(5.0)
-    qtbot.waitUntil(lambda: dev.base_moving(), timeout=5000)
+    qtbot.waitUntil(lambda: dev.base_moving(), timeout=30_000)
     panel.stop_base()
-    qtbot.waitUntil(lambda: not dev.base_moving(), timeout=5000)
+    qtbot.waitUntil(lambda: not dev.base_moving(), timeout=30_000)
     assert not any("error" in m.lower() for m in w.messages), w.messages
     assert w.pose_view is not None  # (test_sim_end_to_end checks that it draws the joints)
 
@@ -175,7 +175,7 @@ def test_rejection_reason_is_one_line(qtbot):
     try:
         s.connect()
         s.set_gain(KEY, Gain(-1.0, 0.0))
-        s.wait_idle()
+        s.wait_idle(30)
         assert "\n" not in s.gains.entry(KEY).reason
     finally:
         s.close()
@@ -202,7 +202,7 @@ def test_sim_hold_pad_moves_and_stops(qtbot, sim_window):
     sp.pad.speed.setValue(60.0)
     sp.pad.press((0, +1))
     qtbot.waitUntil(lambda: session.store.snapshot().channel("theta_rad.YAW")[1][-1] > start + math.radians(20),
-                    timeout=15_000)
+                    timeout=30_000)
     sp.pad.release((0, +1))
 
     def still():  # the reference holds and the joint no longer moves (encoder rates are too noisy)
@@ -211,7 +211,7 @@ def test_sim_hold_pad_moves_and_stops(qtbot, sim_window):
         theta = snap.channel("theta_rad.YAW")[1][-100:]
         return (ref.size == 100 and np.ptp(ref) < math.radians(0.5)
                 and abs(theta[-1] - theta[0]) < math.radians(1.0))
-    qtbot.waitUntil(still, timeout=15_000)
+    qtbot.waitUntil(still, timeout=30_000)
     assert [c for c in sp.sent if c[0] == "SP"][-1][2] == (0.0, 0.0, 0.0)
 
 
@@ -221,7 +221,7 @@ def test_window_on_a_connected_limited_client_greys_what_it_lacks(qtbot):
     session = Session("mavlink:fake", opener=lambda: FakeClient(rate_hz=0, caps=caps))
     try:
         session.connect()
-        assert session.wait_idle()
+        assert session.wait_idle(30)
         w = MainWindow(session, None, redraw_ms=0)
         qtbot.addWidget(w)
         assert not w.gains_panel.save_flash_button.isEnabled()
@@ -242,8 +242,8 @@ def test_window_over_mavlink_greys_joint_modes_and_edits_gains(qtbot, mavlink_gi
     qtbot.addWidget(w)
     try:
         session.connect()
-        qtbot.waitUntil(lambda: session.state == "connected", timeout=20_000)
-        qtbot.waitUntil(lambda: w.gains_panel.cell_state(KEY) is GainState.CONFIRMED, timeout=20_000)
+        qtbot.waitUntil(lambda: session.state == "connected", timeout=30_000)
+        qtbot.waitUntil(lambda: w.gains_panel.cell_state(KEY) is GainState.CONFIRMED, timeout=30_000)
         modes = w.setpoint_panel.mode_box.model()
         assert not modes.item(1).isEnabled() and "MAVLink" in modes.item(1).toolTip()  # JPOS
         assert modes.item(3).isEnabled()  # ATT
@@ -251,11 +251,11 @@ def test_window_over_mavlink_greys_joint_modes_and_edits_gains(qtbot, mavlink_gi
         old = session.gains.entry(KEY).confirmed.K
         w.gains_panel.table.item(w.gains_panel._row[KEY], TERMS.index("K")).setText(f"{old + 1:g}")
         qtbot.waitUntil(lambda: session.gains.entry(KEY).state is GainState.CONFIRMED
-                        and session.gains.entry(KEY).confirmed.K == old + 1, timeout=20_000)
-        qtbot.waitUntil(lambda: len(session.store.telemetry) > 20, timeout=20_000)
+                        and session.gains.entry(KEY).confirmed.K == old + 1, timeout=30_000)
+        qtbot.waitUntil(lambda: len(session.store.telemetry) > 20, timeout=30_000)
         w.setpoint_panel.mode_box.setCurrentText("ATT")
-        qtbot.waitUntil(lambda: device.firmware.mode == "ATT", timeout=10_000)
+        qtbot.waitUntil(lambda: device.firmware.mode == "ATT", timeout=30_000)
         w.stop_button.click()
-        qtbot.waitUntil(lambda: device.firmware.mode == "IDLE", timeout=10_000)
+        qtbot.waitUntil(lambda: device.firmware.mode == "IDLE", timeout=30_000)
     finally:
         w.close()

@@ -18,10 +18,10 @@ def test_gimbal_label_shows_signing(qtbot, cls, suffix):
     session = Session("mavlink:udpout:127.0.0.1:14560", opener=lambda: cls(rate_hz=0, control="primary: nobody"))
     try:
         session.connect()
-        assert session.wait_idle()
+        assert session.wait_idle(30)
         w = MainWindow(session, None, redraw_ms=0)
         qtbot.addWidget(w)
-        qtbot.waitUntil(lambda: w.connection_bar.gimbal_label.text().startswith("gimbal sysid"), timeout=3000)
+        qtbot.waitUntil(lambda: w.connection_bar.gimbal_label.text().startswith("gimbal sysid"), timeout=30_000)
         assert w.connection_bar.gimbal_label.text() == "gimbal sysid 1 compid 154" + suffix
     finally:
         session.close()

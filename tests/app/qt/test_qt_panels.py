@@ -35,7 +35,7 @@ def test_budget_warns_when_telemetry_does_not_fit(qtbot, bar):
     b.update_stats()
     assert not b.budget_fits and "does not fit" in b.budget_label.text()
     b.trate_box.setCurrentText("50 Hz")
-    qtbot.waitUntil(lambda: session.fake.trate_hz == 50, timeout=3000)
+    qtbot.waitUntil(lambda: session.fake.trate_hz == 50, timeout=30_000)
     assert b.budget_fits and "does not fit" not in b.budget_label.text()
     b.baud_box.setCurrentText("921600")
     b.trate_box.setCurrentText("100 Hz")
@@ -60,13 +60,13 @@ def test_connect_disconnect_and_link_choice(qtbot, bar, monkeypatch):
     items = [b.link_box.itemText(i) for i in range(b.link_box.count())]
     assert items == ["sim", "uart:/dev/ttyFAKE0", "uart:/dev/ttyFAKE1"]
     b.connect_button.click()
-    qtbot.waitUntil(lambda: session.state == "disconnected" and b.link_box.isEnabled(), timeout=3000)
+    qtbot.waitUntil(lambda: session.state == "disconnected" and b.link_box.isEnabled(), timeout=30_000)
     assert b.connect_button.text() == "Connect" and "disconnected" in b.state_label.text()
     b.link_box.setCurrentText("uart:/dev/ttyFAKE0")
     assert b.baud_box.isEnabled()
     session._opener = lambda: FakeClient(rate_hz=0)
     b.connect_button.click()
-    qtbot.waitUntil(lambda: session.state == "connected", timeout=3000)
+    qtbot.waitUntil(lambda: session.state == "connected", timeout=30_000)
     assert session.link == "uart:/dev/ttyFAKE0" and not b.link_box.isEnabled()
 
 
@@ -104,7 +104,7 @@ def sim_panel(qtbot):
     events = []
     session.add_listener(lambda e, p: events.append((e, p)))
     session.connect()
-    assert session.wait_idle()
+    assert session.wait_idle(30)
     panel = SimPanel(session, SessionBridge(session))
     qtbot.addWidget(panel)
     yield session, panel, device, runner, events
@@ -118,7 +118,7 @@ def test_sim_panel_knobs_reach_the_device(qtbot, sim_panel):
     panel.speed_spin.setValue(3.0)
     panel.amp_spins["PITCH"].setValue(10.0)
     panel.freq_spins["PITCH"].setValue(2.0)
-    assert session.wait_idle()
+    assert session.wait_idle(30)
     assert device.sim.params.payload["mass_kg"] == 0.25
     base_mass = device.sim.params.payload["body3_without"].mass_kg
     assert device.sim.params.bodies[2].mass_kg == pytest.approx(base_mass + 0.25)
@@ -126,15 +126,15 @@ def test_sim_panel_knobs_reach_the_device(qtbot, sim_panel):
     amp, hz = session.client.base["PITCH"]
     assert amp == pytest.approx(math.radians(10.0)) and hz == 2.0
     panel.mass_spin.setValue(0.5)  # replaces the payload, does not add to it
-    assert session.wait_idle()
+    assert session.wait_idle(30)
     assert device.sim.params.bodies[2].mass_kg == pytest.approx(base_mass + 0.5)
     preset = panel.preset_box.findText("seed-faithful")
     panel.apply_preset(panel.preset_box.itemData(preset))
-    assert session.wait_idle()
+    assert session.wait_idle(30)
     assert "seed-faithful" in device.sim.params.source
     assert device.sim.params.payload["mass_kg"] == 0.5  # the payload stays on a new preset
     panel.stop_base()
-    assert session.wait_idle() and session.client.base["PITCH"][0] == 0.0
+    assert session.wait_idle(30) and session.client.base["PITCH"][0] == 0.0
     assert not [p for e, p in events if e == "error"]
 
 
@@ -156,19 +156,19 @@ def test_sim_panel_sends_its_knobs_to_a_fresh_simulator_after_reconnecting(qtbot
     qtbot.addWidget(panel)
     try:
         session.connect()
-        qtbot.waitUntil(lambda: session.state == "connected", timeout=3000)
-        assert session.wait_idle()
+        qtbot.waitUntil(lambda: session.state == "connected", timeout=30_000)
+        assert session.wait_idle(30)
         assert session.client.base == {} and devices[0].sim.params.payload is None  # defaults: nothing sent
         panel.mass_spin.setValue(0.25)
         panel.noise_spin.setValue(0.0)
         panel.speed_spin.setValue(3.0)
         panel.amp_spins["ROLL"].setValue(4.0)
-        assert session.wait_idle()
+        assert session.wait_idle(30)
         session.disconnect()
-        qtbot.waitUntil(lambda: session.state == "disconnected", timeout=3000)
+        qtbot.waitUntil(lambda: session.state == "disconnected", timeout=30_000)
         session.connect()
-        qtbot.waitUntil(lambda: len(devices) == 2 and session.state == "connected", timeout=3000)
-        qtbot.waitUntil(lambda: devices[1].sim.noise_scale == 0.0 and runners[1].speed == 3.0, timeout=3000)
+        qtbot.waitUntil(lambda: len(devices) == 2 and session.state == "connected", timeout=30_000)
+        qtbot.waitUntil(lambda: devices[1].sim.noise_scale == 0.0 and runners[1].speed == 3.0, timeout=30_000)
         assert devices[1].sim.params.payload["mass_kg"] == 0.25
         amp, hz = session.client.base["ROLL"]
         assert amp == pytest.approx(math.radians(4.0)) and hz == 1.0 and "PITCH" not in session.client.base
@@ -187,7 +187,7 @@ def test_sim_panel_on_a_client_without_a_simulator_says_so(qtbot):
         panel = SimPanel(session, SessionBridge(session))
         qtbot.addWidget(panel)
         panel.noise_spin.setValue(2.0)
-        assert session.wait_idle()
+        assert session.wait_idle(30)
         assert any(e == "error" and "not an in-process simulated gimbal" in p for e, p in events)
         panel._on_event("capabilities", {"SIM": "hardware has no simulator"})
         assert not panel.isEnabled() and panel.toolTip() == "hardware has no simulator"

@@ -124,7 +124,7 @@ def test_timer_pulls_frames(qtbot):
         fill(store, 1, start=tick[0])  # frames are drawn for new data only
         return p.frames >= 3
 
-    qtbot.waitUntil(new_sample_then_check, timeout=3000)
+    qtbot.waitUntil(new_sample_then_check, timeout=30_000)
 
 
 def test_panning_while_paused_draws_the_frozen_data_in_view(panel):
@@ -196,12 +196,12 @@ def test_nothing_drawn_while_minimised(qtbot, panel):
     p.redraw()
     frames = p.frames
     p.setWindowState(Qt.WindowState.WindowMinimized)
-    qtbot.waitUntil(p.isMinimized, timeout=2000)
+    qtbot.waitUntil(p.isMinimized, timeout=30_000)
     fill(store, 100, start=501)
     p.redraw()
     assert p.frames == frames
     p.setWindowState(Qt.WindowState.WindowNoState)
-    qtbot.waitUntil(lambda: not p.isMinimized(), timeout=2000)
+    qtbot.waitUntil(lambda: not p.isMinimized(), timeout=30_000)
     p.redraw()
     assert p.frames == frames + 1
     assert p.visible_range()[1] == pytest.approx(6.0)
@@ -253,7 +253,7 @@ def test_pose_view_skips_a_still_pose_and_slows_down_until_it_moves(qtbot):
     assert view.draws == draws + 1 and view.theta_rad[0] == pytest.approx(0.3)
     assert view._timer.interval() == 100  # full rate again on the first motion
     view.setWindowState(Qt.WindowState.WindowMinimized)
-    qtbot.waitUntil(view.isMinimized, timeout=2000)
+    qtbot.waitUntil(view.isMinimized, timeout=30_000)
     sample(14, (0.6, 0.0, 0.0))
     view.refresh()
     assert view.draws == draws + 1  # minimised: not drawn

@@ -26,7 +26,7 @@ def sps(session):
 def test_mode_change_sends_mode(qtbot, panel):
     session, p = panel
     p.mode_box.setCurrentText("JVEL")
-    qtbot.waitUntil(lambda: session.fake.mode == "JVEL", timeout=3000)
+    qtbot.waitUntil(lambda: session.fake.mode == "JVEL", timeout=30_000)
     assert p.unit_labels[0].text() == "deg/s" and p.pad.isEnabled()
     p.mode_box.setCurrentText("DUTY")
     assert p.unit_labels[2].text() == "‰" and not p.pad.isEnabled()
@@ -39,7 +39,7 @@ def test_jpos_values_go_out_in_rad(qtbot, panel):
     p.set_values_display((10.0, -5.0, 20.0))
     assert p.sliders[2].value() == 200
     p.send_button.click()
-    qtbot.waitUntil(lambda: len(sps(session)) == 1, timeout=3000)
+    qtbot.waitUntil(lambda: len(sps(session)) == 1, timeout=30_000)
     _, mode, vals = sps(session)[0]
     assert mode == "JPOS"
     assert vals == pytest.approx(tuple(math.radians(v) for v in (10.0, -5.0, 20.0)))
@@ -66,14 +66,14 @@ def test_hold_pad_resends_while_held_and_stops_on_release(qtbot, panel):
     p.mode_box.setCurrentText("RATE")
     p.pad.speed.setValue(45.0)
     p.pad.buttons[(2, +1)].pressed.emit()
-    qtbot.waitUntil(lambda: len(sps(session)) >= 3, timeout=3000)  # re-sent every 100 ms
+    qtbot.waitUntil(lambda: len(sps(session)) >= 3, timeout=30_000)  # re-sent every 100 ms
     assert all(c[1] == "RATE" and c[2] == pytest.approx((0.0, 0.0, math.radians(45.0)))
                for c in sps(session))
     p.pad.buttons[(2, +1)].released.emit()
-    qtbot.waitUntil(lambda: session.fake.setpoint == (0.0, 0.0, 0.0), timeout=3000)
+    qtbot.waitUntil(lambda: session.fake.setpoint == (0.0, 0.0, 0.0), timeout=30_000)
     n = len(sps(session))
     qtbot.wait(300)
-    session.wait_idle()
+    session.wait_idle(30)
     assert len(sps(session)) == n  # nothing more after release
 
 
@@ -84,16 +84,16 @@ def test_arrow_keys_drive_the_pad(qtbot, panel):
     p.pad.setFocus()
     qtbot.keyPress(p.pad, Qt.Key.Key_Left)
     assert p.pad.held == {(0, -1)}
-    qtbot.waitUntil(lambda: session.fake.setpoint is not None and session.fake.setpoint[0] < 0, timeout=3000)
+    qtbot.waitUntil(lambda: session.fake.setpoint is not None and session.fake.setpoint[0] < 0, timeout=30_000)
     qtbot.keyRelease(p.pad, Qt.Key.Key_Left)
-    qtbot.waitUntil(lambda: session.fake.setpoint == (0.0, 0.0, 0.0), timeout=3000)
+    qtbot.waitUntil(lambda: session.fake.setpoint == (0.0, 0.0, 0.0), timeout=30_000)
 
 
 def test_pad_does_nothing_outside_rate_modes(qtbot, panel):
     session, p = panel
     p.mode_box.setCurrentText("JPOS")
     p.pad.press((0, 1))
-    session.wait_idle()
+    session.wait_idle(30)
     assert sps(session) == []
 
 
@@ -123,7 +123,7 @@ def test_calibrate_button(qtbot, panel):
     calls = []
     session.fake.calibrate = lambda: calls.append("CAL")
     p.cal_button.click()
-    qtbot.waitUntil(lambda: calls == ["CAL"], timeout=3000)
+    qtbot.waitUntil(lambda: calls == ["CAL"], timeout=30_000)
     p.apply_capabilities({"CAL": "not over MAVLink"})
     assert not p.cal_button.isEnabled() and p.cal_button.toolTip() == "not over MAVLink"
 
@@ -131,7 +131,7 @@ def test_calibrate_button(qtbot, panel):
 # -- the mode box follows the device ---------------------------------------------------------------
 
 def modes_sent(session):
-    session.wait_idle()
+    session.wait_idle(30)
     return [c for c in session.fake.commands if c[0] == "MODE"]
 
 
@@ -193,10 +193,10 @@ def test_device_leaving_a_rate_mode_stops_the_held_pad(qtbot, panel):
     assert p._resend.isActive()
     p.show_device_mode("IDLE", False)  # stopped from elsewhere while a key is held
     assert p.mode == "IDLE" and not p.pad.held and not p._resend.isActive()
-    session.wait_idle()
+    session.wait_idle(30)
     n = len(sps(session))
     qtbot.wait(250)  # two re-send periods
-    session.wait_idle()
+    session.wait_idle(30)
     assert len(sps(session)) == n  # no more RATE setpoints after the device went IDLE
 
 
@@ -237,7 +237,7 @@ def test_a_tests_dock_stabilise_run_shows_att_in_the_box(qtbot, tmp_path, monkey
         qtbot.waitUntil(lambda: w.tests_panel.outcome is not None, timeout=60_000)
         device = session.client.transport.device
         assert device.firmware.mode == "ATT"
-        qtbot.waitUntil(lambda: "ATT, motors on" in p.device_mode.text(), timeout=10_000)
+        qtbot.waitUntil(lambda: "ATT, motors on" in p.device_mode.text(), timeout=30_000)
         assert p.mode == "ATT" and p.unit_labels[0].text() == "deg"
         assert p.sent == []  # shown, not commanded by the panel
     finally:

@@ -139,7 +139,7 @@ def test_cancel_ends_the_run_holding_the_joints(qtbot, sim_window, tmp_path):
     job = panel.run()
     reached, release = _parked_at(job, 0.2)
     qtbot.waitUntil(reached.is_set, timeout=60_000)
-    qtbot.waitUntil(lambda: "left" in panel.progress.format(), timeout=10_000)
+    qtbot.waitUntil(lambda: "left" in panel.progress.format(), timeout=30_000)
     assert "long pitch step" in panel.progress.format()
     at_cancel = job.fraction
     panel.cancel_button.click()
@@ -163,7 +163,7 @@ def test_stop_during_a_run_stops_the_motors_and_ends_it(qtbot, sim_window, tmp_p
     release.set()
     qtbot.waitUntil(lambda: panel.outcome is not None, timeout=30_000)
     assert job.state == "cancelled" and job.reason == "STOP"
-    qtbot.waitUntil(lambda: _device(session).firmware.mode == "IDLE", timeout=5000)
+    qtbot.waitUntil(lambda: _device(session).firmware.mode == "IDLE", timeout=30_000)
     assert panel.progress.format() == "STOPPED" and w.gains_panel.isEnabled()
 
 

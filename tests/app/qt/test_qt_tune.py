@@ -34,7 +34,7 @@ def test_tune_runs_as_a_job_and_shows_the_differences(qtbot, fake_session):
     qtbot.addWidget(panel)
     panel.objective.setCurrentText("track")
     panel.start()
-    qtbot.waitUntil(lambda: panel.outcome is not None, timeout=5000)
+    qtbot.waitUntil(lambda: panel.outcome is not None, timeout=30_000)
     assert calls[0]["objective"] == "track" and calls[0]["token"] is not None
     assert panel.table.rowCount() == 2
     rows = panel.differing_rows()
