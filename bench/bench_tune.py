@@ -54,6 +54,13 @@ def sweep_row(name: str, seed: int, out) -> dict:
             "pos_settling_s": [min(_vals(out, "settling_time_s"), default=None),
                                max(_vals(out, "settling_time_s"), default=None)],
             "pos_overshoot_max_pct": max(_vals(out, "overshoot_pct"), default=None),
+            "hunts": out.hunts,
+            "residual_probes": out.residual_probes,
+            "loops": [{"stage": lp["stage"], "axis": lp["axis"], "gains": lp["gains"],
+                       "ms": {d: m.get("ms") for d, m in lp["directions"].items()},
+                       "pm": {d: m.get("pm_deg") for d, m in lp["directions"].items()}} for lp in out.loops],
+            "proposed": {str(k): [g.K, g.Ti_s, g.Td_s] for k, g in out.proposed.items()},
+            "models": out.models,
             "failures": sorted({f"{row['name']}: {f}" for row in out.verify["tests"] for f in row["failures"]})}
 
 

@@ -66,16 +66,24 @@ MEASURE_LEGS = 3
 VERIFY_OVERHEAD_S = 0.15
 #: hunting probes kept in the budget (a bisection over K_POS_LEVELS takes at most four)
 HUNT_PROBES = 4
+AXES_ALL = ("yaw", "roll", "pitch")
 
 
-def reserve_s(specs) -> float:
-    """Device time kept after the loop measurements: the hunting probes and two runs of the
-    test file ``specs`` (s; a partial third run with an axis kept is made only when what is
-    left allows it)."""
+def verify_s(specs) -> float:
+    """Device time of one run of the test file ``specs`` (s)."""
+    return sum(t.device_ticks() for t in specs) * 0.01 + VERIFY_OVERHEAD_S * len(specs)
+
+
+def reserve_s(specs, axes=AXES_ALL) -> float:
+    """Device time kept after the loop measurements: the hunting probes, the stabilisation
+    runs that choose yaw's P (:mod:`app.core.tuning.residual_probe`) and two runs of the test
+    file ``specs`` (s; a partial third run with an axis kept is made only when what is left
+    allows it)."""
     from app.core.testkinds.hunt import HUNT
+    from app.core.tuning.residual_probe import probe_s
 
-    verify_s = sum(t.device_ticks() for t in specs) * 0.01 + VERIFY_OVERHEAD_S * len(specs)
-    return HUNT_PROBES * HUNT.device_ticks(TestSpec("hunt", params=dict(HUNT.param_keys))) * 0.01 + 2 * verify_s
+    hunts_s = HUNT_PROBES * HUNT.device_ticks(TestSpec("hunt", params=dict(HUNT.param_keys))) * 0.01
+    return hunts_s + probe_s(specs, axes, VERIFY_OVERHEAD_S) + 2 * verify_s(specs)
 
 
 def loop_s(legs: int) -> float:
@@ -115,6 +123,10 @@ class TuneOutcome:
     notes: list[str] = field(default_factory=list)
     #: the hunting probes of the position-gain search (per probe: axis -> k_pos, residual, hunting)
     hunts: list[dict] = field(default_factory=list)
+    #: per axis the index in K_POS_LEVELS of the largest P that did not hunt (-1: none)
+    hunt_edges: dict[str, int] = field(default_factory=dict)
+    #: the stabilisation runs that chose yaw's P (axis, k_pos, residual_peak_deg, present_deg)
+    residual_probes: list[dict] = field(default_factory=list)
 
     def as_json(self) -> dict:
         def gains(s):
@@ -125,6 +137,7 @@ class TuneOutcome:
                 "saved": self.saved, "kept_present": self.kept_present, "sessions": self.sessions,
                 "device_s": round(self.device_s, 2), "margins_model": self.margins_model, "loops": self.loops,
                 "backoff": self.backoff, "unmet": self.unmet, "hunts": self.hunts,
+                "residual_probes": self.residual_probes,
                 "scaled_from_measurement": self.scaled_from_measurement, "notes": self.notes,
                 "margins_rejected": self.margins_rejected,
                 "margins_source": "VEL: measured on the gimbal (loop test, multisine, python-control); "
@@ -305,6 +318,7 @@ def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
             else:
                 lo[a] = k
     found = {}
+    out.hunt_edges.update(lo)
     for a in axes:
         if lo[a] < 0:
             out.unmet.append(f"POS.{a.upper()}: hunts at every P tried (down to {K_POS_LEVELS[0]:g})")
@@ -314,12 +328,12 @@ def search_position(engine, client, out: TuneOutcome, axes) -> dict[str, float]:
 
 
 def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list], objective: str,
-                       t0: int, budget_s: float, keep_s: float) -> None:
+                       t0: int, budget_s: float, keep_s: float) -> dict[str, list]:
     """Stages 2 and 3 of the module docstring: fills ``out.proposed`` (VEL and POS of the tuned
     axes), ``out.margins`` (measured VEL, model POS), ``margins_model``, ``loops``, ``backoff``,
-    ``hunts``."""
+    ``hunts``; returns the refined models per axis."""
     from app.core.testkinds.loop import STAB_HZ
-    from app.core.tuning.design import design_axis, margins, position_loop, scaled, velocity_loop
+    from app.core.tuning.design import design_axis, margins, scaled, velocity_loop
     from app.core.tuning.loopfit import design_axis_measured, refine_model
 
     measure = _Measure(client, engine, out, t0)
@@ -370,19 +384,30 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
     for axis, refined in refined_all.items():
         A = axis.upper()
         out.models.update({f"{m.axis}.{m.direction}": m.as_json() for m in refined})
+        set_position(out, axis, refined, k_pos[axis])
         for m in refined:
             d = m.direction
             g = out.proposed[GainKey("VEL", A, d)]
-            out.proposed[GainKey("POS", A, d)] = Gain(k_pos[axis], 0.0, 0.0)
             out.margins_model[f"VEL.{A}.{d}"] = margins(velocity_loop(m, g)).as_json()
-            out.margins_model[f"POS.{A}.{d}"] = out.margins[f"POS.{A}.{d}"] = margins(
-                position_loop(m, g, k_pos[axis])).as_json()
             if d in finals[axis]:
                 out.margins[f"VEL.{A}.{d}"] = lm = loop_metrics(finals[axis][d])
                 if misses(lm):
                     out.unmet.append(f"VEL.{A}.{d}: {'; '.join(misses(lm))}")
             else:
                 out.unmet.append(f"VEL.{A}.{d}: not measured")
+    return refined_all
+
+
+def set_position(out: TuneOutcome, axis: str, refined, k_pos: float) -> None:
+    """The proposed position P of ``axis`` and its ``POS`` margins (the refined models' loop)."""
+    from app.core.tuning.design import margins, position_loop
+
+    A = axis.upper()
+    for m in refined:
+        d = m.direction
+        out.proposed[GainKey("POS", A, d)] = Gain(k_pos, 0.0, 0.0)
+        out.margins_model[f"POS.{A}.{d}"] = out.margins[f"POS.{A}.{d}"] = margins(
+            position_loop(m, out.proposed[GainKey("VEL", A, d)], k_pos)).as_json()
 
 
 def restore(client, gains: dict[GainKey, Gain]) -> None:
@@ -402,6 +427,7 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
     from app.core.experiments import TestEngine, load_test_file
     from app.core.gains import apply_and_confirm
     from app.core.testrun import run_tests
+    from app.core.tuning.residual_probe import choose_positions
     from plant.params import load_params
 
     p = load_params(params)
@@ -431,7 +457,8 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
             models.setdefault(spec.axis, []).append(model)
         out.models = {f"{m.axis}.{m.direction}": m.as_json() for pair in models.values() for m in pair}
         engine.progress = stage(0.1, 0.45, "measure loops")
-        measure_and_design(client, engine, out, models, objective, t0, budget_s, reserve_s(specs))
+        refined_all = measure_and_design(client, engine, out, models, objective, t0, budget_s,
+                                         reserve_s(specs, tuple(models)))
     except JobCancelled as exc:
         raise RuntimeError(f"tune cancelled: {exc.reason}") from None
     finally:
@@ -448,8 +475,21 @@ def run_tune(client, *, axes=("yaw", "roll", "pitch"), objective: str = "stabili
         docs[name] = run.doc
         out.sessions.append(str(run.session))
 
+    def fits(seconds: float) -> bool:
+        return ((client.last_tick or 0) - t0) * 0.01 + seconds + verify_s(specs) <= budget_s
+
     try:
-        verify("present", out.present, 0.45, 0.7)
+        verify("present", out.present, 0.45, 0.65)
+        probe_engine = TestEngine(client, progress=stage(0.65, 0.7, "yaw P against the present residual"), token=token)
+        try:
+            changed = choose_positions(probe_engine, client, out, specs, tuple(models), docs["present"],
+                                       out.hunt_edges, K_POS_LEVELS, fits)
+        except JobCancelled as exc:
+            raise RuntimeError(f"tune cancelled: {exc.reason}") from None
+        finally:
+            probe_engine.close()
+        for axis, k in changed.items():
+            set_position(out, axis, refined_all[axis], k)
         verify("proposed", out.proposed, 0.7, 0.95)
         out.passed, rows = verdict(docs["present"], docs["proposed"])
         failing = {row["axis"] for row in rows if row["failures"]}

@@ -117,7 +117,7 @@ def test_verdict_rows_match_the_section_3_rule(tunes, name):
 
 
 @pytest.mark.parametrize("name", PRESETS)
-def test_position_gain_is_one_level_below_the_largest_that_does_not_hunt(tunes, name):
+def test_position_gain_is_one_level_below_the_largest_that_does_not_hunt_or_yaw_measured(tunes, name):
     from app.core.tuning.autotune import K_POS_LEVELS
 
     out, _ = tunes[name]
@@ -130,8 +130,24 @@ def test_position_gain_is_one_level_below_the_largest_that_does_not_hunt(tunes, 
         if axis in out.kept_present or not calm:
             continue
         k_pos = out.proposed[GainKey("POS", axis.upper(), "P")].K
-        assert k_pos == K_POS_LEVELS[max(K_POS_LEVELS.index(max(calm)) - 1, 0)]
+        rule = K_POS_LEVELS[max(K_POS_LEVELS.index(max(calm)) - 1, 0)]
         assert out.proposed[GainKey("POS", axis.upper(), "N")].K == k_pos
+        runs = [p for p in out.residual_probes if p["axis"] == axis]
+        if axis != "yaw":
+            assert k_pos == rule and not runs
+            continue
+        # yaw: the rule's P measured against the present set's residual first, then the edge
+        # (when it lost) or one level lower (when it won by 25 %), taken on the measured residual
+        assert runs and runs[0]["k_pos"] == rule
+        r0 = runs[0]["present_deg"]
+        up = [p for p in runs[1:] if p["k_pos"] == max(calm) and p["residual_peak_deg"] <= r0]
+        down = [p for p in runs[1:] if p["k_pos"] < rule and p["residual_peak_deg"] <= 0.9 * r0]
+        assert len(runs) <= 2 and k_pos == (up or down or runs[:1])[0]["k_pos"], runs
+        row = next(r for r in out.verify["tests"] if r["kind"] == "stabilise" and r["axis"] == "yaw")
+        assert row["residual_peak_deg"]["present"] == pytest.approx(r0, abs=1e-4)
+        # the measured residual predicts the verification's (same gains, same test)
+        chosen = next(p for p in runs if p["k_pos"] == k_pos)
+        assert row["residual_peak_deg"]["proposed"] == pytest.approx(chosen["residual_peak_deg"], rel=0.05)
 
 
 def test_default_and_unseen_presets_beat_the_hardware_set_by_30_percent_on_an_axis(tunes):

@@ -90,3 +90,49 @@ def test_identification_on_unseen_presets_follows_the_supply_and_the_payload():
             client.close()
     ratio = found["4S"].K_rad_s / found["17V"].K_rad_s
     assert abs(ratio - 14.8 / 17.0) < 0.08  # K = a Kt V / (R b): proportional to the supply
+
+
+@pytest.mark.parametrize(("residuals", "fits", "pick", "probed"), [
+    # the rule's P (one below the edge, level 63) wins the A/B with little margin: kept
+    ({63.0: 0.33}, True, None, [63.0]),
+    # the rule's P loses: the edge (80) is measured and taken when it does not lose
+    ({63.0: 0.36, 80.0: 0.30}, True, 80.0, [63.0, 80.0]),
+    # ... and not taken when it loses too
+    ({63.0: 0.36, 80.0: 0.35}, True, None, [63.0, 80.0]),
+    # a large margin: one level lower (50) is measured and taken when it keeps 10 % of margin
+    ({63.0: 0.20, 50.0: 0.29}, True, 50.0, [63.0, 50.0]),
+    ({63.0: 0.20, 50.0: 0.31}, True, None, [63.0, 50.0]),
+    # no budget for a second run: the rule's P stays
+    ({63.0: 0.36}, False, None, [63.0]),
+])
+def test_yaw_position_gain_is_chosen_against_the_present_residual(monkeypatch, residuals, fits, pick, probed):
+    from app.core.tuning import residual_probe as rp
+    from app.core.tuning.autotune import K_POS_LEVELS, TuneOutcome
+    from protocol.types import GainKey
+
+    spec = TestSpec("stabilise", axis="yaw", amplitude_rad=0.17, freq_hz=1.215, name="stab yaw")
+    present = {"tests": [{"name": "stab yaw", "kind": "stabilise", "residual_peak_deg": 0.34}]}
+    runs = []
+
+    def residual_at(engine, client, out, s, level, present_deg):
+        assert s is spec and present_deg == 0.34
+        runs.append(level)
+        return residuals[level]
+
+    monkeypatch.setattr(rp, "residual_at", residual_at)
+    out = TuneOutcome()
+    out.proposed[GainKey("POS", "YAW", "P")] = Gain(63.0, 0.0, 0.0)
+    budget = iter([True] + [fits] * 3)
+    changed = rp.choose_positions(None, None, out, [spec], ("yaw",), present, {"yaw": K_POS_LEVELS.index(80.0)},
+                                  K_POS_LEVELS, lambda s: next(budget))
+    assert runs == probed
+    assert changed == ({} if pick is None else {"yaw": pick})
+    if pick is not None:
+        assert out.proposed[GainKey("POS", "YAW", "N")].K == out.proposed[GainKey("POS", "YAW", "P")].K == pick
+    # no stabilisation test of the axis in the file, or an axis that hunts at every level: no run
+    runs.clear()
+    assert rp.choose_positions(None, None, out, [spec], ("yaw",), {"tests": []}, {"yaw": 7}, K_POS_LEVELS,
+                               lambda s: True) == {}
+    assert rp.choose_positions(None, None, out, [spec], ("yaw",), present, {"yaw": -1}, K_POS_LEVELS,
+                               lambda s: True) == {}
+    assert runs == []
