@@ -21,7 +21,10 @@
    the position P of each axis is one level of :data:`K_POS_LEVELS` below the largest at
    which the axis does not hunt at rest after a small step (``hunt`` kind, :func:`search_position`);
 4. verify: the seed test file with the present set and with the proposed set, side by side
-   (two recorded runs, the A/B pair of the Runs panel); the proposed set passes when every
+   (two recorded runs, the A/B pair of the Runs panel); between the two, yaw's P is chosen
+   against the present run's measured residual (:mod:`app.core.tuning.residual_probe`:
+   the test file's yaw stabilisation test at the rule's P, then at the edge or one level
+   lower); the proposed set passes when every
    position step settles in the 2 % band with overshoot <= 10 %, no limit cycle, and every
    stabilisation residual is no worse than the present set's.
 
