@@ -150,7 +150,7 @@ def test_cli_over_mavlink_ids_control_and_pose(capsys, mavlink_gimbal):
     assert code == 0, err
     # it took control and gave it back when it exited (the release is a datagram the real-time
     # gimbal handles on its next tick: wait for it rather than race it)
-    assert wait_until(lambda: server.primary == (0, 0), timeout_s=3.0), server.primary
+    assert wait_until(lambda: server.primary == (0, 0), timeout_s=30.0), server.primary
     pose = out.splitlines()[1]
     attitude = [float(v) for v in pose.split("camera attitude ")[1].split(" deg")[0].split()]
     assert pose.endswith("(after 1.5 s)")

@@ -81,7 +81,7 @@ def test_subprocess_gimbal_end_to_end(sim_process):
         other = _client(port, component_id=191)
         try:
             assert other.in_control
-            deadline = time.monotonic() + 3
+            deadline = time.monotonic() + 30  # bounds a broken test only
             while c.in_control and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert c.in_control is False

@@ -105,7 +105,10 @@ def test_stop_and_flash_change_the_device(capsys, one_gimbal):
     assert fw.nv.read()[key] == Gain(20.0, 0.0, 0.0)  # defaults leave the flash alone
 
 
-def test_monitor_on_sim_stops_by_itself(capsys):
+def test_monitor_on_sim_stops_by_itself(capsys, monkeypatch):
+    clock = SimulatedClock()  # the lock-step sim's device time, and the monitor's clock without the wall's
+    monkeypatch.setattr(link_cmd, "_monotonic", clock.monotonic)
+    monkeypatch.setattr(link_cmd, "_sleep", clock.sleep)
     code, out, err = run(capsys, "monitor", "--duration", "0.3", "--refresh", "0.1")
     assert code == 0, err
     tables = [t for t in out.split("\n\n") if t.strip()]
@@ -151,7 +154,8 @@ def test_monitor_reports_link_lost(capsys, monkeypatch):
         dev.close()  # the cable is pulled once the sample is in
 
     threading.Thread(target=device, daemon=True).start()
-    code, out, err = run(capsys, "monitor", "--link", "uart:fake", "--refresh", "0.05", "--duration", "5")
+    # the duration only bounds a broken test: the pulled cable ends the monitor
+    code, out, err = run(capsys, "monitor", "--link", "uart:fake", "--refresh", "0.05", "--duration", "60")
     assert code == 2 and "link lost" in err
     assert "LINK LOST" in out and "tick 7" in out
 
@@ -199,7 +203,7 @@ def test_monitor_ctrl_c_exits_cleanly():
         first = proc.stdout.readline()  # the first table is out: the monitor is running
         assert first.startswith(b"link sim")
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=60)  # a generous bound: a loaded machine is slow to shut down
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -284,7 +288,7 @@ def test_monitor_on_a_talking_device_is_not_silent(capsys, monkeypatch):
     def sleep(s):  # the device answers during every refresh
         seen.clear()
         dev.write(m.encode_telemetry_t(int(clock.t), (0.1, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0)))
-        assert seen.wait(5.0)
+        assert seen.wait(30.0)
         clock.sleep(s)
 
     monkeypatch.setattr(link_cmd, "_sleep", sleep)

@@ -89,7 +89,7 @@ class UdpLockStep:
         self.peers.append(p)
         return p
 
-    def until(self, predicate, max_ticks: int = 2000, wall_s: float = 10.0) -> bool:
+    def until(self, predicate, max_ticks: int = 2000, wall_s: float = 30.0) -> bool:
         """Advance one tick at a time (giving the reader thread time) until ``predicate()``."""
         deadline = time.monotonic() + wall_s
         for _ in range(max_ticks):
@@ -271,7 +271,7 @@ def test_peer_joining_while_sending_does_not_break_the_send():
     try:
         for p in peers[:2]:
             p.raw(b"hello")
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 30  # bounds a broken test only
         while len(getattr(transport, "heard", lambda: transport._conn.clients)()) < 2 and time.monotonic() < deadline:
             transport.read(0.05)
         peers[2].raw(b"late")

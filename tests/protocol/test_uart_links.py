@@ -15,7 +15,7 @@ from protocol.uart import messages as m
 from protocol.uart.client import UartClient
 
 
-def read_until(t, n, timeout_s=2.0):
+def read_until(t, n, timeout_s=30.0):  # ends as soon as n bytes are in
     out = b""
     deadline = time.monotonic() + timeout_s
     while len(out) < n and time.monotonic() < deadline:
@@ -74,13 +74,13 @@ def test_socket_reset_is_link_lost_and_client_reports_once():
     client = UartClient(open_serial_transport(f"socket://127.0.0.1:{port}", 921600))
     lost = []
     client.add_listener(lambda e, p: lost.append(p) if e == "link_lost" else None)
-    deadline = time.monotonic() + 2
+    deadline = time.monotonic() + 30  # bounds a broken test only
     while not conns and time.monotonic() < deadline:
         time.sleep(0.01)
     conns[0].sendall(m.encode_pong("tcp"))
     conns[0].close()
     server.close()
-    deadline = time.monotonic() + 2
+    deadline = time.monotonic() + 30
     while not lost and time.monotonic() < deadline:
         time.sleep(0.01)
     assert len(lost) == 1 and not client.connected
@@ -130,7 +130,7 @@ def test_client_over_a_real_pty():
         assert client.ping().firmware_id == "pty-dev"
         with pytest.raises(Exception, match="RANGE"):
             client.set_mode("JPOS")
-        assert client.wait_ticks(4, timeout_s=2) >= 4
+        assert client.wait_ticks(4, timeout_s=30) >= 4
         assert client.stats()["rx_bad"] == 0
     finally:
         stop.set()

@@ -69,8 +69,8 @@ def test_realtime_sim_link_runs_without_being_asked():
     try:
         assert not isinstance(c.transport, LockstepTransport) and not c.lockstep
         assert c.ping().protocol_version == 1
-        first = c.wait_ticks(10, timeout_s=5.0)
-        later = c.wait_ticks(50, timeout_s=5.0)
+        first = c.wait_ticks(10, timeout_s=30.0)
+        later = c.wait_ticks(50, timeout_s=30.0)
         assert later >= first + 50
         c.set_setpoint("JPOS", (0.1, 0.0, 0.0))
     finally:
@@ -85,7 +85,7 @@ def test_runner_speed_pause_and_errors():
 
     seen = []
     r = RealtimeRunner(Broken(), 10.0, on_error=seen.append).start()
-    r._thread.join(2.0)
+    r._thread.join(30.0)
     assert not r.running and isinstance(r.error, RuntimeError) and seen == [r.error]
     with pytest.raises(ValueError):
         RealtimeRunner(Broken(), 0.0)

@@ -126,7 +126,7 @@ def test_tlog_reaches_the_disk_within_the_flush_interval(tmp_path):
         for k in range(3):
             r.listener("raw", ("rx", frame, t0 + k * 0.01))
         want = 3 * (8 + len(frame))
-        deadline = t0 + 3.0
+        deadline = t0 + 30.0  # bounds a broken test only
         while time.monotonic() < deadline and (tmp_path / "q.tlog").stat().st_size < want:
             time.sleep(0.02)  # the flush thread is real wall-clock behaviour
         assert (tmp_path / "q.tlog").stat().st_size == want

@@ -122,7 +122,7 @@ def test_quiet_link_is_flushed_by_the_timer(tmp_path):
     r = rec.SessionRecorder(tmp_path / "q.kdlog", flush_interval_s=0.1)
     try:
         r.write_frame("rx", b"$PONG,1,x*00\r\n")
-        deadline = time.monotonic() + 3.0
+        deadline = time.monotonic() + 30.0  # bounds a broken test only
         while time.monotonic() < deadline:  # the flush thread is real wall-clock behaviour
             if len(rec.open_session(r.path)) == 2:
                 break

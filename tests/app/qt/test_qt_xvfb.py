@@ -46,7 +46,7 @@ def xserver():
     n = free_display()
     proc = subprocess.Popen(["Xvfb", f":{n}", "-screen", "0", "1600x960x24", "-nolisten", "tcp"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    end = time.monotonic() + 10
+    end = time.monotonic() + 60  # bounds a broken test only
     while not Path(f"/tmp/.X11-unix/X{n}").exists():
         assert proc.poll() is None, "Xvfb exited"
         assert time.monotonic() < end, "Xvfb did not start"
@@ -65,11 +65,11 @@ def test_real_app_plots_and_screenshot_is_not_blank(xserver, tmp_path):
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         shot = tmp_path / "window.png"
-        end = time.monotonic() + 60
+        end = time.monotonic() + 150  # the app itself grabs what there is after SCREENSHOT_WAIT_S (120 s)
         while not shot.exists():  # written once 8 s of telemetry are on the plots
             if app.poll() is not None:
                 pytest.fail(f"app exited early ({app.returncode}):\n{app.stdout.read()}")
-            assert time.monotonic() < end, "no plotted data within 60 s"
+            assert time.monotonic() < end, "no screenshot within 150 s"
             time.sleep(0.1)
         root = tmp_path / "root.png"
         root_shot_live = False
