@@ -280,7 +280,7 @@ def test_link_lost_on_heartbeat_timeout(live_gimbal, udp_port):
     port2 = udp_port
     srv2 = MavlinkGimbalServer(device, f"udpin:127.0.0.1:{port2}").start()
     c = open_mavlink_client(f"udpout:127.0.0.1:{port2}", component_id=193, take_control=False,
-                            heartbeat_timeout_s=1.0)
+                            heartbeat_timeout_s=2.0)  # twice the 1 Hz heartbeat: its jitter is no loss
     lost = []
     c.add_listener(lambda e, p: lost.append(p) if e == "link_lost" else None)
     try:
