@@ -53,6 +53,7 @@ def run_scenario(cache_dir, mode="loader") -> str:
     return out.stdout.strip()
 
 
+@pytest.mark.timeout(1500)  # a cold compile is about 21 s of CPU: minutes on a slow, loaded machine
 def test_first_process_on_a_cold_cache_gives_the_numbers_of_every_later_one(tmp_path):
     cold = run_scenario(tmp_path)  # compiles (in a child), then runs the cached kernels
     assert any(tmp_path.rglob("*.nbi")), "the cold run left no numba cache"
