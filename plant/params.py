@@ -66,7 +66,8 @@ class ParamsError(ValueError):
         self.path = str(path) if path is not None else "<params>"
         self.key = key
         self.reason = reason
-        super().__init__(f"{self.path}: {key}: {reason}")
+        # a whole-file problem (missing, unreadable, not TOML) has no key to name
+        super().__init__(f"{self.path}: {reason}" if key == "-" else f"{self.path}: {key}: {reason}")
 
 
 @dataclass(frozen=True)

@@ -89,6 +89,10 @@ def _plant_cases(args, test_file):
             raise CliError("--samples needs at least one --vary range")
         cases = lhs_cases(varies, args.samples, args.seed)
     else:
+        for v in varies:
+            if not v.n_given:
+                raise CliError(f"--vary {v.name}={v.lo:g}:{v.hi:g}: a grid needs the number of levels, "
+                               f"{v.name}={v.lo:g}:{v.hi:g}:N (or sample with --samples)")
         cases = grid_cases(varies)
     if args.workers is not None and args.workers < 0:
         raise CliError("--workers must be >= 0")

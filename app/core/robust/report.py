@@ -222,16 +222,27 @@ def _heatmap(ax, fig, rows, metric, kind, limit, axes2) -> None:
     if py and len(ys) > 12:
         ys = list(np.quantile([r[py] for r in rows], np.linspace(0, 1, 11)))
     grid = np.full((len(ys), len(xs)), np.nan)
+    # a case without a value (a step that never settles: NaN) is the worst of its cell; the
+    # cell is marked, not coloured by the other cases' values
+    no_value = np.zeros(grid.shape, dtype=bool)
     for r in rows:
         i = _nearest(ys, r[py]) if py else 0
         j = _nearest(xs, r[px])
         v = r.get(metric, math.nan)
+        if v is None or math.isnan(v):
+            no_value[i, j] = True
+            continue
         v = abs(v) if kind == "abs_max" else v
         cur = grid[i, j]
         if math.isnan(cur) or (v < cur if kind == "min" else v > cur):
             grid[i, j] = v
+    grid[no_value] = np.nan
     im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis_r" if kind == "min" else "viridis",
                    extent=(-0.5, len(xs) - 0.5, -0.5, len(ys) - 0.5))
+    if no_value.any():
+        yi, xi = np.nonzero(no_value)
+        ax.scatter(xi, yi, marker="x", c="tab:red", s=60, linewidths=1.5, label="no value (never settles)")
+        ax.legend(loc="upper right", fontsize=6, framealpha=0.8)
     ax.set_xticks(range(len(xs)), [f"{x:.3g}" for x in xs], fontsize=6)
     ax.set_yticks(range(len(ys)), [f"{y:.3g}" for y in ys], fontsize=6)
     ax.set_xlabel(px)

@@ -154,6 +154,7 @@ class Vary:
     lo: float
     hi: float
     n: int
+    n_given: bool = True  # False: ``NAME=LO:HI`` (only Latin hypercube sampling may leave N out)
 
     def values(self) -> list[float]:
         vals = [self.lo] if self.n == 1 else np.linspace(self.lo, self.hi, self.n).tolist()
@@ -185,7 +186,7 @@ def parse_vary(text: str) -> Vary:
         raise ValueError(f"--vary {text!r}: {name} must stay within {var.lo:g}..{var.hi:g} {var.unit}")
     if not 1 <= n <= 1000:
         raise ValueError(f"--vary {text!r}: N must be 1..1000")
-    return Vary(name, lo, hi, n)
+    return Vary(name, lo, hi, n, n_given=n_s is not None)
 
 
 def grid_cases(varies: list[Vary]) -> list[dict[str, float]]:

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from app.core.experiments import TestEngine, load_test_file
@@ -289,3 +290,37 @@ def test_a_batch_that_fails_as_a_whole_gives_error_rows_and_the_run_goes_on(shor
     assert [r["case"] for r in out.rows] == [0, 1] and [r["payload_kg"] for r in out.rows] == [0.1, 0.2]
     assert all(r["error"] and r["passed"] is False for r in out.rows) and len(out.failures) == 2
     assert good.rows[0]["error"] is None
+
+
+def test_cli_robust_grid_needs_n_and_params_errors_name_the_file(short, tmp_path, capsys):
+    from app.cli import main
+
+    assert main(["robust", str(short), "--vary", "payload_kg=0:0.5", "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "payload_kg=0:0.5:N" in err and "--samples" in err and len(err.strip().splitlines()) == 1
+    missing = tmp_path / "nope.toml"
+    assert main(["robust", str(short), "--vary", "payload_kg=0:0.5:2", "--params", str(missing),
+                 "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert f"{missing}: file not found" in err and ": -:" not in err
+
+
+def test_heatmap_marks_a_cell_with_a_case_that_never_settles_instead_of_colouring_it():
+    from matplotlib.figure import Figure
+
+    from app.core.robust.report import _heatmap
+
+    rows = [{"payload_kg": 0.0, "vbat_v": 14.0, "t.settling_time_s": 0.4},
+            {"payload_kg": 0.5, "vbat_v": 14.0, "t.settling_time_s": math.nan},  # never settles
+            {"payload_kg": 0.5, "vbat_v": 14.0, "t.settling_time_s": 0.3},  # same cell, settles
+            {"payload_kg": 0.0, "vbat_v": 17.0, "t.settling_time_s": 0.6},
+            {"payload_kg": 0.5, "vbat_v": 17.0, "t.settling_time_s": 0.9}]
+    fig = Figure()
+    ax = fig.add_subplot()
+    _heatmap(ax, fig, rows, "t.settling_time_s", "max", 1.0, ["payload_kg", "vbat_v"])
+    grid = np.ma.filled(ax.images[0].get_array().astype(float), np.nan)
+    assert grid[0, 0] == 0.4 and grid[1, 0] == 0.6 and grid[1, 1] == 0.9
+    assert math.isnan(grid[0, 1])  # not the 0.3 of the case that did settle
+    (marks,) = ax.collections
+    assert marks.get_offsets().tolist() == [[1.0, 0.0]]
+    assert ax.get_legend().get_texts()[0].get_text().startswith("no value")
