@@ -156,7 +156,7 @@ class MainWindow(QMainWindow):
         if traits is None or not traits.replay:  # a recording cannot be tuned
             from app.qt.tune_panel import TunePanel
 
-            self.tune_panel = TunePanel(self.session)
+            self.tune_panel = TunePanel(self.session, runs_panel=self.runs_panel)
             self._add_dock("Tune", self.tune_panel, tab_with="Gains", scroll=True)
             from app.qt.loop_panel import LoopPanel
 

@@ -1,14 +1,23 @@
-"""The Tune dock (issue 11 part 4): run ``kardan tune`` as a job and apply what it verified.
+"""The Tune dock (issue 11 part 4): identify, measure loops and tune, each as a job.
 
-Tune starts :func:`app.core.tuning.autotune.run_tune` on the session's job lane (progress,
-Cancel; STOP pre-empts it with the motors off).  When it ends the dock shows the identified
-plant per axis and direction, the velocity-loop margins (measured on the gimbal), and the
-proposed set next to the present one with the differing terms highlighted.  The two
-verification runs are recorded sessions (the Runs panel's A/B pair).  Apply (RAM) and
-Save (flash) are enabled only when the verification passed.
+Three pages, each running on the session's job lane (progress, Cancel; STOP pre-empts it
+with the motors off):
+
+* **Tune** starts :func:`app.core.tuning.autotune.run_tune`.  When it ends the page shows the
+  identified plant per axis and direction, the loop margins (velocity loops: measured on the
+  gimbal by the tune's loop tests; position loops: computed from the refined model; the
+  source column says which), and the proposed set next to the present one with the
+  differing terms highlighted.  Its two verification runs (present set, proposed set) are
+  added to the Runs panel as run A and run B (the A/B overlay).  Apply (RAM) and Save
+  (flash) are enabled only when the verification passed.
+* **Friction** (:class:`app.qt.friction_panel.FrictionPanel`): ``identify friction``.
+* **Loop** (:class:`app.qt.loop_panel.LoopPanel`): ``kardan loop``, the Bode view with the
+  margins, measured on the gains the gimbal runs (after Apply: the proposed set).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 from PySide6.QtCore import QObject, Signal
 from PySide6.QtGui import QBrush, QColor
@@ -20,11 +29,25 @@ from PySide6.QtWidgets import (
     QPushButton,
     QTableWidget,
     QTableWidgetItem,
+    QTabWidget,
     QVBoxLayout,
     QWidget,
 )
 
 DIFF_BRUSH = QBrush(QColor("#fff2a8"))
+MISS_BRUSH = QBrush(QColor("#ffc8c8"))
+MARGIN_COLUMNS = ("loop", "source", "crossover [Hz]", "PM [deg]", "GM [dB]", "Ms")
+
+
+def _num(v) -> str:
+    return "n/a" if v is None else f"{v:.3g}"
+
+
+def margin_source(key: str, out) -> str:
+    """Where the margins of ``key`` in ``out.margins`` come from (what the tune did)."""
+    if key.startswith("VEL"):
+        return "measured, scaled" if key in out.scaled_from_measurement else "measured"
+    return "model"
 
 
 class _Relay(QObject):
@@ -34,12 +57,17 @@ class _Relay(QObject):
 
 class TunePanel(QWidget):
     """The dock's widget.  ``tune_fn(client, objective=..., progress=..., token=...)`` is
-    :func:`run_tune` unless a caller passes another (tests)."""
+    :func:`run_tune` unless a caller passes another (tests).  ``runs_panel`` (optional) gets
+    the verification runs as A/B; its folder records them."""
 
-    def __init__(self, session, tune_fn=None, parent: QWidget | None = None) -> None:
+    def __init__(self, session, tune_fn=None, runs_panel=None, parent: QWidget | None = None) -> None:
         super().__init__(parent)
+        from app.qt.friction_panel import FrictionPanel
+        from app.qt.loop_panel import LoopPanel
+
         self.session = session
         self.tune_fn = tune_fn
+        self.runs_panel = runs_panel
         self.outcome = None
         self.job = None
         self._relay = _Relay(self)
@@ -61,6 +89,11 @@ class TunePanel(QWidget):
         self.status.setWordWrap(True)
         self.models = QLabel("")
         self.models.setWordWrap(True)
+        self.margins = QTableWidget(0, len(MARGIN_COLUMNS))
+        self.margins.setHorizontalHeaderLabels(list(MARGIN_COLUMNS))
+        self.margins.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
+        self.margins.setToolTip("velocity loops: measured on the gimbal (loop test); position loops: "
+                                "the refined model's; red: misses PM >= 45 deg, GM >= 6 dB or Ms <= 1.6")
         self.table = QTableWidget(0, 5)
         self.table.setHorizontalHeaderLabels(["gain", "present K", "present Ti", "proposed K", "proposed Ti"])
         self.apply_button = QPushButton("Apply (RAM)")
@@ -76,13 +109,24 @@ class TunePanel(QWidget):
         buttons = QHBoxLayout()
         buttons.addWidget(self.apply_button)
         buttons.addWidget(self.save_button)
-        lay = QVBoxLayout(self)
+        page = QWidget()
+        lay = QVBoxLayout(page)
         lay.addLayout(row)
         lay.addWidget(self.progress)
         lay.addWidget(self.status)
         lay.addWidget(self.models)
+        lay.addWidget(self.margins, 1)
         lay.addWidget(self.table, 1)
         lay.addLayout(buttons)
+        self.friction_panel = FrictionPanel(session, runs_panel=runs_panel)
+        self.loop_panel = LoopPanel(session)
+        self.tabs = QTabWidget()
+        self.tabs.addTab(page, "Tune")
+        self.tabs.addTab(self.friction_panel, "Friction")
+        self.tabs.addTab(self.loop_panel, "Loop (Bode)")
+        outer = QVBoxLayout(self)
+        outer.setContentsMargins(0, 0, 0, 0)
+        outer.addWidget(self.tabs)
 
     # -- running ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -91,9 +135,11 @@ class TunePanel(QWidget):
             from app.core.tuning.autotune import run_tune as tune
         objective = self.objective.currentText()
         link = getattr(self.session, "link", "sim")
+        log_dir = self.runs_panel.log_dir if self.runs_panel is not None else None
 
         def job_fn(client, job):
-            return tune(client, objective=objective, link=link, progress=job.progress, token=job.token)
+            return tune(client, objective=objective, link=link, log_dir=log_dir, progress=job.progress,
+                        token=job.token)
 
         try:
             self.job = self.session.start_job("tune", job_fn, on_done=self._relay.finished.emit,
@@ -118,6 +164,7 @@ class TunePanel(QWidget):
             self.status.setText(f"tune {job.state}: {job.error or getattr(job, 'reason', '') or ''}")
             return
         self.show_outcome(job.result)
+        self.to_runs_panel(job.result)
 
     # -- showing ---------------------------------------------------------------------------
     def show_outcome(self, out) -> None:
@@ -125,9 +172,8 @@ class TunePanel(QWidget):
         self.outcome = out
         lines = [f"{name}: K={m['K_rad_s']:.3g} rad/s/duty  d0={m['d0']:.3g}  tau={m['tau_s'] * 1e3:.1f} ms"
                  for name, m in out.models.items()]
-        lines += [f"{k}: PM {m['pm_deg']} deg, GM {m['gm_db']} dB, Ms {m['ms']} (model)"
-                  for k, m in out.margins.items() if k.startswith("VEL")]
-        self.models.setText("\n".join(lines))
+        self.models.setText("identified plant: " + "\n".join(lines) if lines else "")
+        self._show_margins(out)
         keys = sorted(out.proposed)
         self.table.setRowCount(len(keys))
         for r, key in enumerate(keys):
@@ -142,10 +188,50 @@ class TunePanel(QWidget):
         fails = [f"{row['name']}: {'; '.join(row['failures'])}" for row in out.verify.get("tests", [])
                  if row.get("failures")]
         verdict = "verified: apply or save it" if out.passed else "NOT verified: " + " | ".join(fails)
-        self.status.setText(f"{verdict}  (device {out.device_s:.0f} s; A/B runs: "
-                            f"{', '.join(s.rsplit('/', 1)[-1] for s in out.sessions)})")
+        a, b = out.verify.get("present_session"), out.verify.get("proposed_session")
+        runs = f"A present {Path(a).name}, B proposed {Path(b).name}" if a and b else "none recorded"
+        self.status.setText(f"{verdict}  (device {out.device_s:.0f} s; verification runs: {runs})")
         for b in (self.apply_button, self.save_button):
             b.setEnabled(bool(out.passed))
+
+    def _show_margins(self, out) -> None:
+        from app.core.tuning.refine import misses
+
+        keys = sorted(out.margins, key=lambda k: (not k.startswith("VEL"), k))
+        self.margins.setRowCount(len(keys))
+        for r, key in enumerate(keys):
+            m = out.margins[key]
+            source = margin_source(key, out)
+            cells = [key, source, _num(m.get("crossover_hz")), _num(m.get("pm_deg")), _num(m.get("gm_db")),
+                     _num(m.get("ms"))]
+            missed = source.startswith("measured") and bool(misses(m))
+            model = out.margins_model.get(key)
+            for c, text in enumerate(cells):
+                item = QTableWidgetItem(text)
+                if missed:
+                    item.setBackground(MISS_BRUSH)
+                if model is not None and source.startswith("measured"):
+                    item.setToolTip(f"the model predicted PM {_num(model.get('pm_deg'))} deg, "
+                                    f"GM {_num(model.get('gm_db'))} dB, Ms {_num(model.get('ms'))}")
+                self.margins.setItem(r, c, item)
+        self.margins.resizeColumnsToContents()
+
+    def to_runs_panel(self, out) -> None:
+        """Add the verification runs to the Runs panel: the present set's as A, the proposed set's as B."""
+        panel = self.runs_panel
+        a, b = out.verify.get("present_session"), out.verify.get("proposed_session")
+        if panel is None or not a or not b or a == b:
+            return
+        try:
+            run_a = panel.add_run(a)
+            run_b = panel.add_run(b)
+        except (OSError, ValueError) as exc:
+            self.status.setText(f"{self.status.text()}  (Runs panel: {exc})")
+            return
+        panel.set_ab("A", panel.runs.index(run_a))
+        row = panel.runs.index(run_b)
+        panel.set_ab("B", row)
+        panel.list.setCurrentRow(row)
 
     def differing_rows(self) -> list[int]:
         """Rows whose proposed terms differ from the present ones (highlighted)."""
