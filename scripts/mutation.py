@@ -64,11 +64,22 @@ TARGETS: dict[str, tuple[list[str], list[str]]] = {
     "gains": (["app/core/gains.py"],
               ["tests/app/core/test_gains_*.py", "tests/app/core/test_session.py",
                "tests/app/qt/test_qt_gains.py"]),
+    # the compiled firmware tick (numba): run as plain Python, see NO_JIT
+    "fastfw": (["plant/fastfw.py", "plant/fastfw_kernel.py"], ["tests/plant/test_fastfw*.py"]),
     "recorder": (["app/core/recording.py", "app/core/kdlog.py", "app/core/session_telemetry.py"],
                  ["tests/app/core/test_recording.py", "tests/app/core/test_recording_mutants.py",
                   "tests/app/core/test_kdlog*_mutants.py", "tests/app/core/test_session_telemetry*_mutants.py",
                   "tests/app/core/test_replay.py", "tests/app/core/test_export.py"]),
 }
+
+#: targets whose modules are numba kernels.  mutmut leaves decorated functions alone, so in
+#: their scratch copy the ``@njit(...)`` lines of the mutated modules are removed, and their
+#: tests run with ``NUMBA_DISABLE_JIT=1``: every kernel is then the plain Python function numba
+#: would compile (what ``@njit`` gives under that flag anyway), and a mutant costs no compile.
+#: They run in a mutmut session of their own (``run-nojit``: the flag would make every other
+#: target's simulator pure Python too).
+NO_JIT = {"fastfw"}
+NJIT_RE = re.compile(r"^@njit(\(.*\))?[ \t]*\n", re.MULTILINE)
 
 #: pytest options of every mutant run: file order (a mutant's verdict must not depend on a
 #: shuffle), stop at the first failure (a killed mutant needs no more tests), no pytest-timeout
@@ -116,11 +127,45 @@ def snapshot(dst: Path, files: list[str]) -> None:
         shutil.copy2(ROOT / f, dst / f)
 
 
-def prepare(work: Path, tree: Path, modules: list[str], tests: list[str]) -> None:
-    """A scratch copy of the snapshot with a [tool.mutmut] section for one target."""
+def group(name: str) -> str:
+    """The mutmut session a target runs in: ``"nojit"`` (``NO_JIT``) or ``""``."""
+    return "nojit" if name in NO_JIT else ""
+
+
+def groups(names: list[str]) -> list[tuple[str, list[str]]]:
+    """``names`` split by session, in order: ``[("", [...]), ("nojit", [...])]`` (empty ones left out)."""
+    out: dict[str, list[str]] = {}
+    for n in names:
+        out.setdefault(group(n), []).append(n)
+    return sorted(out.items())
+
+
+def run_dir(work_root: Path, tag: str) -> Path:
+    return work_root / ("run-" + tag if tag else "run")
+
+
+def out_file(out: Path, stem: str, tag: str, ext: str) -> Path:
+    """``out/stem.ext`` of the plain session, ``out/stem-TAG.ext`` of another."""
+    return out / f"{stem}{'-' + tag if tag else ''}.{ext}"
+
+
+def session_env(tag: str) -> dict[str, str]:
+    return {"NUMBA_DISABLE_JIT": "1"} if tag == "nojit" else {}
+
+
+def strip_njit(path: Path) -> None:
+    """Remove the ``@njit(...)`` lines of a module (a ``NO_JIT`` target's, in the scratch copy)."""
+    path.write_text(NJIT_RE.sub("", path.read_text()))
+
+
+def prepare(work: Path, tree: Path, modules: list[str], tests: list[str], tag: str = "") -> None:
+    """A scratch copy of the snapshot with a [tool.mutmut] section for one session."""
     if work.exists():
         shutil.rmtree(work)
     shutil.copytree(tree, work)
+    if tag == "nojit":
+        for m in modules:
+            strip_njit(work / m)
     with (work / "pyproject.toml").open("a") as fh:
         fh.write("\n[tool.mutmut]\n"
                  f"source_paths = {toml_list(['app', 'plant', 'protocol'])}\n"
@@ -131,9 +176,12 @@ def prepare(work: Path, tree: Path, modules: list[str], tests: list[str]) -> Non
 
 
 def mutmut(work: Path, *args: str, log: Path | None = None) -> str:
-    """Run mutmut in ``work``; its output goes to ``log`` if given (a long run), else is returned."""
+    """Run mutmut in ``work``; its output goes to ``log`` if given (a long run), else is returned.
+
+    A ``run-nojit`` session (``NO_JIT``) runs with ``NUMBA_DISABLE_JIT=1``."""
     cmd = ["nice", "-n", "19", sys.executable, "-m", "mutmut", *args]
-    env = dict(os.environ, QT_QPA_PLATFORM="offscreen", PYTHONDONTWRITEBYTECODE="1")
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen", PYTHONDONTWRITEBYTECODE="1",
+               **session_env("nojit" if work.name == "run-nojit" else ""))
     if log is not None:
         with log.open("w") as fh:
             proc = subprocess.run(cmd, cwd=work, env=env, stdout=fh, stderr=subprocess.STDOUT, text=True)
@@ -191,7 +239,8 @@ def module_file(module: str, files: list[str]) -> str:
 
 def run_targets(names: list[str], work_root: Path, out: Path, jobs: int, files: list[str], sample: int = 0,
                 seed: int = 0) -> list[dict]:
-    """Mutate the targets together in one copy of the snapshot ``work_root/tree``.
+    """Mutate the targets of one session (``group``) together in one copy of the snapshot
+    ``work_root/tree`` (``run_dir``).
 
     One mutmut session for all of them: the mutants are generated, the tests mapped to the
     functions they reach and the clean run made once; each mutant then runs only the selected
@@ -205,11 +254,13 @@ def run_targets(names: list[str], work_root: Path, out: Path, jobs: int, files: 
             raise SystemExit(f"mutation: target {n}: no module matches {TARGETS[n][0]}")
     tests = list(dict.fromkeys(t for n in names for t in tests_of(TARGETS[n][1], files)))
     owner = {m: n for n, mods in modules.items() for m in mods}
-    work = work_root / "run"
-    prepare(work, work_root / "tree", sorted(owner), tests)
+    tag = group(names[0])
+    work = run_dir(work_root, tag)
+    prepare(work, work_root / "tree", sorted(owner), tests, tag)
     t0 = time.monotonic()
-    print(f"== {' '.join(names)}: {len(owner)} modules <- {' '.join(tests)}", flush=True)
-    run_log = out / "run.log"
+    print(f"== {' '.join(names)}: {len(owner)} modules <- {' '.join(tests)}"
+          f"{' (NUMBA_DISABLE_JIT=1)' if tag == 'nojit' else ''}", flush=True)
+    run_log = out_file(out, "run", tag, "log")
     chosen: dict[str, list[str]] = {}
     population: dict[str, int] = {}
 
@@ -220,14 +271,15 @@ def run_targets(names: list[str], work_root: Path, out: Path, jobs: int, files: 
     if sample > 0:
         # generate the mutants and the test map only (a filter that matches nothing), then pick
         try:
-            mutmut(work, "run", "--max-children", str(jobs), "kardan-generate-only", log=out / "generate.log")
+            mutmut(work, "run", "--max-children", str(jobs), "kardan-generate-only",
+                   log=out_file(out, "generate", tag, "log"))
         except RuntimeError:
             pass  # mutmut stops at "nothing matches" once the mutants and stats are stored
         chosen, population = pick(names, work, target_of, sample, seed)
         picked = [m for n in names for m in chosen[n]]
         if not picked:
-            raise RuntimeError(f"mutmut generated no mutants; see {out / 'generate.log'}")
-        (out / "sample.json").write_text(json.dumps({"chosen": chosen, "population": population}))
+            raise RuntimeError(f"mutmut generated no mutants; see {out_file(out, 'generate', tag, 'log')}")
+        out_file(out, "sample", tag, "json").write_text(json.dumps({"chosen": chosen, "population": population}))
         mutmut(work, "run", "--max-children", str(jobs), *picked, log=run_log)
     else:
         mutmut(work, "run", "--max-children", str(jobs), log=run_log)
@@ -340,13 +392,20 @@ def retest(names: list[str], work: Path, out: Path, jobs: int, files: list[str])
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 if not dst.exists() or dst.read_bytes() != (ROOT / f).read_bytes():
                     shutil.copy2(ROOT / f, dst)
-    chosen, population = {}, {}
-    if (out / "sample.json").exists():
-        saved = json.loads((out / "sample.json").read_text())
-        chosen, population = saved["chosen"], saved["population"]
+    tag = group(names[0])
+    chosen, population = saved_sample(out, tag)
     picked = [m for n in names for m in chosen.get(n, [])]
-    mutmut(work, "run", "--max-children", str(jobs), *picked, log=out / "retest.log")
+    mutmut(work, "run", "--max-children", str(jobs), *picked, log=out_file(out, "retest", tag, "log"))
     return collect(names, work, out, files, chosen, population)
+
+
+def saved_sample(out: Path, tag: str) -> tuple[dict, dict]:
+    """The sample a session's last run picked (``sample[-TAG].json``), or none."""
+    path = out_file(out, "sample", tag, "json")
+    if not path.exists():
+        return {}, {}
+    saved = json.loads(path.read_text())
+    return saved["chosen"], saved["population"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -380,30 +439,26 @@ def main(argv: list[str] | None = None) -> int:
         print("mutation: mutmut is not installed: pip install -e '.[mutation]'", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    if args.report_only:
-        names = args.targets or list(TARGETS)
-        chosen, population = {}, {}
-        if (args.out / "sample.json").exists():
-            saved = json.loads((args.out / "sample.json").read_text())
-            chosen, population = saved["chosen"], saved["population"]
-        elif args.sample > 0:  # the same seeded pick as the run made
-            owner = {m: n for n in names for m in modules_of(TARGETS[n][0], files)}
+    names = args.targets or list(TARGETS)
+    runs = []
+    if not (args.report_only or args.retest):
+        snapshot(args.work / "tree", files)
+    for tag, mine in groups(names):
+        work = run_dir(args.work, tag)
+        if args.report_only:
+            chosen, population = saved_sample(args.out, tag)
+            if not chosen and args.sample > 0:  # the same seeded pick as the run made
+                owner = {m: n for n in mine for m in modules_of(TARGETS[n][0], files)}
 
-            def target_of(mutant: str) -> str | None:
-                m = NAME_RE.match(mutant)
-                return owner.get(module_file(m.group("module"), files)) if m else None
-            chosen, population = pick(names, args.work / "run", target_of, args.sample, args.seed)
-        runs = collect(names, args.work / "run", args.out, files, chosen, population)
-        write_summary(args.out, runs)
-        print(f"summary: {args.out / 'summary.md'}")
-        return 0
-    if args.retest:
-        runs = retest(args.targets or list(TARGETS), args.work / "run", args.out, args.jobs, files)
-        write_summary(args.out, runs)
-        print(f"summary: {args.out / 'summary.md'}")
-        return 0
-    snapshot(args.work / "tree", files)
-    runs = run_targets(args.targets or list(TARGETS), args.work, args.out, args.jobs, files, args.sample, args.seed)
+                def target_of(mutant: str, owner=owner) -> str | None:
+                    m = NAME_RE.match(mutant)
+                    return owner.get(module_file(m.group("module"), files)) if m else None
+                chosen, population = pick(mine, work, target_of, args.sample, args.seed)
+            runs += collect(mine, work, args.out, files, chosen, population)
+        elif args.retest:
+            runs += retest(mine, work, args.out, args.jobs, files)
+        else:
+            runs += run_targets(mine, args.work, args.out, args.jobs, files, args.sample, args.seed)
     write_summary(args.out, runs)
     print(f"summary: {args.out / 'summary.md'}")
     return 0

@@ -8,13 +8,14 @@ and by ``repr`` (so ``-0.0`` against ``0.0`` and ``1`` against ``1.0`` fail too)
 import math
 import random
 
+import numba
 import numpy as np
 import pytest
 
 from plant import estimator, fastfw_kernel, firmware
 from plant.device import SimulatedGimbal
 from plant.fastfw import FastFirmware, make_firmware
-from plant.simulator import SensorReading
+from plant.simulator import SensorReading, Simulator
 from protocol.errors import CommandRejected
 from protocol.types import MODES, Gain, GainKey
 
@@ -37,6 +38,23 @@ def assert_same(ref, fast, where) -> None:
     a, b = snapshot(ref), snapshot(fast)
     assert a == b, where
     assert repr(a) == repr(b), where
+
+
+def plain(r: SensorReading) -> SensorReading:
+    """``r`` in Python numbers, as the compiled sensor read returns it."""
+    return SensorReading(float(r.t_s), tuple(map(int, r.encoder_counts)), tuple(map(int, r.gyro_lsb)),
+                         tuple(map(float, r.accel_m_s2)), float(r.mag_yaw_rad))
+
+
+@pytest.fixture(autouse=True)
+def python_number_readings(monkeypatch):
+    """Under ``NUMBA_DISABLE_JIT=1`` (the mutation run's ``fastfw`` target) the sensor read is
+    plain Python and returns numpy scalars, which would make the reference's state numpy
+    scalars and its ``repr`` differ from the compiled tick's; the reading is then converted
+    to the Python numbers the compiled read gives (with the JIT on, nothing changes)."""
+    if numba.config.DISABLE_JIT:
+        read = Simulator.read_sensors
+        monkeypatch.setattr(Simulator, "read_sensors", lambda self: plain(read(self)))
 
 
 class Pair:
