@@ -38,8 +38,8 @@ import math
 from plant import iq24
 from plant.kinematics import ik_zxy, rot_zxy
 
-__all__ = ["AttitudeEstimator", "EncoderChannel", "ik_zxy", "jinv_apply", "joint_target_from_attitude", "matmul",
-           "rot_zxy", "transpose", "wrap"]
+__all__ = ["AttitudeEstimator", "EncoderChannel", "ik_zxy", "jinv_apply", "joint_target_from_attitude",
+           "rot_zxy", "wrap"]
 
 TWO_PI = 2.0 * math.pi
 GATE_COUNTS = 1
@@ -55,28 +55,12 @@ def wrap(a: float) -> float:
 
 
 # -- scalar kinematics (fast twins of plant.kinematics, tested equal) --------------------------
-def matmul(m: tuple[float, ...], n: tuple[float, ...]) -> tuple[float, ...]:
-    """Product of two row-major 3x3 9-tuples."""
-    m0, m1, m2, m3, m4, m5, m6, m7, m8 = m
-    n0, n1, n2, n3, n4, n5, n6, n7, n8 = n
-    return (
-        m0 * n0 + m1 * n3 + m2 * n6, m0 * n1 + m1 * n4 + m2 * n7, m0 * n2 + m1 * n5 + m2 * n8,
-        m3 * n0 + m4 * n3 + m5 * n6, m3 * n1 + m4 * n4 + m5 * n7, m3 * n2 + m4 * n5 + m5 * n8,
-        m6 * n0 + m7 * n3 + m8 * n6, m6 * n1 + m7 * n4 + m8 * n7, m6 * n2 + m7 * n5 + m8 * n8,
-    )
-
-
-def transpose(m: tuple[float, ...]) -> tuple[float, ...]:
-    """Transpose of a row-major 3x3 9-tuple."""
-    return (m[0], m[3], m[6], m[1], m[4], m[7], m[2], m[5], m[8])
-
-
 def joint_target_from_attitude(theta, alpha, alpha_des, r_des=None) -> tuple[float, float, float]:
     """Seed 2.2.2 with the exact error 3Re = gR3(alpha)^T gR3(alpha_des): IK(0R3(theta) 3Re).
 
     ``r_des`` may pass gR3(alpha_des) pre-computed (it changes only with the setpoint).
     """
-    # matmul(rot(theta), matmul(transpose(rot(alpha)), r_des)) term by term, in the same order
+    # rot(theta) @ rot(alpha)^T @ r_des term by term, in the same order
     # of operations, with only the five entries ik_zxy reads of the final product
     a0, a1, a2, a3, a4, a5, a6, a7, a8 = rot_zxy(alpha[0], alpha[1], alpha[2])
     n0, n1, n2, n3, n4, n5, n6, n7, n8 = r_des if r_des is not None else rot_zxy(*alpha_des)
