@@ -56,7 +56,7 @@ def test_att_feed_forward_adds_each_joints_own_rate(fixed_point):
     fw.tick(SensorReading(0.0, tuple(n), gyro, (0.0, 0.0, -9.81), 0.0))
     fw.set_mode("ATT")
     for _ in range(12):
-        n = [(c + s) % COUNTS for c, s in zip(n, step)]
+        n = [(c + s) % COUNTS for c, s in zip(n, step, strict=True)]
         fw.tick(SensorReading(0.0, tuple(n), gyro, (0.0, 0.0, -9.81), 0.0))
     om = np.array(fw.joint_rates_rad_s)
     w = np.array(fw.omega_ref_rad_s)
@@ -67,3 +67,23 @@ def test_att_feed_forward_adds_each_joints_own_rate(fixed_point):
     assert jacobian(fw.joint_angles_rad) @ (om - w) == pytest.approx(fw.gyro_rad_s, abs=2e-3)
     # and not a mix-up of axes: the reference changes by each joint's own rate
     assert np.abs(om - w - np.linalg.solve(jacobian(fw.joint_angles_rad), fw.gyro_rad_s)).max() < 2e-3
+
+
+def test_a_reading_of_numpy_arrays_ticks_as_the_same_reading_in_python_numbers():
+    """``Firmware.tick`` takes a reading whose fields are numpy arrays (what the plain-Python
+    sensor read gives) and computes what it does on the same numbers as tuples."""
+    ref, fw = Firmware(), Firmware()
+    n = counts_of((0.1, -0.2, 0.3))
+    gyro, acc = (120, -40, 75), (0.5, -0.3, -9.7)
+    for i in range(30):
+        if i == 3:
+            for f in (ref, fw):
+                f.set_setpoint("ATT", (0.05, 0.1, -0.1))
+        n = [(c + s) % COUNTS for c, s in zip(n, (1, -1, 2), strict=True)]
+        r = SensorReading(0.01 * i, tuple(n), gyro, acc, 0.2)
+        duty_ref = ref.tick(r)
+        duty = fw.tick(r._replace(encoder_counts=np.array(n), gyro_lsb=np.array(gyro), accel_m_s2=np.array(acc)))
+        assert duty == duty_ref and repr(duty) == repr(duty_ref)
+        assert fw.references == ref.references and fw.attitude_rad == ref.attitude_rad
+    assert repr(fw.joint_angles_rad) == repr(ref.joint_angles_rad)
+    assert any(duty_ref)
