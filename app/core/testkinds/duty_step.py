@@ -1,13 +1,24 @@
 """``duty_step``: open-loop duty staircase on one axis, one direction (plant identification).
 
 From a start pose held in JPOS, the motor of ``axis`` gets the signed duties of ``duties``
-(permille) in turn, each for ``hold_s``.  DUTY is open loop on every axis, so the other
-axes get duty 0 and rest on their gear friction for the second or so of the run.  Bounded:
-every duty is within ``max_duty_permille`` (800 by default), and the guard of
-:mod:`app.core.tuning.guard`, checked every 50 ms, aborts the run at once with the motors
-off (STOP) and a one-line reason when the joint comes within ``margin_rad`` of a joint
-limit, its rate exceeds ``max_rate_rad_s`` or the duty is saturated for more than 0.2 s.
-The result carries the duty and angle series that :mod:`app.core.tuning.plant_id` fits.
+(permille) in turn, each for ``hold_s`` of device time (0.36 s by default).  DUTY is open
+loop on every axis, so the other axes get duty 0 and rest on their gear friction for the
+second or so of the run.
+
+Timing is the device's: a level ends ``hold_s`` after the tick at which it began, as the
+telemetry reports the ticks, and DUTY is re-sent every :data:`RESEND_TICKS` of device time
+(it expires after 0.5 s), so the time a command's reply takes on a link (one tick on the
+lock-step simulator, more over a serial port in real time) does not stretch the levels.
+
+Bounded: every duty is within ``max_duty_permille`` (800 by default); the run ends early
+(duty 0, then JPOS back to the start pose; ``travel_bound`` in the metrics) once the joint,
+coasting from its present rate after one more command (:func:`stop_angle`), would pass
+``margin_rad`` from the joint limit it runs towards; the levels measured until then are
+fitted.  As the last resort the guard of :mod:`app.core.tuning.guard`, checked every tick,
+aborts the run at once with the motors off (STOP) and a one-line reason when the joint comes
+within ``margin_rad`` of a joint limit, its rate exceeds ``max_rate_rad_s`` or the duty is
+saturated for more than 0.2 s.  The result carries the duty and angle series that
+:mod:`app.core.tuning.plant_id` fits.
 """
 
 from __future__ import annotations
@@ -27,16 +38,26 @@ from app.core.testkinds.base import (
 )
 from protocol.types import AXES, DEFAULT_JOINT_LIMITS_RAD
 
-#: ticks between two guard checks (and DUTY re-sends)
-CHECK_TICKS = 5
+#: device ticks between two DUTY sends of a level (a level starts with one)
+RESEND_TICKS = 6
+#: coasting of a joint after its duty goes to 0, as time at the rate it had (s); the
+#: simulated joints stop within 0.03 s at 0.7-1.4 rad/s (a sixth of an encoder count more)
+COAST_S = 0.035
+
+
+def stop_angle(theta_rad: float, omega_rad_s: float, latency_ticks: int) -> float:
+    """Where a joint at ``theta_rad`` moving at ``omega_rad_s`` comes to rest when the duty
+    goes to 0 now: the command takes ``latency_ticks`` (the longest reply seen in the run)
+    and the next sample one more, then it coasts :data:`COAST_S`."""
+    return theta_rad + omega_rad_s * ((latency_ticks + 1) * TICK_S + COAST_S)
 
 
 class DutyStepKind(TestKind):
     name = "duty_step"
     summary = "open-loop duty staircase on one axis (plant identification)"
-    param_keys = {"duties": (), "hold_s": 0.3, "start_rad": 0.0, "margin_rad": 0.12,
+    param_keys = {"duties": (), "hold_s": 0.36, "start_rad": 0.0, "margin_rad": 0.12,
                   "max_rate_rad_s": 6.0, "max_duty_permille": 800.0}
-    summary_keys = ("travel_deg", "aborted")
+    summary_keys = ("travel_deg", "aborted", "travel_bound")
 
     def validate(self, spec: TestSpec) -> None:
         p = spec.params
@@ -73,18 +94,35 @@ class DutyStepKind(TestKind):
         # the guard aborts margin_rad from a limit (its own margin is inside that)
         inset = max(0.0, float(p["margin_rad"]) - LIMIT_MARGIN_RAD)
         guard = Guard(engine, i, (lo + inset, hi - inset), float(p["max_rate_rad_s"]), what=spec.name or "duty step")
-        aborted = ""
+        aborted, bound = "", ""
+        sign = 1.0 if sum(p["duties"]) >= 0 else -1.0
+        # the run ends before the joint, coasting, would reach the guard's abort angle
+        end_rad = hi - float(p["margin_rad"]) if sign > 0 else lo + float(p["margin_rad"])
+        latency = 1
         try:
-            for duty in p["duties"]:
+            level_start = tick0
+            for n, duty in enumerate(p["duties"], 1):
                 cmd = [0.0, 0.0, 0.0]
                 cmd[i] = float(duty)
-                left = ticks(p["hold_s"])
-                while left > 0:
-                    client.set_setpoint("DUTY", tuple(cmd))  # re-sent every slice: DUTY expires after 0.5 s
-                    n = min(left, CHECK_TICKS)
-                    engine.wait(n)
-                    left -= n
+                level_end = level_start + ticks(p["hold_s"])
+                send_at = level_start
+                while (now := client.last_tick) < level_end:
+                    if now >= send_at:
+                        client.set_setpoint("DUTY", tuple(cmd))  # re-sent: DUTY expires after 0.5 s
+                        latency = max(latency, client.last_tick - now)
+                        send_at = max(send_at + RESEND_TICKS, now + 1)
+                    engine.wait(1)
                     guard.check()
+                    last = engine.series((client.last_tick or 0) - 1)
+                    if len(last) and sign * (stop_angle(last.theta[-1, i], last.omega[-1, i], latency) - end_rad) >= 0:
+                        bound = (f"travel bound: stopped in level {n} of {len(p['duties'])} at "
+                                 f"{last.theta[-1, i] * DEG:+.1f} deg, {last.omega[-1, i] * DEG:+.0f} deg/s "
+                                 f"(the joint may use {lo * DEG + p['margin_rad'] * DEG:.0f}.."
+                                 f"{hi * DEG - p['margin_rad'] * DEG:.0f} deg)")
+                        break
+                if bound:
+                    break
+                level_start = level_end
         except ExperimentAborted as exc:
             aborted = str(exc)  # the guard has stopped the motors (STOP)
         finally:
@@ -94,17 +132,18 @@ class DutyStepKind(TestKind):
         if not aborted:
             client.set_setpoint("JPOS", tuple(pose))
         engine.wait(20)
-        if aborted:
-            engine.note(f"{spec.name}: {aborted}")
+        if aborted or bound:
+            engine.note(f"{spec.name}: {aborted or bound}")
         series = engine.series(tick0 - 2)
-        result = analyse_duty(series, spec, tick0, tick1, aborted)
+        result = analyse_duty(series, spec, tick0, tick1, aborted, bound)
         engine.mark("test_end", spec, metrics=result.as_json())
         return result
 
     def analyse(self, series, start: dict, end: dict) -> TestResult | None:
         spec = TestSpec.from_dict(start["spec"])
         t1 = int(end.get("metrics", {}).get("tick_end", start["tick_step"] + spec.device_ticks()))
-        return analyse_duty(series, spec, int(start["tick_step"]), t1, "")
+        m = end.get("metrics", {})
+        return analyse_duty(series, spec, int(start["tick_step"]), t1, "", m.get("travel_bound") or "")
 
     def plot(self, result: TestResult, fig) -> bool:
         s = result.series
@@ -117,14 +156,15 @@ class DutyStepKind(TestKind):
         return True
 
 
-def analyse_duty(series, spec: TestSpec, tick0: int, tick1: int, aborted: str) -> TestResult:
-    """The run's series (duty, angle, rate of the axis) and its travel."""
+def analyse_duty(series, spec: TestSpec, tick0: int, tick1: int, aborted: str, bound: str = "") -> TestResult:
+    """The run's series (duty, angle, rate of the axis) and its travel (``bound``: why the
+    staircase ended early, empty when every level ran)."""
     i = axis_index(spec.axis)
     w = series.window(tick0, tick1 + 1)
     duty = w.motor[:, i] if w.motor is not None else np.full(len(w), np.nan)
     theta = w.theta[:, i]
     metrics = {"travel_deg": float((np.max(theta) - np.min(theta)) * DEG) if len(w) else 0.0,
-               "aborted": aborted, "tick_end": int(tick1)}
+               "aborted": aborted, "travel_bound": bound, "tick_end": int(tick1)}
     out = {"t_s": (w.tick - tick0) * TICK_S, "tick": w.tick.astype(float), "duty_permille": duty,
            "theta_rad": theta, "omega_rad_s": w.omega[:, i], "y": theta * DEG}
     failures = [f"aborted: {aborted}"] if aborted else []
