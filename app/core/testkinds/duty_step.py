@@ -10,14 +10,18 @@ telemetry reports the ticks, and DUTY is re-sent every :data:`RESEND_TICKS` of d
 (it expires after 0.5 s), so the time a command's reply takes on a link (one tick on the
 lock-step simulator, more over a serial port in real time) does not stretch the levels.
 
-Bounded: every duty is within ``max_duty_permille`` (800 by default); the run ends early
-(duty 0, then JPOS back to the start pose; ``travel_bound`` in the metrics) once the joint,
-coasting from its present rate after one more command (:func:`stop_angle`), would pass
-``margin_rad`` from the joint limit it runs towards; the levels measured until then are
-fitted.  As the last resort the guard of :mod:`app.core.tuning.guard`, checked every tick,
-aborts the run at once with the motors off (STOP) and a one-line reason when the joint comes
-within ``margin_rad`` of a joint limit, its rate exceeds ``max_rate_rad_s`` or the duty is
-saturated for more than 0.2 s.  The result carries the duty and angle series that
+Bounded: every duty is within ``max_duty_permille`` (800 by default), and the travel: the
+joint is looked at every tick, and the run ends early (duty 0, then JPOS back to the start
+pose; ``travel_bound`` in the metrics, the levels measured until then fitted) when a stop at
+the next look, a tick later, would let it pass ``margin_rad`` (plus :data:`SLACK_RAD`) from
+the joint limit it runs towards (:func:`stop_angle`: the duty 0 takes the longest command
+reply of the run, then the joint coasts :data:`COAST_S`). A send leaves the joint unwatched
+for a reply, so where one more reply would already be too late a re-send is skipped (DUTY
+holds 0.5 s; at most :data:`SKIP_MAX_TICKS` since the last) and a new level is not begun. As
+the last resort the guard of :mod:`app.core.tuning.guard`, checked every tick, aborts the
+run at once with the motors off (STOP) and a one-line reason when the joint comes within
+``margin_rad`` of a joint limit, its rate exceeds ``max_rate_rad_s`` or the duty is
+saturated for more than 0.2 s. The result carries the duty and angle series that
 :mod:`app.core.tuning.plant_id` fits.
 """
 
@@ -40,16 +44,20 @@ from protocol.types import AXES, DEFAULT_JOINT_LIMITS_RAD
 
 #: device ticks between two DUTY sends of a level (a level starts with one)
 RESEND_TICKS = 6
+#: the run's end is this far inside the guard's abort angle: the prediction takes the rate
+#: as it is, and a level's step still raises it for a few ticks (rad, 1.1 deg)
+SLACK_RAD = 0.02
+#: a re-send is skipped near the end of the range only while the last send is younger (ticks)
+SKIP_MAX_TICKS = 30
 #: coasting of a joint after its duty goes to 0, as time at the rate it had (s); the
 #: simulated joints stop within 0.03 s at 0.7-1.4 rad/s (a sixth of an encoder count more)
 COAST_S = 0.035
 
 
-def stop_angle(theta_rad: float, omega_rad_s: float, latency_ticks: int) -> float:
-    """Where a joint at ``theta_rad`` moving at ``omega_rad_s`` comes to rest when the duty
-    goes to 0 now: the command takes ``latency_ticks`` (the longest reply seen in the run)
-    and the next sample one more, then it coasts :data:`COAST_S`."""
-    return theta_rad + omega_rad_s * ((latency_ticks + 1) * TICK_S + COAST_S)
+def stop_angle(theta_rad: float, omega_rad_s: float, ticks_to_stop: int) -> float:
+    """Where a joint at ``theta_rad`` moving at ``omega_rad_s`` comes to rest when its duty
+    goes to 0 ``ticks_to_stop`` ticks from now and it then coasts :data:`COAST_S`."""
+    return theta_rad + omega_rad_s * (ticks_to_stop * TICK_S + COAST_S)
 
 
 class DutyStepKind(TestKind):
@@ -97,28 +105,39 @@ class DutyStepKind(TestKind):
         aborted, bound = "", ""
         sign = 1.0 if sum(p["duties"]) >= 0 else -1.0
         # the run ends before the joint, coasting, would reach the guard's abort angle
-        end_rad = hi - float(p["margin_rad"]) if sign > 0 else lo + float(p["margin_rad"])
-        latency = 1
+        inside = float(p["margin_rad"]) + SLACK_RAD
+        end_rad = hi - inside if sign > 0 else lo + inside
+        latency = 1  # the longest command reply of the run (device ticks)
+        sent = tick0
+
+        def beyond(ticks_to_stop: int) -> bool:
+            last = engine.series((client.last_tick or 0) - 1)
+            return bool(len(last)) and sign * (
+                stop_angle(last.theta[-1, i], last.omega[-1, i], ticks_to_stop) - end_rad) >= 0
+
         try:
             level_start = tick0
             for n, duty in enumerate(p["duties"], 1):
                 cmd = [0.0, 0.0, 0.0]
                 cmd[i] = float(duty)
                 level_end = level_start + ticks(p["hold_s"])
-                send_at = level_start
+                send_at, begun = level_start, False
                 while (now := client.last_tick) < level_end:
-                    if now >= send_at:
+                    # a send leaves the joint unwatched for a reply: near the end of the range
+                    # a re-send is skipped (the duty holds 0.5 s) and a new level not begun
+                    late = beyond(1 + 2 * latency)
+                    if now >= send_at and late and (not begun or now - sent >= SKIP_MAX_TICKS):
+                        bound = _bound_text(n, len(p["duties"]), engine, i, lo, hi, float(p["margin_rad"]))
+                        break
+                    if now >= send_at and not late:
                         client.set_setpoint("DUTY", tuple(cmd))  # re-sent: DUTY expires after 0.5 s
                         latency = max(latency, client.last_tick - now)
+                        sent, begun = now, True
                         send_at = max(send_at + RESEND_TICKS, now + 1)
                     engine.wait(1)
                     guard.check()
-                    last = engine.series((client.last_tick or 0) - 1)
-                    if len(last) and sign * (stop_angle(last.theta[-1, i], last.omega[-1, i], latency) - end_rad) >= 0:
-                        bound = (f"travel bound: stopped in level {n} of {len(p['duties'])} at "
-                                 f"{last.theta[-1, i] * DEG:+.1f} deg, {last.omega[-1, i] * DEG:+.0f} deg/s "
-                                 f"(the joint may use {lo * DEG + p['margin_rad'] * DEG:.0f}.."
-                                 f"{hi * DEG - p['margin_rad'] * DEG:.0f} deg)")
+                    if beyond(1 + latency):  # a stop at the next look, a tick away, would come too late
+                        bound = _bound_text(n, len(p["duties"]), engine, i, lo, hi, float(p["margin_rad"]))
                         break
                 if bound:
                     break
@@ -154,6 +173,13 @@ class DutyStepKind(TestKind):
         ax2.set_ylabel(f"{result.spec.axis} angle [deg]")
         ax2.set_xlabel("time [s]")
         return True
+
+
+def _bound_text(level: int, levels: int, engine, i: int, lo: float, hi: float, margin_rad: float) -> str:
+    last = engine.series((engine.client.last_tick or 0) - 1)
+    return (f"travel bound: stopped in level {level} of {levels} at {last.theta[-1, i] * DEG:+.1f} deg, "
+            f"{last.omega[-1, i] * DEG:+.0f} deg/s (the joint may use {(lo + margin_rad) * DEG:.0f}.."
+            f"{(hi - margin_rad) * DEG:.0f} deg)")
 
 
 def analyse_duty(series, spec: TestSpec, tick0: int, tick1: int, aborted: str, bound: str = "") -> TestResult:
