@@ -115,3 +115,22 @@ def test_a_staircase_that_would_leave_the_range_ends_before_the_guard(lag):
     assert np.min(theta) < abort_at + 8.0 / DEG  # ... and the range was used, not given up early
     model = fit_plant(r)  # the levels measured until then still give the plant
     assert 2.3 < model.K_rad_s < 3.1
+
+
+def test_whole_tune_over_a_lagging_link_verifies_on_the_default_preset(tmp_path):
+    """The whole tune (identify, loops, hunting probes, residual probes, both verification
+    runs) with every command two ticks late: it completes in the budget and verifies."""
+    from app.core.tuning.autotune import run_tune
+
+    inner = DirectClient(load_params(None), seed=0)
+    client = LaggingClient(inner, 2)
+    try:
+        client.wait_ticks(1)
+        out = run_tune(client, link="direct", log_dir=tmp_path)
+    finally:
+        inner.close()
+    assert out.passed and not out.notes and out.device_s <= 300
+    assert len(out.models) == 6 and all(m["source"] == "duty_step+loop" for m in out.models.values())
+    assert out.hunts and out.residual_probes and len(out.sessions) == 2
+    change = {row["axis"]: row["residual_change_pct"] for row in out.verify["tests"] if "residual_change_pct" in row}
+    assert set(change) == {"yaw", "roll", "pitch"} and all(c < 0 for c in change.values())
