@@ -3,10 +3,12 @@
 ::
 
     kardan tune [--axis yaw|roll|pitch ...] [--json] [--apply] [--save]
-                [--objective stabilise|track] [--link L] [--params FILE]
+                [--objective stabilise|track] [--link L] [--params FILE] [--gains SET.toml]
 
 Nothing is written to the device without ``--apply`` (RAM) or ``--save`` (RAM and flash),
-and then only when the verification passed.  Exit status: 0 verified, 1 the verification
+and then only when the verification passed; ``--gains`` first writes a gain-set file to RAM
+(read back and confirmed), which is then the present set the tune starts from, compares
+with and leaves in RAM.  Exit status: 0 verified, 1 the verification
 failed, 2 an error (including an aborted or cancelled experiment).
 """
 
@@ -33,6 +35,9 @@ def register(sub) -> None:
     p.add_argument("--params", default=None, help="params file with the motor and gear constants "
                                                   "(default assets/gimbal.toml)")
     p.add_argument("--log-dir", default=None, help="folder of the verification session files")
+    p.add_argument("--gains", default=None, metavar="SET.toml",
+                   help="write this gain-set file to RAM first (confirmed): the present set of the A/B, "
+                        "e.g. assets/gains/seed-hardware.toml for the seed's Table 3.1")
     from app.cli.robust_cmd import add_tune_robust_arguments
 
     add_tune_robust_arguments(p)  # --robust --vary ... (issue 12, app/core/tuning/robust_tune.py)
@@ -57,6 +62,17 @@ def run_tune_job(client, **kw):
     return job.result
 
 
+def _apply_start_set(client, gains, path: str) -> None:
+    """Write ``gains`` to RAM and confirm them by reading back (``--gains``)."""
+    from app.core.gains import apply_and_confirm
+    from protocol.errors import CommandRejected
+
+    try:
+        apply_and_confirm(client, gains)
+    except (ValueError, CommandRejected) as exc:
+        raise CliError(f"--gains {path}: {exc}") from None
+
+
 def _cmd_tune(args) -> int:
     from app.cli.robust_cmd import cmd_tune_robust, robust_flags_alone
 
@@ -72,8 +88,18 @@ def _cmd_tune(args) -> int:
         load_params(args.params)
     except ValueError as exc:
         raise CliError(f"--params: {exc}") from None
+    start_set = None
+    if args.gains:
+        from app.core.gains import load_gain_set
+
+        try:
+            start_set = load_gain_set(args.gains)
+        except ValueError as exc:
+            raise CliError(f"--gains: {exc}") from None
     client = open_client(args.link, seed=args.seed, record=False)
     try:
+        if start_set is not None:
+            _apply_start_set(client, start_set, args.gains)
         out = run_tune_job(client, axes=axes, objective=args.objective, params=args.params,
                            apply=args.apply or args.save, save=args.save, link=args.link, log_dir=args.log_dir)
     finally:

@@ -84,3 +84,32 @@ def test_ctrl_c_cancels_the_tune_job_and_writes_the_present_gains_back(monkeypat
         assert client.get_gain(key) == Gain(0.123, 0.05, 0.0)
     finally:
         client.close()
+
+
+def test_gains_file_is_the_present_set_of_the_tune(monkeypatch, capsys):
+    """``--gains SET.toml``: the set is in RAM (confirmed) before the tune starts, so it is the
+    present set the A/B compares with; a bad file is a one-line error naming the flag (exit 2)
+    before anything is written."""
+    from app.cli import main, tune_cmd
+    from app.core.gains import load_gain_set
+    from app.core.tuning.autotune import TuneOutcome, read_gains
+
+    seen = []
+
+    def fake_job(client, **kw):
+        seen.append(read_gains(client))
+        out = TuneOutcome(present=seen[-1], proposed=seen[-1])
+        out.verify = {"tests": []}
+        return out
+
+    monkeypatch.setattr(tune_cmd, "run_tune_job", fake_job)
+    hardware = ROOT / "assets/gains/seed-hardware.toml"
+    assert main(["tune", "--link", "direct", "--json", "--gains", str(hardware)]) == 1  # (the fake does not verify)
+    want = load_gain_set(hardware)
+    assert {k: seen[0][k] for k in want} == want
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["present"]["POS.PITCH.P"]["K"] == want[next(k for k in want if str(k) == "POS.PITCH.P")].K
+    bad = ROOT / "assets/tests/seed.toml"  # a test file, not a gain set
+    assert main(["tune", "--link", "direct", "--gains", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("kardan: error: --gains: ") and len(seen) == 1
