@@ -59,7 +59,7 @@ TARGETS: dict[str, tuple[list[str], list[str]]] = {
                    ["tests/plant/test_controller.py", "tests/plant/test_fw_blocks.py",
                     "tests/plant/test_fw_commands.py"]),
     "metrics": (["app/core/metrics.py"],
-                ["tests/app/core/test_metrics.py", "tests/app/core/test_metrics_mutants.py",
+                ["tests/app/core/test_metrics.py", "tests/app/core/test_metrics*_mutants.py",
                  "tests/app/core/test_experiments.py"]),
     "gains": (["app/core/gains.py"],
               ["tests/app/core/test_gains_*.py", "tests/app/core/test_session.py",
