@@ -47,6 +47,21 @@ def _num(v) -> str:
     return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4g}"
 
 
+def set_busy(panel, on: bool) -> None:
+    """A dock's job started (``on``) or ended: its start button, Cancel and the ``locked``
+    editors follow; at the end the session's telemetry rate is sent again (a test engine
+    runs at 100 Hz)."""
+    for name in ("identify_button", "measure_button", "tune_button"):
+        if hasattr(panel, name):
+            getattr(panel, name).setEnabled(not on)
+    panel.cancel_button.setEnabled(on)
+    for w in panel.locked:  # a job under way must not be disturbed
+        w.setEnabled(not on)
+    hz = getattr(panel.session, "telemetry_hz", None)
+    if not on and hz is not None:
+        panel.session.set_telemetry_rate(hz)
+
+
 def fits_of(results) -> list:
     """The :class:`app.core.tuning.friction.FrictionFit` of each finished ``friction`` result."""
     from app.core.tuning.friction import FRICTION_KEYS, FrictionFit
@@ -68,12 +83,14 @@ def fits_of(results) -> list:
 
 class FrictionPanel(QWidget):
     """See the module docstring.  ``runs_panel`` (optional) is where the run appears and
-    whose folder records it."""
+    whose folder records it; ``locked`` widgets (the setpoint and gain editors) are disabled
+    while the job runs."""
 
-    def __init__(self, session, runs_panel=None, parent: QWidget | None = None) -> None:
+    def __init__(self, session, runs_panel=None, locked=(), parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.session = session
         self.runs_panel = runs_panel
+        self.locked = list(locked)
         self.params_path: str | None = None
         self.job = None
         self.outcome = None
@@ -173,8 +190,7 @@ class FrictionPanel(QWidget):
         except RuntimeError as exc:
             self.status.setText(f"cannot identify: {exc}")
             return None
-        self.identify_button.setEnabled(False)
-        self.cancel_button.setEnabled(True)
+        set_busy(self, True)
         self.status.setText(f"identifying {', '.join(self.axes())} …")
         return self.job
 
@@ -183,8 +199,7 @@ class FrictionPanel(QWidget):
         self.status.setText(label)
 
     def _on_finished(self, job) -> None:
-        self.identify_button.setEnabled(True)
-        self.cancel_button.setEnabled(False)
+        set_busy(self, False)
         outcome = job.result
         if job.state == "failed" or outcome is None:
             self.status.setText(f"identify friction failed: {job.error or getattr(job, 'reason', '')}")

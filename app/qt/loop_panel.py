@@ -15,6 +15,8 @@ import pyqtgraph as pg
 from PySide6.QtCore import QObject, Signal
 from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QProgressBar, QPushButton, QVBoxLayout, QWidget
 
+from app.qt.friction_panel import set_busy
+
 
 class _Relay(QObject):
     progressed = Signal(float, str)
@@ -28,9 +30,10 @@ def _fmt(v, unit: str) -> str:
 class LoopPanel(QWidget):
     """The dock's widget (see the module docstring)."""
 
-    def __init__(self, session, parent: QWidget | None = None) -> None:
+    def __init__(self, session, locked=(), parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.session = session
+        self.locked = list(locked)  # editors disabled while a measurement runs
         self.result = None
         self.job = None
         self._relay = _Relay(self)
@@ -99,13 +102,11 @@ class LoopPanel(QWidget):
         except RuntimeError as exc:
             self.status.setText(f"cannot measure: {exc}")
             return
-        self.measure_button.setEnabled(False)
-        self.cancel_button.setEnabled(True)
+        set_busy(self, True)
         self.status.setText("measuring...")
 
     def _on_finished(self, job) -> None:
-        self.measure_button.setEnabled(True)
-        self.cancel_button.setEnabled(False)
+        set_busy(self, False)
         if job.state != "done" or job.result is None or job.result.cancelled:
             self.status.setText(f"loop {job.state}: {job.error or getattr(job, 'reason', '') or ''}")
             return

@@ -156,11 +156,12 @@ class MainWindow(QMainWindow):
         if traits is None or not traits.replay:  # a recording cannot be tuned
             from app.qt.tune_panel import TunePanel
 
-            self.tune_panel = TunePanel(self.session, runs_panel=self.runs_panel)
+            self.tune_panel = TunePanel(self.session, runs_panel=self.runs_panel,
+                                        locked=[self.setpoint_panel, self.gains_panel])
             self._add_dock("Tune", self.tune_panel, tab_with="Gains", scroll=True)
             from app.qt.loop_panel import LoopPanel
 
-            self.loop_panel = LoopPanel(self.session)
+            self.loop_panel = LoopPanel(self.session, locked=[self.setpoint_panel, self.gains_panel])
             self._add_dock("Loop", self.loop_panel, tab_with="Gains")
         self.tests_panel = None
         try:

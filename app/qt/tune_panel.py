@@ -34,6 +34,8 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from app.qt.friction_panel import set_busy
+
 DIFF_BRUSH = QBrush(QColor("#fff2a8"))
 MISS_BRUSH = QBrush(QColor("#ffc8c8"))
 MARGIN_COLUMNS = ("loop", "source", "crossover [Hz]", "PM [deg]", "GM [dB]", "Ms")
@@ -58,9 +60,10 @@ class _Relay(QObject):
 class TunePanel(QWidget):
     """The dock's widget.  ``tune_fn(client, objective=..., progress=..., token=...)`` is
     :func:`run_tune` unless a caller passes another (tests).  ``runs_panel`` (optional) gets
-    the verification runs as A/B; its folder records them."""
+    the verification runs as A/B; its folder records them.  ``locked`` widgets (the setpoint
+    and gain editors) are disabled while a job of the dock runs."""
 
-    def __init__(self, session, tune_fn=None, runs_panel=None, parent: QWidget | None = None) -> None:
+    def __init__(self, session, tune_fn=None, runs_panel=None, locked=(), parent: QWidget | None = None) -> None:
         super().__init__(parent)
         from app.qt.friction_panel import FrictionPanel
         from app.qt.loop_panel import LoopPanel
@@ -68,6 +71,7 @@ class TunePanel(QWidget):
         self.session = session
         self.tune_fn = tune_fn
         self.runs_panel = runs_panel
+        self.locked = list(locked)
         self.outcome = None
         self.job = None
         self._relay = _Relay(self)
@@ -118,8 +122,9 @@ class TunePanel(QWidget):
         lay.addWidget(self.margins, 1)
         lay.addWidget(self.table, 1)
         lay.addLayout(buttons)
-        self.friction_panel = FrictionPanel(session, runs_panel=runs_panel)
-        self.loop_panel = LoopPanel(session)
+        self.friction_panel = FrictionPanel(session, runs_panel=runs_panel, locked=locked)
+        self.loop_panel = LoopPanel(session, locked=locked)
+        self.margins.cellDoubleClicked.connect(lambda r, _c: self.open_bode(r))
         self.tabs = QTabWidget()
         self.tabs.addTab(page, "Tune")
         self.tabs.addTab(self.friction_panel, "Friction")
@@ -147,8 +152,7 @@ class TunePanel(QWidget):
         except RuntimeError as exc:
             self.status.setText(f"cannot tune: {exc}")
             return
-        self.tune_button.setEnabled(False)
-        self.cancel_button.setEnabled(True)
+        set_busy(self, True)
         for b in (self.apply_button, self.save_button):
             b.setEnabled(False)
         self.status.setText("tuning...")
@@ -158,8 +162,7 @@ class TunePanel(QWidget):
         self.status.setText(label)
 
     def _on_finished(self, job) -> None:
-        self.tune_button.setEnabled(True)
-        self.cancel_button.setEnabled(False)
+        set_busy(self, False)
         if job.state != "done":
             self.status.setText(f"tune {job.state}: {job.error or getattr(job, 'reason', '') or ''}")
             return
@@ -215,6 +218,18 @@ class TunePanel(QWidget):
                                     f"GM {_num(model.get('gm_db'))} dB, Ms {_num(model.get('ms'))}")
                 self.margins.setItem(r, c, item)
         self.margins.resizeColumnsToContents()
+
+    def open_bode(self, row: int) -> None:
+        """The Loop (Bode) page set to the velocity loop of margin row ``row`` (double-click):
+        a measurement there is of the gains the gimbal runs now."""
+        item = self.margins.item(row, 0)
+        if item is None:
+            return
+        _loop, axis, d = item.text().split(".")
+        self.loop_panel.axis.setCurrentText(axis.lower())
+        self.loop_panel.loop.setCurrentText("vel" if _loop == "VEL" else "pos")
+        self.loop_panel.direction.setCurrentText("+" if d == "P" else "-")
+        self.tabs.setCurrentWidget(self.loop_panel)
 
     def to_runs_panel(self, out) -> None:
         """Add the verification runs to the Runs panel: the present set's as A, the proposed set's as B."""

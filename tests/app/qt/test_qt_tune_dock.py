@@ -88,12 +88,14 @@ def test_identify_friction_cancel_and_stop(qtbot, sim_window, how):
     job = panel.start()
     reached, release = _parked_at(job, 0.1)
     qtbot.waitUntil(reached.is_set, timeout=60_000)
+    assert not w.gains_panel.isEnabled() and not w.setpoint_panel.isEnabled()  # a job must not be disturbed
     (panel.cancel_button if how == "cancel" else panel.stop_button).click()
     release.set()
     qtbot.waitUntil(lambda: panel.outcome is not None, timeout=60_000)
     assert job.state == "cancelled" and panel.outcome.cancelled == ("STOP" if how == "stop" else
                                                                     "cancelled from the Tune dock")
     assert panel.table.rowCount() == 0 and not panel.save_button.isEnabled()
+    assert w.gains_panel.isEnabled() and w.setpoint_panel.isEnabled() and panel.identify_button.isEnabled()
     assert ("STOPPED" if how == "stop" else "cancelled") in panel.status.text()
     device = session.client.transport.device
     if how == "stop":
@@ -162,6 +164,10 @@ def test_margins_say_which_are_measured(qtbot, fake_session):
     assert panel.margins.item(row_of["VEL.PITCH.N"], 3).background().color().name() == "#ffc8c8"  # PM 40 < 45
     assert panel.margins.item(row_of["VEL.PITCH.P"], 3).background().color().name() != "#ffc8c8"
     assert "model predicted PM 80" in panel.margins.item(row_of["VEL.PITCH.P"], 3).toolTip()
+    panel.margins.cellDoubleClicked.emit(row_of["VEL.PITCH.N"], 2)  # to the Bode page, that loop chosen
+    lp = panel.loop_panel
+    assert panel.tabs.currentWidget() is lp
+    assert (lp.axis.currentText(), lp.loop.currentText(), lp.direction.currentText()) == ("pitch", "vel", "-")
 
 
 def test_the_tune_dock_reaches_the_bode_view_and_the_loop_dock_stays(qtbot, fake_session):
