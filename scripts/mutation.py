@@ -54,7 +54,8 @@ TARGETS: dict[str, tuple[list[str], list[str]]] = {
                   "tests/integration/test_uart_closed_loop.py", "tests/integration/test_uart_factory_gains.py"]),
     "estimator": (["plant/estimator.py"],
                   ["tests/plant/test_fw_blocks.py", "tests/plant/test_estimator*_mutants.py",
-                   "tests/plant/test_fw_mutants.py", "tests/integration/test_uart_closed_loop.py"]),
+                   "tests/plant/test_fw_mutants.py", "tests/plant/test_fastfw_mutants.py",  # (+pi wraps)
+                   "tests/integration/test_uart_closed_loop.py"]),
     "controller": (["plant/controller.py"],
                    ["tests/plant/test_controller.py", "tests/plant/test_fw_blocks.py",
                     "tests/plant/test_fw_commands.py"]),

@@ -1,7 +1,8 @@
 """The compiled tick's edges that mutation testing (scripts/mutation.py, target ``fastfw``,
 session 5, kernels run as plain Python under ``NUMBA_DISABLE_JIT=1``) found untested: the
 IK's clamp of a sine rounded past 1, the motors' clamp of a negative duty beyond a smaller
-``pwm_permille_max``, and ``warm``."""
+``pwm_permille_max``, yaw and pitch landing on +pi exactly, a setpoint before the first
+sample, and ``warm``."""
 
 import math
 
@@ -11,8 +12,11 @@ import pytest
 
 from plant import estimator, fastfw
 from plant import fastfw_kernel as k
+from plant.fastfw import FastFirmware
 from plant.fastmodel import S_DUTY
-from plant.simulator import Simulator
+from plant.firmware import Firmware
+from plant.simulator import SensorReading, Simulator
+from tests.plant.test_fastfw import assert_same
 
 
 @pytest.mark.parametrize("theta,alpha_des", [
@@ -54,3 +58,60 @@ def test_warm_runs_each_entry_kernel():
     if not numba.config.DISABLE_JIT:
         for kernel in fastfw.kernels():
             assert kernel.signatures
+
+
+def _start_yaw_reaching_pi(lsb: float) -> float:
+    """A magnetometer yaw y0 (near pi) with y0 + 0.01 s x 1 LSB == pi exactly in floats."""
+    x = math.pi - 0.01 * lsb
+    for _ in range(100):
+        y1 = estimator.wrap(x) + 0.01 * lsb
+        if y1 == math.pi:
+            return x
+        x = math.nextafter(x, 4.0 if y1 < math.pi else 0.0)
+    raise AssertionError("no start yaw found")
+
+
+def _start_pitch_reaching_pi(lsb: float) -> float:
+    """An accelerometer x (camera upside down, z = +9.81) whose pitch atan2(x, -z) plus
+    0.01 s x 1 LSB is pi exactly."""
+    lo, hi = 0.0, 2 * math.sin(0.01 * lsb) * 9.81  # the pitch falls as x grows: bisect
+    for _ in range(200):
+        fx = 0.5 * (lo + hi)
+        p1 = math.atan2(fx, -9.81) + 0.01 * lsb
+        if p1 == math.pi:
+            return fx
+        lo, hi = (lo, fx) if p1 < math.pi else (fx, hi)
+    raise AssertionError("no start pitch found")
+
+
+def test_the_kernels_wrap_of_exactly_pi_is_the_references():
+    """Yaw and pitch that land on +pi exactly are wrapped to -pi ([-pi, pi)), in both ticks."""
+    ref, fast = Firmware(), FastFirmware()
+    lsb = ref.imu.lsb
+    enc = (512, 512, 512)
+    y0 = _start_yaw_reaching_pi(lsb)
+    fx = _start_pitch_reaching_pi(lsb)
+    for reading in (SensorReading(0.0, enc, (0, 0, 0), (0.0, 0.0, -9.81), y0),
+                    SensorReading(0.01, enc, (1, 0, 0), (0.0, 0.0, -9.81), math.pi)):
+        assert ref.tick(reading) == fast.tick(reading)
+        assert_same(ref, fast, "yaw")
+    assert ref.attitude_rad[0] == -math.pi
+    ref, fast = Firmware(), FastFirmware()
+    for reading in (SensorReading(0.0, enc, (0, 0, 0), (fx, 0.0, 9.81), 0.0),
+                    SensorReading(0.01, enc, (0, 0, 1), (0.0, 0.0, -30.0), 0.0)):  # 30 m/s^2: not trusted
+        assert ref.tick(reading) == fast.tick(reading)
+        assert_same(ref, fast, "pitch")
+    assert ref.attitude_rad[2] == -math.pi
+
+
+def test_a_setpoint_before_the_first_sample_is_kept_by_the_kernel():
+    """JPOS set before any reading: the first sample starts the encoders (their rates 0)
+    and leaves the references alone, in both ticks."""
+    ref, fast = Firmware(), FastFirmware()
+    for fw in (ref, fast):
+        fw.set_setpoint("JPOS", (0.1, 0.2, 0.3))
+    reading = SensorReading(0.0, (600, 530, 470), (3, -2, 1), (0.0, 0.0, -9.81), 0.0)
+    for _ in range(3):
+        assert ref.tick(reading) == fast.tick(reading)
+        assert_same(ref, fast, "first samples")
+    assert ref.theta_ref_rad == [0.1, 0.2, 0.3]
