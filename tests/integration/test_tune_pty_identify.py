@@ -49,7 +49,7 @@ def test_identification_over_a_pty_in_real_time_does_not_abort():
         name = r.spec.name
         assert not r.metrics["aborted"], (name, r.metrics["aborted"])
         levels = segments(np.asarray(r.series["duty_permille"]))
-        if not r.metrics["travel_bound"]:  # (a long stall of a loaded machine may end a run early)
+        if not r.metrics.get("travel_bound"):  # (a long stall of a loaded machine may end a run early)
             assert len(levels) == 3, name
             # three levels of 36 ticks on a schedule of device ticks that does not drift (the
             # bug's levels, counted in command round trips, took about 126); a few ticks more
