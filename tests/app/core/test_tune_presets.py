@@ -29,6 +29,9 @@ from plant.params import Friction, load_params
 from protocol.types import Gain, GainKey
 
 ROOT = Path(__file__).resolve().parents[3]
+# the module fixture tunes four presets (about 70 s of CPU); pytest-timeout counts it in the
+# first test's 300 s, which a loaded machine came close to (138 s)
+pytestmark = pytest.mark.timeout(1200)
 
 
 def _hardware_set() -> dict[GainKey, Gain]:
