@@ -220,15 +220,24 @@ class TunePanel(QWidget):
         self.margins.resizeColumnsToContents()
 
     def open_bode(self, row: int) -> None:
-        """The Loop (Bode) page set to the velocity loop of margin row ``row`` (double-click):
-        a measurement there is of the gains the gimbal runs now."""
+        """The Loop (Bode) page set to the loop of margin row ``row`` (double-click).  A velocity
+        loop the tune measured is drawn from that measurement (both directions of the axis, the
+        proposed gains); a new measurement there is of the gains the gimbal runs now."""
         item = self.margins.item(row, 0)
         if item is None:
             return
-        _loop, axis, d = item.text().split(".")
+        key = item.text()
+        _loop, axis, d = key.split(".")
         self.loop_panel.axis.setCurrentText(axis.lower())
         self.loop_panel.loop.setCurrentText("vel" if _loop == "VEL" else "pos")
         self.loop_panel.direction.setCurrentText("+" if d == "P" else "-")
+        responses = getattr(self.outcome, "loop_responses", {}) if self.outcome is not None else {}
+        measured = {("+" if dd == "P" else "-"): responses[f"{_loop}.{axis}.{dd}"]
+                    for dd in ("P", "N") if f"{_loop}.{axis}.{dd}" in responses}
+        if measured:
+            self.loop_panel.show_result(_TuneLoop(measured))
+            self.loop_panel.status.setText(f"the tune's measurement of {_loop}.{axis} with the proposed gains "
+                                           f"({margin_source(key, self.outcome)})")
         self.tabs.setCurrentWidget(self.loop_panel)
 
     def to_runs_panel(self, out) -> None:
@@ -263,3 +272,12 @@ class TunePanel(QWidget):
         if save:
             self.session.save_gains()
         self.status.setText("applied to RAM" + (" and saved to flash" if save else ""))
+
+
+class _TuneLoop:
+    """A tune's measured velocity-loop responses in the shape of a ``loop`` test result
+    (what :meth:`app.qt.loop_panel.LoopPanel.show_result` draws)."""
+
+    def __init__(self, responses: dict) -> None:
+        self.series = {"responses": responses}
+        self.metrics = {"directions": {d: r.metrics() for d, r in responses.items()}}

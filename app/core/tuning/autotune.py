@@ -130,6 +130,9 @@ class TuneOutcome:
     hunt_edges: dict[str, int] = field(default_factory=dict)
     #: the stabilisation runs that chose yaw's P (axis, k_pos, residual_peak_deg, present_deg)
     residual_probes: list[dict] = field(default_factory=list)
+    #: the measured frequency response behind each ``margins`` entry of a velocity loop
+    #: (``VEL.AXIS.DIR``: :class:`app.core.tuning.frf.LoopResponse`; for the window's Bode view, not in JSON)
+    loop_responses: dict[str, Any] = field(default_factory=dict)
 
     def as_json(self) -> dict:
         def gains(s):
@@ -394,6 +397,7 @@ def measure_and_design(client, engine, out: TuneOutcome, models: dict[str, list]
             out.margins_model[f"VEL.{A}.{d}"] = margins(velocity_loop(m, g)).as_json()
             if d in finals[axis]:
                 out.margins[f"VEL.{A}.{d}"] = lm = loop_metrics(finals[axis][d])
+                out.loop_responses[f"VEL.{A}.{d}"] = finals[axis][d]
                 if misses(lm):
                     out.unmet.append(f"VEL.{A}.{d}: {'; '.join(misses(lm))}")
             else:

@@ -92,6 +92,7 @@ def test_every_axis_is_tuned_and_every_velocity_loop_meets_the_measured_targets(
             assert m["ms"] is not None and m["ms"] <= 1.6, (key, m)
             assert m["gm_db"] is None or m["gm_db"] >= 6.0, (key, m)
             assert m["bins_used"] >= 8
+            assert round(out.loop_responses[key].ms, 4) == m["ms"]  # the window's Bode view draws this measurement
         # stabilise: one set for both directions (the firmware switches the set with the
         # sign of the rate reference; a different set kicks the duty at every reversal)
         assert out.proposed[GainKey("VEL", axis, "P")] == out.proposed[GainKey("VEL", axis, "N")]

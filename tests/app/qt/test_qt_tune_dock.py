@@ -177,3 +177,30 @@ def test_the_tune_dock_reaches_the_bode_view_and_the_loop_dock_stays(qtbot, fake
     assert tabs == ["Tune", "Friction", "Loop (Bode)"]
     assert isinstance(w.tune_panel.loop_panel, LoopPanel) and w.tune_panel.loop_panel is not w.loop_panel
     assert "Loop" in w.docks and isinstance(w.loop_panel, LoopPanel)
+
+
+def test_a_loop_the_tune_measured_is_drawn_from_that_measurement(qtbot, fake_session):
+    import numpy as np
+
+    from app.core.tuning.frf import LoopResponse, margins
+
+    f = np.geomspace(0.5, 40, 30)
+    s = 2j * np.pi * f
+    resp = {d: margins(LoopResponse(f, k * 40 / s * np.exp(-s * 0.012), np.ones(len(f)))) for d, k in
+            (("P", 1.0), ("N", 1.5))}
+    out = TuneOutcome()
+    out.margins = {f"VEL.PITCH.{d}": {"crossover_hz": r.crossover_hz, "pm_deg": r.phase_margin_deg,
+                                      "gm_db": r.gain_margin_db, "ms": r.ms} for d, r in resp.items()}
+    out.loop_responses = {f"VEL.PITCH.{d}": r for d, r in resp.items()}
+    panel = TunePanel(fake_session)
+    qtbot.addWidget(panel)
+    panel.show_outcome(out)
+    row_of = {panel.margins.item(r, 0).text(): r for r in range(panel.margins.rowCount())}
+    panel.margins.cellDoubleClicked.emit(row_of["VEL.PITCH.N"], 0)
+    lp = panel.loop_panel
+    assert lp.direction.currentText() == "-" and "tune's measurement of VEL.PITCH" in lp.status.text()
+    x, y = lp.curves["L"].getData()
+    assert np.allclose(y, 20 * np.log10(np.abs(resp["N"].L)))  # the - direction's measured L, not a new run
+    assert f"-: crossover {resp['N'].crossover_hz:.3g} Hz, PM {resp['N'].phase_margin_deg:.3g} deg" in lp.margins.text()
+    lp.direction.setCurrentText("+")
+    assert np.allclose(lp.curves["L"].getData()[1], 20 * np.log10(np.abs(resp["P"].L)))
