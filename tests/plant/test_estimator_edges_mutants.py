@@ -123,3 +123,55 @@ def test_half_a_turn_forward_and_back_returns_to_the_start(fixed):
     for n in (0, 512, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0):
         ch.update(n)
     assert ch.theta_rad == pytest.approx(-math.pi, abs=1e-5)
+
+
+@pytest.mark.parametrize("start,rate", [(3.1, 10.0), (-3.1, -10.0)])
+def test_yaw_turning_past_plus_or_minus_pi_wraps_once(start, rate):
+    est = AttitudeEstimator(LSB)
+    est.update((0, 0, 0), LEVEL, start)
+    g_yaw = round(rate / LSB)
+    est.update((g_yaw, 0, 0), LEVEL, start)
+    yaw = start + 0.01 * g_yaw * LSB
+    yaw += 0.5 * 0.01 * (start - yaw)
+    assert abs(yaw) > math.pi
+    assert est.alpha_rad[0] == pytest.approx(yaw - math.copysign(2 * math.pi, yaw), abs=1e-12)
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_pitch_turning_past_plus_or_minus_pi_wraps_once(side):
+    """Upside down, 0.05 rad from +/-pi, pitching on at 10 rad/s with an untrusted
+    accelerometer (30 m/s^2): one sample later the pitch is past +/-pi, wrapped once."""
+    est = AttitudeEstimator(LSB)
+    fx = side * 0.05 * G
+    est.update((0, 0, 0), (fx, 0.0, G), 0.0)
+    p0 = math.atan2(fx, -G)
+    assert est.alpha_rad[2] == p0
+    g_pitch = round(side * 10.0 / LSB)
+    est.update((0, 0, g_pitch), (0.0, 0.0, -30.0), 0.0)
+    pitch = p0 + 0.01 * g_pitch * LSB
+    assert abs(pitch) > math.pi
+    assert est.alpha_rad[2] == pytest.approx(pitch - math.copysign(2 * math.pi, pitch), abs=1e-12)
+
+
+def test_the_default_calibration_averages_100_samples():
+    est = AttitudeEstimator(LSB)
+    est.start_calibration()
+    done = [est.update((10 + i % 3, -4, 7), LEVEL, 0.0) for i in range(100)]
+    assert done == [False] * 99 + [True]
+    s0 = sum(10 + i % 3 for i in range(100))
+    assert est.bias_rad_s == pytest.approx([s0 * LSB / 100, -4 * LSB, 7 * LSB])
+
+
+@pytest.mark.parametrize("g_factor,trusted", [(1.1, True), (0.9, True), (1.2, False), (0.8, False)])
+def test_the_accelerometer_is_trusted_within_15_percent_of_g(g_factor, trusted):
+    est = AttitudeEstimator(LSB)
+    assert (est.tilt_from_accel(0.0, 0.0, -g_factor * G) is not None) is trusted
+
+
+def test_a_float_channel_holds_float_rates_from_the_first_sample():
+    ch = EncoderChannel()
+    ch.update(700)
+    assert type(ch.omega) is float and type(ch.theta) is float
+    ch = EncoderChannel(fixed_point=True)
+    ch.update(700)
+    assert type(ch.omega) is int

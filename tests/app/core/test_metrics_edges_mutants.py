@@ -115,3 +115,14 @@ def test_a_still_camera_is_infinitely_attenuated_and_a_still_base_is_undefined()
 def test_undo_ema_of_integer_samples_is_not_truncated():
     x = m.undo_ema(np.array([0, 1, 2]), 0.3)
     assert x == pytest.approx([0.0, 1 / 0.3, (2 - 0.7) / 0.3])
+
+
+def test_a_four_sample_window_that_oscillates_has_a_frequency():
+    r = m.residual_oscillation([0.0, 0.01, 0.02, 0.03], [0.0, 1.0, 0.0, 1.0])
+    assert r.crossings == 3 and r.freq_hz > 0.0
+
+
+def test_a_still_base_under_a_moving_camera_has_no_attenuation():
+    t = np.arange(0.0, 2.0, 0.01)
+    camera = 0.1 * np.sin(2 * math.pi * 2.0 * t)
+    assert math.isnan(m.stabilise_metrics(t, np.zeros_like(t), camera, 2.0).attenuation_db)
