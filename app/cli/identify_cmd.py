@@ -158,4 +158,5 @@ def _print_axis(r) -> None:
         print(f"       {k:<10} = {m[f'{k}_{u}']:8.4f} +/- {m[f'{k}_se_{u}']:.4f} {unit}")
     if r.spec.axis != "yaw":
         print(f"       gravity    = {m['gravity_sin_nm']:+.4f} sin(theta) {m['gravity_cos_nm']:+.4f} cos(theta) N m")
-    print(f"       breakaway  = +{m['breakaway_pos_nm']:.4f} / -{m['breakaway_neg_nm']:.4f} N m (duty ramps)")
+    print(f"       breakaway  = +{m['breakaway_pos_nm']:.4f} +/- {m['breakaway_pos_se_nm']:.4f} / "
+          f"-{m['breakaway_neg_nm']:.4f} +/- {m['breakaway_neg_se_nm']:.4f} N m (duty ramps)")

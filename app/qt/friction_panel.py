@@ -35,7 +35,8 @@ from PySide6.QtWidgets import (
 )
 
 AXES = ("yaw", "roll", "pitch")
-COLUMNS = ("axis", "dir", "tau_f [N m]", "± se", "mu [N m s/rad]", "± se", "breakaway [N m]", "residual [N m]")
+COLUMNS = ("axis", "dir", "tau_f [N m]", "± se", "mu [N m s/rad]", "± se", "breakaway [N m]", "± se",
+           "residual [N m]")
 
 
 class _Relay(QObject):
@@ -225,7 +226,8 @@ class FrictionPanel(QWidget):
             m = r.metrics
             for d, sign in (("pos", "+"), ("neg", "-")):
                 rows.append((r.spec.axis, sign, m[f"tau_f_{d}_nm"], m[f"tau_f_{d}_se_nm"], m[f"mu_{d}_nm_s_rad"],
-                             m[f"mu_{d}_se_nm_s_rad"], m.get(f"breakaway_{d}_nm"), m["residual_rms_nm"]))
+                             m[f"mu_{d}_se_nm_s_rad"], m.get(f"breakaway_{d}_nm"), m.get(f"breakaway_{d}_se_nm"),
+                             m["residual_rms_nm"]))
         self.table.setRowCount(len(rows))
         for i, row in enumerate(rows):
             for j, v in enumerate(row):

@@ -94,9 +94,11 @@ def analyse_friction(series, spec: TestSpec, passes: list[Pass], ramps: list[dic
     bins = np.vstack([pass_bins(tick, th, om, duty, p, motor, vbat_v, bin_width(spec.axis)) for p in passes])
     fit = fit_friction(spec.axis, bins, gravity=spec.axis != "yaw")
     for r in ramps:
-        fit.breakaway_nm["pos" if r["direction"] > 0 else "neg"] = breakaway(
+        d = "pos" if r["direction"] > 0 else "neg"
+        fit.breakaway_nm[d], fit.breakaway_se_nm[d] = breakaway(
             tick, th, duty, tick_from=r["tick_from"], tick_to=r["tick_to"], motor=motor, vbat_v=vbat_v,
-            gravity_nm=fit.gravity_at(r["theta_rad"]), direction=r["direction"])
+            gravity_nm=fit.gravity_at(r["theta_rad"]), direction=r["direction"],
+            gravity_se_nm=fit.gravity_se_at(r["theta_rad"]))
     metrics = fit.metrics()
     metrics["vbat_v"] = vbat_v
     sel = (tick >= passes[0].tick_from) & (tick <= (ramps[-1]["tick_to"] if ramps else passes[-1].tick_to))

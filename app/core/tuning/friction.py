@@ -18,6 +18,9 @@ in each direction.  This module holds what is computed from the telemetry:
   normal-equation covariance; the residual RMS is reported beside them;
 * breakaway torque of a duty ramp: the onset of motion from a fit of
   ``theta = theta0 + c max(0, t - t0)^2`` to the angle, the torque at ``t0`` less the fitted
+  gravity at that angle.  Its standard error: half the torque span of the onset times whose
+  fit is within one residual variance of the best (the profile's one-sigma interval), at least
+  one duty level of the ramp's staircase, combined with the standard error of the fitted
   gravity at that angle.
 """
 
@@ -67,12 +70,18 @@ class FrictionFit:
     n_bins: int
     rates_rad_s: list[float] = field(default_factory=list)
     breakaway_nm: dict[str, float] = field(default_factory=dict)
+    breakaway_se_nm: dict[str, float] = field(default_factory=dict)
     inertia_kg_m2: float = math.nan
     notes: list[str] = field(default_factory=list)
 
     def gravity_at(self, theta_rad: float) -> float:
         a, b = self.gravity_nm
         return a * math.sin(theta_rad) + b * math.cos(theta_rad)
+
+    def gravity_se_at(self, theta_rad: float) -> float:
+        """Standard error of :meth:`gravity_at` (A and B taken as independent)."""
+        sa, sb = self.gravity_se_nm
+        return math.hypot(sa * math.sin(theta_rad), sb * math.cos(theta_rad))
 
     def metrics(self) -> dict:
         """Flat metrics with units in the keys (the test result's metrics)."""
@@ -89,6 +98,7 @@ class FrictionFit:
         out["rates_rad_s"] = list(self.rates_rad_s)
         for d in ("pos", "neg"):
             out[f"breakaway_{d}_nm"] = self.breakaway_nm.get(d, math.nan)
+            out[f"breakaway_{d}_se_nm"] = self.breakaway_se_nm.get(d, math.nan)
         return out
 
 
@@ -174,33 +184,47 @@ def fit_friction(axis: str, bins: np.ndarray, *, gravity: bool) -> FrictionFit:
 
 
 def breakaway(tick, theta, duty, *, tick_from: int, tick_to: int, motor: AxisMotor, vbat_v: float,
-              gravity_nm: float, direction: int) -> float:
-    """Breakaway torque (N m, > 0) of one duty ramp (see the module docstring); NaN if it never moved."""
+              gravity_nm: float, direction: int, gravity_se_nm: float = 0.0) -> tuple[float, float]:
+    """Breakaway torque (N m, > 0) of one duty ramp and its standard error (see the module
+    docstring); NaNs if it never moved."""
     sel = (tick >= tick_from + 2) & (tick <= tick_to)  # the first samples still carry the previous mode's duty
     t, th, u = tick[sel], theta[sel], duty[sel]
     if len(t) < 10:
-        return math.nan
+        return math.nan, math.nan
     x = direction * (th - th[:5].mean())
     moved = np.nonzero(x > 2.5 * 2 * math.pi / 1024)[0]
     if not moved.size:
-        return math.nan
+        return math.nan, math.nan
     k1 = int(moved[0])
     k_end = min(len(t), k1 + 30)
     tt = (t[:k_end] - t[0]) * TICK_S
     xx = x[:k_end]
-    best, t_onset = math.inf, tt[0]
+    onsets, errs = [], []
     for t0 in tt[:k1 + 1]:
         r = np.clip(tt - t0, 0.0, None) ** 2
         den = float(r @ r)
         if den <= 0:
             continue
         cc = float(r @ xx) / den
-        err = float(((xx - cc * r) ** 2).sum())
-        if err < best:
-            best, t_onset = err, t0
+        onsets.append(float(t0))
+        errs.append(float(((xx - cc * r) ** 2).sum()))
+    errs_a, onsets_a = np.asarray(errs), np.asarray(onsets)
+    best = int(np.argmin(errs_a))
+    t_onset = onsets_a[best]
     k0 = int(np.searchsorted(tt, t_onset))
     torque = float(motor.torque_nm(u[k0], vbat_v, 0.0))
-    return direction * (torque - gravity_nm)
+    # one sigma of the onset: where the fit is within one residual variance of the best
+    # (two parameters, t0 and c, over k_end samples)
+    var = errs_a[best] / max(1, k_end - 2)
+    inside = onsets_a[errs_a <= errs_a[best] + var]
+    k_lo, k_hi = int(np.searchsorted(tt, inside.min())), int(np.searchsorted(tt, inside.max()))
+    tau = np.array([float(motor.torque_nm(v, vbat_v, 0.0)) for v in u[:k_end]])
+    # the ramp is a staircase of duty levels: the onset is known to a level at best, and the
+    # encoder's threshold of motion moves it by one level from run to run (measured: seeds 0-5)
+    steps = np.abs(np.diff(tau))
+    level_nm = float(np.median(steps[steps > 0])) if np.any(steps > 0) else 0.0
+    onset_nm = max(abs(tau[k_hi] - tau[k_lo]) / 2.0, level_nm)
+    return direction * (torque - gravity_nm), math.hypot(onset_nm, gravity_se_nm)
 
 
 def friction_toml(fits: list[FrictionFit]) -> str:

@@ -57,6 +57,10 @@ def test_default_preset_within_15_percent(axis):
     truth = load_params(DEFAULT).friction[("yaw", "roll", "pitch").index(axis)]
     assert m["breakaway_pos_nm"] == pytest.approx(truth.tau_f_pos, rel=0.15)
     assert m["breakaway_neg_nm"] == pytest.approx(truth.tau_f_neg, rel=0.15)
+    for d in ("pos", "neg"):  # each breakaway has its standard error, and a few of them cover the truth
+        true = getattr(truth, f"tau_f_{d}")
+        assert 0 < m[f"breakaway_{d}_se_nm"] < 0.2 * true
+        assert abs(m[f"breakaway_{d}_nm"] - true) <= 3 * m[f"breakaway_{d}_se_nm"] + 0.02 * true
 
 
 ASYM = {"roll": {"tau_f_pos": 0.10, "tau_f_neg": 0.30, "mu_pos": 0.02, "mu_neg": 0.05},

@@ -68,7 +68,8 @@ def test_identify_friction_runs_as_a_job_and_offers_the_toml(qtbot, sim_window, 
     assert [row[:2] for row in cells] == [["yaw", "+"], ["yaw", "-"]]
     for row, tau, mu in ((cells[0], truth.tau_f_pos, truth.mu_pos), (cells[1], truth.tau_f_neg, truth.mu_neg)):
         assert float(row[2]) == pytest.approx(tau, rel=0.15) and float(row[4]) == pytest.approx(mu, rel=0.15)
-        assert 0 < float(row[3]) < 0.2 * tau and float(row[6]) > 0 and float(row[7]) > 0  # se, breakaway, residual
+        assert 0 < float(row[3]) < 0.2 * tau and float(row[6]) == pytest.approx(tau, rel=0.15)  # se, breakaway
+        assert 0 < float(row[7]) < 0.2 * tau and float(row[8]) > 0  # breakaway se, residual
     assert "[friction.yaw]" in panel.toml_view.toPlainText() and panel.save_button.isEnabled()
     saved = panel.save_toml(tmp_path / "friction.toml")
     table = tomllib.loads(saved.read_text())["friction"]["yaw"]
