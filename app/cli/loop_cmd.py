@@ -26,7 +26,7 @@ def register(sub) -> None:
     q.add_argument("--axis", required=True, type=str.lower, choices=("yaw", "roll", "pitch"))
     q.add_argument("--loop", required=True, type=str.lower, choices=("vel", "pos"))
     q.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
-    q.add_argument("--plot", default=None, metavar="PNG", help="write the Bode plot (+ direction) here")
+    q.add_argument("--plot", default=None, metavar="PNG", help="write the Bode plot (both directions) here")
     q.add_argument("--gains", default=None, metavar="SET.toml", help="apply this gain-set file (RAM) first")
     q.add_argument("--link", default="sim", help="link string (default sim)")
     add_signing_arg(q)

@@ -186,10 +186,10 @@ class LoopKind(TestKind):
         return analyse_loop(series, TestSpec.from_dict(start["spec"]), runs) if runs else None
 
     def plot(self, result: TestResult, fig) -> bool:
-        resp = result.series.get("responses", {})
-        if "+" not in resp:
+        resp = {d: r for d, r in result.series.get("responses", {}).items() if len(r.freq_hz)}
+        if not resp:
             return False
-        plot_bode(resp["+"], fig, f"{result.spec.name}, + direction")
+        plot_bode(resp, fig, f"{result.spec.name}, {' and '.join(resp)} direction{'s' if len(resp) > 1 else ''}")
         return True
 
 

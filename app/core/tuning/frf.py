@@ -117,26 +117,32 @@ def margins(resp: LoopResponse) -> LoopResponse:
     return resp
 
 
-def plot_bode(resp: LoopResponse, fig, title: str = "") -> None:
-    """Loop gain (margins marked) and S, T on a matplotlib Figure."""
+def plot_bode(responses: dict[str, LoopResponse] | LoopResponse, fig, title: str = "") -> None:
+    """Loop gain (margins marked) and S, T on a matplotlib Figure: one colour per direction
+    (``{"+": resp, "-": resp}``; a single response is drawn as ``+``)."""
+    if isinstance(responses, LoopResponse):
+        responses = {"+": responses}
     ax1, ax2, ax3 = fig.subplots(3, 1, sharex=True)
-    f = resp.freq_hz
-    ax1.semilogx(f, 20 * np.log10(np.abs(resp.L)), "o-", ms=3, label="|L|")
+    for i, ((d, resp), colour) in enumerate(zip(responses.items(), ("tab:blue", "tab:orange"), strict=False)):
+        offset = {"xytext": (4, 6 - 14 * i), "textcoords": "offset points", "fontsize": 8}  # one line per direction
+        f = resp.freq_hz
+        ax1.semilogx(f, 20 * np.log10(np.abs(resp.L)), "o-", ms=3, color=colour, label=f"|L| {d}")
+        ax2.semilogx(f, np.degrees(np.unwrap(np.angle(resp.L))), "o-", ms=3, color=colour)
+        if math.isfinite(resp.crossover_hz):
+            for ax in (ax1, ax2):
+                ax.axvline(resp.crossover_hz, color=colour, ls="--", lw=1)
+            ax2.annotate(f"{d} PM {resp.phase_margin_deg:.0f} deg", (resp.crossover_hz, -180), color=colour, **offset)
+        if math.isfinite(resp.phase_crossover_hz):
+            for ax in (ax1, ax2):
+                ax.axvline(resp.phase_crossover_hz, color=colour, ls=":", lw=1)
+            ax1.annotate(f"{d} GM {resp.gain_margin_db:.1f} dB", (resp.phase_crossover_hz, 0), color=colour, **offset)
+        ax3.semilogx(f, 20 * np.log10(np.abs(resp.S)), "o-", ms=3, color=colour, label=f"|S| {d} (Ms {resp.ms:.2f})")
+        ax3.semilogx(f, 20 * np.log10(np.abs(resp.T)), "s--", ms=3, color=colour, alpha=0.7, label=f"|T| {d}")
     ax1.axhline(0, color="k", lw=0.8)
-    ax2.semilogx(f, np.degrees(np.unwrap(np.angle(resp.L))), "o-", ms=3)
     ax2.axhline(-180, color="k", lw=0.8)
-    if math.isfinite(resp.crossover_hz):
-        for ax in (ax1, ax2):
-            ax.axvline(resp.crossover_hz, color="g", ls="--", lw=1)
-        ax2.annotate(f"PM {resp.phase_margin_deg:.0f} deg", (resp.crossover_hz, -180), color="g")
-    if math.isfinite(resp.phase_crossover_hz):
-        for ax in (ax1, ax2):
-            ax.axvline(resp.phase_crossover_hz, color="r", ls=":", lw=1)
-        ax1.annotate(f"GM {resp.gain_margin_db:.1f} dB", (resp.phase_crossover_hz, 0), color="r")
-    ax3.semilogx(f, 20 * np.log10(np.abs(resp.S)), "o-", ms=3, label=f"|S| (Ms {resp.ms:.2f})")
-    ax3.semilogx(f, 20 * np.log10(np.abs(resp.T)), "s-", ms=3, label="|T|")
     ax3.axhline(0, color="k", lw=0.8)
-    ax3.legend(loc="lower left", fontsize=8)
+    ax1.legend(loc="lower left", fontsize=8)
+    ax3.legend(loc="lower left", fontsize=7, ncol=2)
     ax1.set_ylabel("|L| [dB]")
     ax2.set_ylabel("phase L [deg]")
     ax3.set_ylabel("[dB]")

@@ -81,3 +81,23 @@ def test_cli_velocity_loop_json_and_plot(tmp_path):
         assert m["crossover_hz"] is not None and 1.0 < m["crossover_hz"] < 20.0
         assert "5" in m["sensitivity_at_hz"]
     assert png.stat().st_size > 10_000
+
+
+def test_the_bode_plot_draws_both_directions_with_their_margins():
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    from app.core.tuning.frf import LoopResponse, margins, plot_bode
+
+    f = np.geomspace(0.5, 40, 20)
+    s = 2j * np.pi * f
+    resp = {d: margins(LoopResponse(f, k * 40 / s * np.exp(-s * 0.012), np.ones(len(f)))) for d, k in
+            (("+", 1.0), ("-", 1.6))}
+    fig = Figure()
+    plot_bode(resp, fig, "t")
+    ax1, ax2, _ax3 = fig.axes
+    gains = {ln.get_label(): ln.get_ydata() for ln in ax1.get_lines() if ln.get_label().startswith("|L|")}
+    assert set(gains) == {"|L| +", "|L| -"}
+    assert np.allclose(gains["|L| -"], 20 * np.log10(np.abs(resp["-"].L)))
+    notes = {t.get_text() for t in ax2.texts}
+    assert notes == {f"{d} PM {r.phase_margin_deg:.0f} deg" for d, r in resp.items()}
