@@ -64,7 +64,7 @@ def run_job(args, specs, *, title, before=None, plots=True, **open_kw):
     if parse_link(args.link).traits.replay:
         raise CliError("a recording cannot run an experiment; replay it with `kardan replay FILE --headless`")
     client = open_client(args.link, seed=args.seed, log_dir=args.log_dir, **signing_kwargs(args, link=args.link),
-                         **open_kw)
+                         uart=True, **open_kw)
     bar = _Bar()
     try:
         if before is not None:

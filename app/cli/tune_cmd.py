@@ -96,7 +96,7 @@ def _cmd_tune(args) -> int:
             start_set = load_gain_set(args.gains)
         except ValueError as exc:
             raise CliError(f"--gains: {exc}") from None
-    client = open_client(args.link, seed=args.seed, record=False)
+    client = open_client(args.link, seed=args.seed, record=False, uart=True)
     try:
         if start_set is not None:
             _apply_start_set(client, start_set, args.gains)

@@ -60,6 +60,7 @@ from .link import PeerLink
 from .manager import GimbalManager
 from .parameters import Parameters
 from .streams import Streams
+from .tunnel import UartTunnel
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +104,7 @@ class MavlinkGimbalServer:
         self.manager = GimbalManager(self)
         self.params = Parameters(self)
         self.streams = Streams(self)
+        self.tunnel = UartTunnel(self)  # the UART protocol over SERIAL_CONTROL
         self.after_ack: Callable[[], None] | None = None  # what a command sends once ACKed
         self._stop = threading.Event()
         self._reader: threading.Thread | None = None
@@ -120,6 +122,7 @@ class MavlinkGimbalServer:
             "PARAM_REQUEST_LIST": self.params.on_request_list,
             "PARAM_REQUEST_READ": self.params.on_request_read,
             "PARAM_SET": self.params.on_set,
+            "SERIAL_CONTROL": self.tunnel.on_serial_control,
         }
         self._commands: dict[int, Callable] = {
             CMD_CONFIGURE: self.manager.cmd_configure,
@@ -240,6 +243,7 @@ class MavlinkGimbalServer:
             self.manager.follow_update()
             self.streams.on_tick(self.tick)
             self.params.on_tick()
+            self.tunnel.on_tick(self.tick)
         except Exception:
             log.exception("MAVLink streams failed")
 

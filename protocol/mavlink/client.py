@@ -106,6 +106,19 @@ class MavlinkClient(ClientReceiver, GimbalClient):
             self.add_listener(listener)
         self._reader.start()
 
+    def add_message_hook(self, kind: str, hook) -> None:
+        """Call ``hook(msg)`` with every message of type ``kind`` from the gimbal (reader thread)."""
+        self._message_hooks.setdefault(kind, []).append(hook)
+
+    def send_message(self, msg) -> None:
+        """Send one message built with :attr:`encoder` (signed when the link is)."""
+        self._send(msg)
+
+    @property
+    def encoder(self):
+        """The pymavlink encoder of our own ids (its ``*_encode`` methods build messages)."""
+        return self._tx
+
     def _require_target(self) -> tuple[int, int]:
         if not self._target_locked:
             self.wait_for_gimbal()

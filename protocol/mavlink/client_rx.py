@@ -63,6 +63,8 @@ class ClientReceiver:
         self._rejects: list[tuple[int, str]] = []  # (arrival counter, text)
         self._reject_counter = 0
         self._msgs: dict[str, object] = {}
+        #: message type -> callbacks given every such message from the gimbal (reader thread)
+        self._message_hooks: dict[str, list] = {}
         self._control: tuple[tuple[int, int], tuple[int, int]] | None = None
         self.device_info: DeviceInfo | None = None
         self.attitude_status = None  # newest GIMBAL_DEVICE_ATTITUDE_STATUS
@@ -159,6 +161,8 @@ class ClientReceiver:
         if not self._is_gimbal(msg):
             return  # other vehicles, other components, ourselves: not our gimbal
         self._emit("raw", ("rx", bytes(msg.get_msgbuf()), self._clock()))
+        for hook in self._message_hooks.get(kind, ()):
+            hook(msg)
         if kind == "HEARTBEAT":
             with self._cond:
                 self._last_heartbeat_mono = self._clock()

@@ -67,6 +67,8 @@ class LinkTraits:
     mavlink_ids: bool = False
     #: an in-process simulated gimbal whose plant can be changed (``app.core.sim_control``)
     simulator: bool = False
+    #: the UART protocol is reached through a passthrough (``open_client(uart=True)``)
+    uart_tunnel: bool = False
 
     @property
     def takes_speed(self) -> bool:
@@ -96,7 +98,7 @@ SCHEMES: dict[str, LinkScheme] = {s.name: s for s in (
     LinkScheme("sim", "app.core.links.sim", LinkTraits(pacing=PACING_LOCKSTEP, simulator=True), "sim",
                needs_target=False),
     LinkScheme("uart", "app.core.links.uart", LinkTraits(baud=True), "uart:<pyserial URL or device path>"),
-    LinkScheme("mavlink", "app.core.links.mavlink", LinkTraits(uart_budget=False, mavlink_ids=True),
+    LinkScheme("mavlink", "app.core.links.mavlink", LinkTraits(uart_budget=False, mavlink_ids=True, uart_tunnel=True),
                "mavlink:<connection>"),
     # the batch link of ``kardan robust``: lock-step, typed telemetry, no UART text (links/direct.py)
     LinkScheme("direct", "app.core.links.direct",
@@ -196,7 +198,8 @@ class RecordingClient(DelegatingClient):
 
 
 def open_client(link: str | Link, *, baud: int = 921600, seed: int = 0, params_path: str | Path | None = None,
-                speed: float | None = None, record: bool = True, log_dir: str | Path | None = None, **kw):
+                speed: float | None = None, record: bool = True, log_dir: str | Path | None = None,
+                uart: bool = False, **kw):
     """Open a ``GimbalClient`` on a link string or :class:`Link` (see the module docstring).
 
     ``record`` (default True) records the session (``app.core.recording.start_recording``)
@@ -205,6 +208,10 @@ def open_client(link: str | Link, *, baud: int = 921600, seed: int = 0, params_p
     :class:`RecordingClient`, its recorder ``client.recorder``, closed with the client.
 
     ``speed`` paces the simulator (None: lock-step) and a replay (None: real time).
+    ``uart=True`` asks for the UART protocol (joint-space and open-loop modes, the tuner's
+    experiments): ``sim:`` and ``uart:`` speak it anyway; on ``mavlink:`` it runs through the
+    gimbal's SERIAL_CONTROL passthrough (``protocol.mavlink.tunnel``; NoTunnel, a LinkError,
+    when the gimbal offers none).
     ``sim`` also takes ``fixed_point``, ``nv_path`` and ``noise_scale``; ``mavlink:`` and
     ``replay:`` pass ``kw`` on to their own factories.
 
@@ -218,6 +225,8 @@ def open_client(link: str | Link, *, baud: int = 921600, seed: int = 0, params_p
     link = Link.parse(link).with_options(baud=baud, seed=seed, params_path=params_path, speed=speed)
     module = SCHEMES[link.scheme].load()
     options = dict(link.options)
+    if uart and link.traits.uart_tunnel:
+        kw["uart"] = True
     client = module.open_link(link, **options, **kw)
     if not (record and link.traits.recordable):
         return client

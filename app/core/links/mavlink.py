@@ -18,8 +18,16 @@ def check_target(target: str) -> None:
         raise ValueError(f"link mavlink:{target}: port {port!r} is not 0..65535")
 
 
-def open_link(link, *, baud=None, speed=None, seed=None, params_path=None, **kw):
-    """``protocol.mavlink.client.open_mavlink_client`` on ``link.target`` (``kw``: its options)."""
+def open_link(link, *, baud=None, speed=None, seed=None, params_path=None, uart: bool = False, **kw):
+    """``protocol.mavlink.client.open_mavlink_client`` on ``link.target`` (``kw``: its options).
+
+    ``uart=True``: a ``UartClient`` through the gimbal's SERIAL_CONTROL passthrough instead
+    (``protocol.mavlink.tunnel.open_uart_tunnel_client``; the tuner's JPOS/JVEL/DUTY modes).
+    """
+    if uart:
+        from protocol.mavlink.tunnel import open_uart_tunnel_client
+
+        return open_uart_tunnel_client(link.target, **kw)
     from protocol.mavlink.client import open_mavlink_client
 
     return open_mavlink_client(link.target, **kw)
