@@ -14,6 +14,8 @@ from protocol.uart.client import UartClient
 from tests.support.mav_harness import GIMBAL, MavHarness, connected
 
 CMD_CONFIGURE = 1001  # MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE
+PING = uart_msg.Ping().encode()
+PING_DATA = list(PING) + [0] * (wire.CHUNK_BYTES - len(PING))
 
 
 class LockstepTunnel(SerialTunnel):
@@ -162,7 +164,7 @@ def test_malformed_count_is_rejected_both_ways(h):
         c.ping()
         sessions = dict(h.server.tunnel.sessions)
         enc = h.encoder((h.client.system_id, h.client.component_id))
-        bad = enc.serial_control_encode(wire.TUNNEL_DEVICE, wire.REQUEST_FLAGS, 0, 0, 71, list(uart_msg.Ping().encode()) + [0] * (70 - len(uart_msg.Ping().encode())))
+        bad = enc.serial_control_encode(wire.TUNNEL_DEVICE, wire.REQUEST_FLAGS, 0, 0, 71, PING_DATA)
         h.server.feed(bytes(bad.pack(enc)))
         h.run(2)
         assert h.server.tunnel.bad_messages == 1
@@ -180,7 +182,7 @@ def test_malformed_count_is_rejected_both_ways(h):
 def test_other_devices_and_replies_are_ignored_by_the_gimbal(h):
     enc = h.encoder((h.client.system_id, h.client.component_id))
     for device, flags in ((wire.TUNNEL_DEVICE + 1, wire.REQUEST_FLAGS), (wire.TUNNEL_DEVICE, wire.FLAG_REPLY)):
-        msg = enc.serial_control_encode(device, flags, 0, 0, 6, list(uart_msg.Ping().encode()) + [0] * (70 - len(uart_msg.Ping().encode())))
+        msg = enc.serial_control_encode(device, flags, 0, 0, len(PING), PING_DATA)
         h.server.feed(bytes(msg.pack(enc)))
     h.run(3)
     assert h.server.tunnel.sessions == {}
