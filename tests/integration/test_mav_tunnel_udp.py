@@ -55,7 +55,7 @@ def test_a_mavlink_gimbal_without_the_passthrough_is_a_clear_error(tmp_path):
         "from plant.mavlink_device import MavlinkGimbalServer\n"
         "from plant.realtime import RealtimeRunner\n"
         "d = SimulatedGimbal(seed=0)\n"
-        f"s = MavlinkGimbalServer(d, 'udpin:127.0.0.1:{{}}'.format(sys.argv[1]))\n"
+        "s = MavlinkGimbalServer(d, 'udpin:127.0.0.1:{}'.format(sys.argv[1]))\n"
         "s._handlers.pop('SERIAL_CONTROL')\n"
         "s.start(); r = RealtimeRunner(d).start()\n"
         "print('ready', flush=True)\n"
