@@ -115,3 +115,30 @@ def test_a_setpoint_before_the_first_sample_is_kept_by_the_kernel():
         assert ref.tick(reading) == fast.tick(reading)
         assert_same(ref, fast, "first samples")
     assert ref.theta_ref_rad == [0.1, 0.2, 0.3]
+
+
+@pytest.mark.parametrize("mode,setpoint", [("JVEL", (0.4, -0.3, 0.2)), ("RATE", (0.3, 0.1, -0.2))])
+def test_a_rate_setpoint_expiring_inside_a_batch_of_compiled_ticks_is_the_reference(monkeypatch, mode, setpoint):
+    """No listener, so the batch loop neither pulls nor pushes between its ticks: the expiry
+    (clarification 9: hold, position PIDs reset) happens inside the compiled ticks only."""
+    from app.core.links.direct import DirectClient
+
+    monkeypatch.setenv("KARDAN_FASTFW", "0")
+    ref = DirectClient(seed=4)
+    monkeypatch.setenv("KARDAN_FASTFW", "1")
+    fast = DirectClient(seed=4)
+    assert type(fast.device.firmware) is FastFirmware
+    for c in (ref, fast):
+        c.set_setpoint("JPOS", (0.3, -0.2, 0.25))
+        c.wait_ticks(60)
+        c.set_setpoint(mode, setpoint)
+        c.wait_ticks(90)  # expires after 50
+    assert ref.device.sim._S.tobytes() == fast.device.sim._S.tobytes()
+    assert_same(ref.device.firmware, fast.device.firmware, mode)
+    assert ref.device.firmware._rate_active is False
+
+
+def test_fastfirmware_refuses_iq24_with_this_text():
+    with pytest.raises(ValueError) as exc:
+        FastFirmware(fixed_point=True)
+    assert str(exc.value) == "FastFirmware is the float firmware; IQ24 runs plant.firmware.Firmware"
