@@ -16,7 +16,7 @@ from plant.fastfw import FastFirmware
 from plant.fastmodel import S_DUTY
 from plant.firmware import Firmware
 from plant.simulator import SensorReading, Simulator
-from tests.plant.test_fastfw import assert_same
+from tests.plant.test_fastfw import assert_same, python_number_readings  # noqa: F401 (autouse: Python-number readings under NUMBA_DISABLE_JIT)
 
 
 @pytest.mark.parametrize("theta,alpha_des", [
