@@ -87,3 +87,21 @@ def test_a_reading_of_numpy_arrays_ticks_as_the_same_reading_in_python_numbers()
         assert fw.references == ref.references and fw.attitude_rad == ref.attitude_rad
     assert repr(fw.joint_angles_rad) == repr(ref.joint_angles_rad)
     assert any(duty_ref)
+
+
+@pytest.mark.parametrize("fixed_point", [False, True])
+@pytest.mark.parametrize("pitch_d,camera_pitch_rate,limit", [(0.95, -10.0, 1.0), (-1.55, 10.0, -1.6)])
+def test_att_pitch_reference_is_clamped_to_the_joint_limits_when_the_base_moves(fixed_point, pitch_d,
+                                                                                camera_pitch_rate, limit):
+    """Pitch's software limits are -1.6..1.0 rad (assets/gimbal.toml): a camera turned 0.1 rad
+    away from a setpoint near a limit needs a joint angle beyond it, clamped (clarification 16)."""
+    fw = Firmware(fixed_point=fixed_point)
+    r = SensorReading(0.0, tuple(counts_of((0.0, 0.0, 0.0))), (0, 0, 0), (0.0, 0.0, -9.81), 0.0)
+    for _ in range(2):
+        fw.tick(r)
+    fw.set_setpoint("ATT", (0.0, 0.0, pitch_d))
+    fw.tick(r)
+    assert fw.theta_ref_rad[2] == pytest.approx(pitch_d, abs=1e-3)
+    fw.tick(r._replace(gyro_lsb=(0, 0, round(camera_pitch_rate / GYRO_LSB_RAD_S))))
+    assert abs(fw.attitude_rad[2]) > 0.09
+    assert fw.theta_ref_rad[2] == limit

@@ -126,3 +126,26 @@ def test_a_still_base_under_a_moving_camera_has_no_attenuation():
     t = np.arange(0.0, 2.0, 0.01)
     camera = 0.1 * np.sin(2 * math.pi * 2.0 * t)
     assert math.isnan(m.stabilise_metrics(t, np.zeros_like(t), camera, 2.0).attenuation_db)
+
+
+def test_a_sine_fit_of_exactly_four_samples_works():
+    t = np.array([0.0, 0.1, 0.2, 0.3])
+    fit = m.fit_sine(t, 0.5 * np.sin(2 * math.pi * 1.0 * t + 0.3) + 0.1, 1.0, trend=False)
+    assert (fit.amplitude, fit.phase_rad, fit.offset) == pytest.approx((0.5, 0.3, 0.1))
+
+
+def test_detrend_removes_a_line_not_a_parabola():
+    """A hump's best line is nearly flat: detrending leaves the hump (p2p about 0.25; a
+    fitted parabola would leave nothing)."""
+    assert m.residual_oscillation(T, (T - 0.5) ** 2, detrend=True).p2p > 0.2
+
+
+def test_no_oscillation_reports_a_frequency_of_zero():
+    assert m.residual_oscillation(T, np.full_like(T, 0.2)).freq_hz == 0.0
+    assert m.residual_oscillation(T, 0.3 * T).freq_hz == 0.0  # a drift: one crossing of its mean
+
+
+def test_a_response_inside_the_band_from_the_start_has_settled_at_once():
+    y = np.ones_like(T)
+    y[0] = 0.99
+    assert m.step_metrics(T, y, 1.0, y0=0.0).settling_time_s == 0.0
