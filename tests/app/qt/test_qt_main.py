@@ -145,7 +145,9 @@ def test_sim_end_to_end(qtbot, sim_window):
     w.stop_button.click()
     qtbot.waitUntil(lambda: session.last_status is not None and session.last_status.mode == "IDLE"
                     and not session.last_status.motors_on, timeout=30_000)
-    assert sp.mode == "IDLE"
+    # the panel follows the device's status, which reaches the GUI thread after the session
+    # has it (a loaded run once looked between the two)
+    qtbot.waitUntil(lambda: sp.mode == "IDLE", timeout=30_000)
 
 
 @pytest.mark.slow
