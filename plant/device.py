@@ -130,6 +130,9 @@ class SimulatedGimbal:
         self.bytes_sent = 0
         #: called after ``uart_write`` queued a command (the pacing thread's ``poke``)
         self.input_hook: Callable[[], None] | None = None
+        #: more "a command waits" predicates (another command port, e.g. the MAVLink UART
+        #: passthrough): while one is true the pacing thread runs every tick on time
+        self.pending_input: list[Callable[[], bool]] = []
 
     @staticmethod
     def _make_firmware(params, **kw) -> Firmware:
@@ -212,7 +215,8 @@ class SimulatedGimbal:
     def awaiting_reply(self) -> bool:
         """True while a received command is unanswered (queued, or a ``$CAL`` running)."""
         with self.lock:
-            return bool(self._inbox) or bool(self._stops) or self.firmware.calibrating
+            return (bool(self._inbox) or bool(self._stops) or self.firmware.calibrating
+                    or any(pending() for pending in self.pending_input))
 
     # -- time ---------------------------------------------------------------------------------
     def advance_ticks(self, n: int = 1) -> int:

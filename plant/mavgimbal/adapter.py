@@ -29,6 +29,23 @@ class DeviceAdapter:
     def remove_tick_hook(self, hook: Callable) -> None:
         self.device.remove_tick_hook(hook)
 
+    def add_pending_input(self, pending: Callable[[], bool]) -> None:
+        """``pending()`` says a command waits: the pacing thread then runs every tick on time."""
+        lst = getattr(self.device, "pending_input", None)
+        if lst is not None:
+            lst.append(pending)
+
+    def remove_pending_input(self, pending: Callable[[], bool]) -> None:
+        lst = getattr(self.device, "pending_input", None)
+        if lst is not None and pending in lst:
+            lst.remove(pending)
+
+    def poke(self) -> None:
+        """A command arrived (any thread): wake the pacing thread (the device's ``input_hook``)."""
+        hook = getattr(self.device, "input_hook", None)
+        if hook is not None:
+            hook()
+
     # commands (raise CommandRejected)
     def set_setpoint(self, mode: str, values) -> None:
         self.fw.set_setpoint(mode, tuple(float(v) for v in values))

@@ -79,6 +79,9 @@ class PeerLink:
         self.peers: dict[tuple, Peer] = {}
         self._owners: dict[tuple[int, int], Peer] = {}  # controller ids -> the peer they came from
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        #: called (reader thread) after a message of one of ``prompt_types`` was queued
+        self.on_prompt_input = None
+        self.prompt_types: frozenset[str] = frozenset()
         dest = transport.destination if self.datagrams else LINE
         if dest is not None:
             self.peers[dest] = Peer(dest, self._new_parser(), tick(), configured=True)
@@ -127,11 +130,15 @@ class PeerLink:
                 return
             with self._peers_lock:
                 peer = self.peers.setdefault(addr, peer)
+        prompt = False
         for msg in msgs:
             if self.inbox.qsize() >= MAX_INBOX:  # device paused or a flood: drop, never grow
                 self.ignored_messages += 1
                 continue
             self.inbox.put((peer, msg))
+            prompt = prompt or msg.get_type() in self.prompt_types
+        if prompt and self.on_prompt_input is not None:
+            self.on_prompt_input()
 
     @property
     def bad_frames(self) -> int:

@@ -105,6 +105,9 @@ class MavlinkGimbalServer:
         self.params = Parameters(self)
         self.streams = Streams(self)
         self.tunnel = UartTunnel(self)  # the UART protocol over SERIAL_CONTROL
+        # passthrough bytes are UART commands: paced as promptly as the device's own UART
+        self.link.prompt_types = frozenset(("SERIAL_CONTROL",))
+        self.link.on_prompt_input = self.dev.poke
         self.after_ack: Callable[[], None] | None = None  # what a command sends once ACKed
         self._stop = threading.Event()
         self._reader: threading.Thread | None = None
@@ -192,15 +195,21 @@ class MavlinkGimbalServer:
                                         name="mavlink-gimbal-rx", daemon=True)
         self._reader.start()
         self.dev.add_tick_hook(self.on_tick)
+        self.dev.add_pending_input(self._tunnel_input_waits)
         return self
 
     def close(self) -> None:
         self._stop.set()
         if self._started:
             self.dev.remove_tick_hook(self.on_tick)
+            self.dev.remove_pending_input(self._tunnel_input_waits)
         if self._reader is not None:
             self._reader.join(timeout=1.0)
         self.link.close()
+
+    def _tunnel_input_waits(self) -> bool:
+        # (under the device lock, any thread: cheap and lock-free)
+        return bool(self.tunnel.sessions) and not self.link.inbox.empty()
 
     def __enter__(self) -> MavlinkGimbalServer:
         return self.start()
