@@ -213,3 +213,22 @@ def test_a_gimbal_without_the_passthrough_gives_no_tunnel():
         assert "\n" not in text
     finally:
         h.close()
+
+
+def test_passthrough_input_wakes_the_pacing_thread_and_holds_it_to_every_tick(h):
+    pokes = []
+    h.device.input_hook = lambda: pokes.append(1)
+    enc = h.encoder((h.client.system_id, h.client.component_id))
+    frame = bytes(wire.encode_chunk(enc, PING, wire.REQUEST_FLAGS).pack(enc))
+    h.server.feed(bytes(enc.heartbeat_encode(6, 8, 0, 0, 4).pack(enc)))
+    assert pokes == []  # other messages: the gimbal protocol's pacing, unchanged
+    h.server.feed(frame)
+    assert pokes == [1]
+    h.run(1)  # the session opens; its next request waits until a tick takes it
+    assert not h.device.awaiting_reply()
+    h.server.feed(frame)
+    assert h.device.awaiting_reply()
+    h.run(1)
+    assert not h.device.awaiting_reply()
+    h.server.close()
+    assert h.device.pending_input == []
