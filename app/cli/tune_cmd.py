@@ -18,6 +18,7 @@ import json
 import sys
 
 from app.cli import CliError
+from app.cli.mav_args import add_signing_arg, signing_kwargs
 
 
 def register(sub) -> None:
@@ -31,6 +32,7 @@ def register(sub) -> None:
     p.add_argument("--objective", default="stabilise", choices=("stabilise", "track"),
                    help="stabilise: most integral action; track: most velocity-loop gain")
     p.add_argument("--link", default="sim", help="link string (default: sim)")
+    add_signing_arg(p)
     p.add_argument("--seed", type=int, default=0, help="simulator seed (sim link only)")
     p.add_argument("--params", default=None, help="params file with the motor and gear constants "
                                                   "(default assets/gimbal.toml)")
@@ -96,7 +98,7 @@ def _cmd_tune(args) -> int:
             start_set = load_gain_set(args.gains)
         except ValueError as exc:
             raise CliError(f"--gains: {exc}") from None
-    client = open_client(args.link, seed=args.seed, record=False, uart=True)
+    client = open_client(args.link, seed=args.seed, record=False, uart=True, **signing_kwargs(args, link=args.link))
     try:
         if start_set is not None:
             _apply_start_set(client, start_set, args.gains)

@@ -113,3 +113,24 @@ def test_gains_file_is_the_present_set_of_the_tune(monkeypatch, capsys):
     assert main(["tune", "--link", "direct", "--gains", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("kardan: error: --gains: ") and len(seen) == 1
+
+
+def test_signing_key_reaches_the_mavlink_opener_and_is_refused_on_other_links(monkeypatch, tmp_path, capsys):
+    from app.cli import main
+    from app.core import links
+    from protocol.errors import LinkError
+
+    key = tmp_path / "gimbal.key"
+    key.write_text("ab" * 32 + "\n")
+    assert main(["tune", "--link", "sim", "--signing-key", str(key)]) == 2
+    assert "--signing-key is for mavlink: links" in capsys.readouterr().err
+    seen = {}
+
+    def opener(link, **kw):
+        seen.update(kw, link=link)
+        raise LinkError("no gimbal here")  # stop before any experiment
+
+    monkeypatch.setattr(links, "open_client", opener)
+    assert main(["tune", "--link", "mavlink:udpout:127.0.0.1:9", "--signing-key", str(key)]) == 2
+    assert seen["link"] == "mavlink:udpout:127.0.0.1:9" and seen["uart"] is True
+    assert seen["signing_key"] == bytes.fromhex("ab" * 32)
