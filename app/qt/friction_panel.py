@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from PySide6.QtCore import QObject, Signal
 from PySide6.QtWidgets import (
     QApplication,
     QCheckBox,
@@ -34,52 +33,22 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from app.qt.job_relay import JobRelay, set_busy
+
 AXES = ("yaw", "roll", "pitch")
 COLUMNS = ("axis", "dir", "tau_f [N m]", "± se", "mu [N m s/rad]", "± se", "breakaway [N m]", "± se",
            "residual [N m]")
-
-
-class _Relay(QObject):
-    progressed = Signal(float, str)
-    finished = Signal(object)
 
 
 def _num(v) -> str:
     return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4g}"
 
 
-def set_busy(panel, on: bool) -> None:
-    """A dock's job started (``on``) or ended: its start button, Cancel and the ``locked``
-    editors follow; at the end the session's telemetry rate is sent again (a test engine
-    runs at 100 Hz)."""
-    for name in ("identify_button", "measure_button", "tune_button"):
-        if hasattr(panel, name):
-            getattr(panel, name).setEnabled(not on)
-    panel.cancel_button.setEnabled(on)
-    for w in panel.locked:  # a job under way must not be disturbed
-        w.setEnabled(not on)
-    hz = getattr(panel.session, "telemetry_hz", None)
-    if not on and hz is not None:
-        panel.session.set_telemetry_rate(hz)
-
-
 def fits_of(results) -> list:
     """The :class:`app.core.tuning.friction.FrictionFit` of each finished ``friction`` result."""
-    from app.core.tuning.friction import FRICTION_KEYS, FrictionFit
+    from app.core.tuning.friction import FrictionFit
 
-    def unit(k: str) -> str:
-        return "nm" if k.startswith("tau") else "nm_s_rad"
-
-    fits = []
-    for r in results:
-        if r.cancelled is not None:
-            continue
-        m = r.metrics
-        fits.append(FrictionFit(r.spec.axis, {k: m[f"{k}_{unit(k)}"] for k in FRICTION_KEYS},
-                                {k: m[f"{k}_se_{unit(k)}"] for k in FRICTION_KEYS},
-                                (m.get("gravity_sin_nm", 0.0), m.get("gravity_cos_nm", 0.0)), (0.0, 0.0),
-                                m["residual_rms_nm"], m["fit_bins"]))
-    return fits
+    return [FrictionFit.from_metrics(r.spec.axis, r.metrics) for r in results if r.cancelled is None]
 
 
 class FrictionPanel(QWidget):
@@ -97,9 +66,7 @@ class FrictionPanel(QWidget):
         self.outcome = None
         self.results: list = []
         self.toml = ""
-        self._relay = _Relay(self)
-        self._relay.progressed.connect(self._on_progress)
-        self._relay.finished.connect(self._on_finished)
+        self._relay = JobRelay(self, self._on_finished)
 
         self.axis_boxes = {a: QCheckBox(a) for a in AXES}
         for box in self.axis_boxes.values():
@@ -187,17 +154,13 @@ class FrictionPanel(QWidget):
             self.job = start_test_run(self.session, specs, link=getattr(self.session, "link", "sim"),
                                       log_dir=log_dir, title="identify friction", plots=False,
                                       on_done=self._relay.finished.emit,
-                                      on_progress=lambda j: self._relay.progressed.emit(j.fraction, j.label))
+                                      on_progress=self._relay.progress)
         except RuntimeError as exc:
             self.status.setText(f"cannot identify: {exc}")
             return None
         set_busy(self, True)
         self.status.setText(f"identifying {', '.join(self.axes())} …")
         return self.job
-
-    def _on_progress(self, fraction: float, label: str) -> None:
-        self.progress.setValue(int(fraction * 1000))
-        self.status.setText(label)
 
     def _on_finished(self, job) -> None:
         set_busy(self, False)

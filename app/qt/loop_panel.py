@@ -12,15 +12,9 @@ import math
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import QObject, Signal
 from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QProgressBar, QPushButton, QVBoxLayout, QWidget
 
-from app.qt.friction_panel import set_busy
-
-
-class _Relay(QObject):
-    progressed = Signal(float, str)
-    finished = Signal(object)
+from app.qt.job_relay import JobRelay, set_busy
 
 
 def _fmt(v, unit: str) -> str:
@@ -36,10 +30,7 @@ class LoopPanel(QWidget):
         self.locked = list(locked)  # editors disabled while a measurement runs
         self.result = None
         self.job = None
-        self._relay = _Relay(self)
-        self._relay.progressed.connect(lambda f, label: (self.progress.setValue(int(f * 1000)),
-                                                         self.status.setText(label)))
-        self._relay.finished.connect(self._on_finished)
+        self._relay = JobRelay(self, self._on_finished)
         self.axis = QComboBox()
         self.axis.addItems(["pitch", "roll", "yaw"])
         self.loop = QComboBox()
@@ -98,7 +89,7 @@ class LoopPanel(QWidget):
         try:
             self.job = start_test_run(self.session, [spec], link=getattr(self.session, "link", "sim"),
                                       on_done=self._relay.finished.emit,
-                                      on_progress=lambda j: self._relay.progressed.emit(j.fraction, j.label))
+                                      on_progress=self._relay.progress)
         except RuntimeError as exc:
             self.status.setText(f"cannot measure: {exc}")
             return

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from PySide6.QtCore import QObject, Signal
 from PySide6.QtGui import QBrush, QColor
 from PySide6.QtWidgets import (
     QComboBox,
@@ -34,7 +33,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from app.qt.friction_panel import set_busy
+from app.qt.job_relay import JobRelay, set_busy
 
 DIFF_BRUSH = QBrush(QColor("#fff2a8"))
 MISS_BRUSH = QBrush(QColor("#ffc8c8"))
@@ -50,11 +49,6 @@ def margin_source(key: str, out) -> str:
     if key.startswith("VEL"):
         return "measured, scaled" if key in out.scaled_from_measurement else "measured"
     return "model"
-
-
-class _Relay(QObject):
-    progressed = Signal(float, str)
-    finished = Signal(object)
 
 
 class TunePanel(QWidget):
@@ -74,9 +68,7 @@ class TunePanel(QWidget):
         self.locked = list(locked)
         self.outcome = None
         self.job = None
-        self._relay = _Relay(self)
-        self._relay.progressed.connect(self._on_progress)
-        self._relay.finished.connect(self._on_finished)
+        self._relay = JobRelay(self, self._on_finished)
 
         self.objective = QComboBox()
         self.objective.addItems(["stabilise", "track"])
@@ -148,7 +140,7 @@ class TunePanel(QWidget):
 
         try:
             self.job = self.session.start_job("tune", job_fn, on_done=self._relay.finished.emit,
-                                              on_progress=lambda j: self._relay.progressed.emit(j.fraction, j.label))
+                                              on_progress=self._relay.progress)
         except RuntimeError as exc:
             self.status.setText(f"cannot tune: {exc}")
             return
@@ -156,10 +148,6 @@ class TunePanel(QWidget):
         for b in (self.apply_button, self.save_button):
             b.setEnabled(False)
         self.status.setText("tuning...")
-
-    def _on_progress(self, fraction: float, label: str) -> None:
-        self.progress.setValue(int(fraction * 1000))
-        self.status.setText(label)
 
     def _on_finished(self, job) -> None:
         set_busy(self, False)
