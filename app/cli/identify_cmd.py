@@ -106,9 +106,7 @@ def _cmd_friction(args: argparse.Namespace) -> int:
         kw["params_path"] = args.sim_params
     outcome = run_job(args, specs, title="identify friction", plots=not args.no_plot, **kw)
     done = [r for r in outcome.results if r.cancelled is None]
-    fits = [FrictionFit(r.spec.axis, {k: r.metrics[f"{k}_{_unit(k)}"] for k in _KEYS},
-                        {k: r.metrics[f"{k}_se_{_unit(k)}"] for k in _KEYS}, (0.0, 0.0), (0.0, 0.0),
-                        r.metrics["residual_rms_nm"], r.metrics["fit_bins"]) for r in done]
+    fits = [FrictionFit.from_metrics(r.spec.axis, r.metrics) for r in done]
     toml = friction_toml(fits)
     if args.toml:
         with open(args.toml, "w", encoding="utf-8") as fh:
@@ -133,13 +131,6 @@ def _cmd_friction(args: argparse.Namespace) -> int:
     return 0
 
 
-_KEYS = ("tau_f_pos", "tau_f_neg", "mu_pos", "mu_neg")
-
-
-def _unit(k: str) -> str:
-    return "nm" if k.startswith("tau") else "nm_s_rad"
-
-
 def _num(v):
     return None if isinstance(v, float) and not math.isfinite(v) else v
 
@@ -149,11 +140,13 @@ def _axis_json(r) -> dict:
 
 
 def _print_axis(r) -> None:
+    from app.core.tuning.friction import FRICTION_KEYS, metric_unit
+
     m = r.metrics
     print(f"{r.spec.axis:<5}  supply {m['vbat_v']:.2f} V, {m['device_s']:.1f} s of device time, "
           f"fit residual {m['residual_rms_nm']:.4f} N m over {m['fit_bins']} bins")
-    for k in _KEYS:
-        u = _unit(k)
+    for k in FRICTION_KEYS:
+        u = metric_unit(k)
         unit = "N m" if u == "nm" else "N m s/rad"
         print(f"       {k:<10} = {m[f'{k}_{u}']:8.4f} +/- {m[f'{k}_se_{u}']:.4f} {unit}")
     if r.spec.axis != "yaw":

@@ -43,6 +43,11 @@ TICK_S = 0.01
 FRICTION_KEYS = ("tau_f_pos", "tau_f_neg", "mu_pos", "mu_neg")
 
 
+def metric_unit(key: str) -> str:
+    """The unit in the metric key of a :data:`FRICTION_KEYS` value: ``nm`` (Coulomb) or ``nm_s_rad``."""
+    return "nm" if key.startswith("tau") else "nm_s_rad"
+
+
 @dataclass
 class Pass:
     """One constant-rate pass: ``direction`` +1/-1, commanded ``rate_rad_s`` (> 0), ticks."""
@@ -83,13 +88,21 @@ class FrictionFit:
         sa, sb = self.gravity_se_nm
         return math.hypot(sa * math.sin(theta_rad), sb * math.cos(theta_rad))
 
+    @classmethod
+    def from_metrics(cls, axis: str, m: dict) -> FrictionFit:
+        """The fit back from its :meth:`metrics` (a finished or replayed ``friction`` result)."""
+        return cls(axis, {k: m[f"{k}_{metric_unit(k)}"] for k in FRICTION_KEYS},
+                   {k: m[f"{k}_se_{metric_unit(k)}"] for k in FRICTION_KEYS},
+                   (m.get("gravity_sin_nm", 0.0), m.get("gravity_cos_nm", 0.0)),
+                   (m.get("gravity_sin_se_nm", 0.0), m.get("gravity_cos_se_nm", 0.0)),
+                   m["residual_rms_nm"], m["fit_bins"])
+
     def metrics(self) -> dict:
         """Flat metrics with units in the keys (the test result's metrics)."""
         out: dict = {}
         for k in FRICTION_KEYS:
-            unit = "nm" if k.startswith("tau") else "nm_s_rad"
-            out[f"{k}_{unit}"] = self.values[k]
-            out[f"{k}_se_{unit}"] = self.se[k]
+            out[f"{k}_{metric_unit(k)}"] = self.values[k]
+            out[f"{k}_se_{metric_unit(k)}"] = self.se[k]
         out["gravity_sin_nm"], out["gravity_cos_nm"] = self.gravity_nm
         out["gravity_sin_se_nm"], out["gravity_cos_se_nm"] = self.gravity_se_nm
         out["residual_rms_nm"] = self.residual_rms_nm
@@ -212,19 +225,18 @@ def breakaway(tick, theta, duty, *, tick_from: int, tick_to: int, motor: AxisMot
     best = int(np.argmin(errs_a))
     t_onset = onsets_a[best]
     k0 = int(np.searchsorted(tt, t_onset))
-    torque = float(motor.torque_nm(u[k0], vbat_v, 0.0))
     # one sigma of the onset: where the fit is within one residual variance of the best
     # (two parameters, t0 and c, over k_end samples)
     var = errs_a[best] / max(1, k_end - 2)
     inside = onsets_a[errs_a <= errs_a[best] + var]
     k_lo, k_hi = int(np.searchsorted(tt, inside.min())), int(np.searchsorted(tt, inside.max()))
-    tau = np.array([float(motor.torque_nm(v, vbat_v, 0.0)) for v in u[:k_end]])
+    tau = np.array([float(motor.torque_nm(v, vbat_v, 0.0)) for v in u[:k_end]])  # at rest: no back-EMF
     # the ramp is a staircase of duty levels: the onset is known to a level at best, and the
     # encoder's threshold of motion moves it by one level from run to run (measured: seeds 0-5)
     steps = np.abs(np.diff(tau))
     level_nm = float(np.median(steps[steps > 0])) if np.any(steps > 0) else 0.0
     onset_nm = max(abs(tau[k_hi] - tau[k_lo]) / 2.0, level_nm)
-    return direction * (torque - gravity_nm), math.hypot(onset_nm, gravity_se_nm)
+    return direction * (tau[k0] - gravity_nm), math.hypot(onset_nm, gravity_se_nm)
 
 
 def friction_toml(fits: list[FrictionFit]) -> str:
