@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 
@@ -17,3 +18,17 @@ def wait_until(cond, timeout_s: float = 10.0, poll_s: float = 0.005) -> bool:
         if time.monotonic() >= deadline:
             return False
         time.sleep(poll_s)
+
+
+def parked_at(job, fraction: float):
+    """Hold the job's thread at its first progress report past ``fraction`` until released:
+    on lock-step sim a 20 s test takes a fraction of a second, so a click "during the run"
+    must not race the run to its end.  Returns (reached, release) events."""
+    reached, release = threading.Event(), threading.Event()
+
+    def park(j) -> None:
+        if j.fraction > fraction and not release.is_set():
+            reached.set()
+            release.wait(30)
+    job.add_progress_listener(park)
+    return reached, release

@@ -1,4 +1,5 @@
-"""Fixtures of the Qt tests: isolated settings, sessions on the fake client."""
+"""Fixtures of the Qt tests: isolated settings, sessions on the fake client, the window on the
+lock-step simulator."""
 
 import pytest
 
@@ -29,6 +30,24 @@ def fake_session():
     session.fake = opener.clients[0]
     yield session
     session.close()
+
+
+@pytest.fixture
+def lockstep_window(qtbot, tmp_path, monkeypatch):
+    """The main window on a connected lock-step ``sim`` session (a run grants device time
+    itself), recordings under ``tmp_path``: (session, window)."""
+    from app.core.settings import Settings
+    from app.qt.main_window import MainWindow
+
+    monkeypatch.setenv("KARDAN_DATA_DIR", str(tmp_path / "data"))
+    session = Session("sim", telemetry_hz=50)
+    w = MainWindow(session, Settings(), redraw_ms=0)
+    qtbot.addWidget(w)
+    w.show()
+    session.connect()
+    qtbot.waitUntil(lambda: session.state == "connected", timeout=60_000)
+    yield session, w
+    w.close()
 
 
 @pytest.fixture

@@ -3,16 +3,13 @@ A/B overlay, Cancel and STOP during a run, editors locked, a replay link refused
 
 import json
 import math
-import threading
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 
-from app.core.session import Session
-from app.core.settings import Settings
-from app.qt.main_window import MainWindow
 from app.qt.tests_panel import TestsPanel
+from tests.support.wait import parked_at
 
 pytestmark = pytest.mark.gui
 
@@ -52,33 +49,6 @@ duration_s = 20.0
 """
 
 
-@pytest.fixture
-def sim_window(qtbot, tmp_path, monkeypatch):
-    monkeypatch.setenv("KARDAN_DATA_DIR", str(tmp_path / "data"))
-    session = Session("sim", telemetry_hz=50)  # lock-step: the run grants device time itself
-    w = MainWindow(session, Settings(), redraw_ms=0)
-    qtbot.addWidget(w)
-    w.show()
-    session.connect()
-    qtbot.waitUntil(lambda: session.state == "connected", timeout=60_000)
-    yield session, w
-    w.close()
-
-
-def _parked_at(job, fraction: float):
-    """Hold the job's thread at its first progress report past ``fraction`` until released:
-    on lock-step sim a 20 s test takes a fraction of a second, so a click "during the run"
-    must not race the run to its end.  Returns (reached, release) events."""
-    reached, release = threading.Event(), threading.Event()
-
-    def park(j) -> None:
-        if j.fraction > fraction and not release.is_set():
-            reached.set()
-            release.wait(30)
-    job.add_progress_listener(park)
-    return reached, release
-
-
 def _file(tmp_path, name, text) -> Path:
     path = tmp_path / name
     path.write_text(text)
@@ -89,8 +59,8 @@ def _device(session):
     return session.client.transport.device
 
 
-def test_dock_opens_with_the_seed_file_all_checked(sim_window):
-    _, w = sim_window
+def test_dock_opens_with_the_seed_file_all_checked(lockstep_window):
+    _, w = lockstep_window
     assert w.docks["Tests"].windowTitle() == "Tests"
     panel = w.tests_panel
     assert panel.file.name == "seed.toml" and panel.list.count() == 15
@@ -98,8 +68,8 @@ def test_dock_opens_with_the_seed_file_all_checked(sim_window):
     assert panel.run_button.text() == "Run" and panel.cancel_button.text() == "Cancel"
 
 
-def test_run_shows_results_locks_editors_and_overlays_two_runs(qtbot, sim_window, tmp_path):
-    session, w = sim_window
+def test_run_shows_results_locks_editors_and_overlays_two_runs(qtbot, lockstep_window, tmp_path):
+    session, w = lockstep_window
     panel = w.tests_panel
     assert panel.load_file(_file(tmp_path, "short.toml", SHORT))
     job = panel.run()
@@ -132,12 +102,12 @@ def test_run_shows_results_locks_editors_and_overlays_two_runs(qtbot, sim_window
     assert any(n.startswith("A ") for n in names) and any(n.startswith("B ") for n in names)
 
 
-def test_cancel_ends_the_run_holding_the_joints(qtbot, sim_window, tmp_path):
-    session, w = sim_window
+def test_cancel_ends_the_run_holding_the_joints(qtbot, lockstep_window, tmp_path):
+    session, w = lockstep_window
     panel = w.tests_panel
     assert panel.load_file(_file(tmp_path, "long.toml", LONG))
     job = panel.run()
-    reached, release = _parked_at(job, 0.2)
+    reached, release = parked_at(job, 0.2)
     qtbot.waitUntil(reached.is_set, timeout=60_000)
     qtbot.waitUntil(lambda: "left" in panel.progress.format(), timeout=30_000)
     assert "long pitch step" in panel.progress.format()
@@ -152,12 +122,12 @@ def test_cancel_ends_the_run_holding_the_joints(qtbot, sim_window, tmp_path):
     assert json.loads(panel.outcome.metrics_file.read_text())["cancelled"] == "cancelled"
 
 
-def test_stop_during_a_run_stops_the_motors_and_ends_it(qtbot, sim_window, tmp_path):
-    session, w = sim_window
+def test_stop_during_a_run_stops_the_motors_and_ends_it(qtbot, lockstep_window, tmp_path):
+    session, w = lockstep_window
     panel = w.tests_panel
     assert panel.load_file(_file(tmp_path, "long.toml", LONG))
     job = panel.run()
-    reached, release = _parked_at(job, 0.2)
+    reached, release = parked_at(job, 0.2)
     qtbot.waitUntil(reached.is_set, timeout=60_000)
     w.stop_button.click()
     release.set()
@@ -167,8 +137,8 @@ def test_stop_during_a_run_stops_the_motors_and_ends_it(qtbot, sim_window, tmp_p
     assert panel.progress.format() == "STOPPED" and w.gains_panel.isEnabled()
 
 
-def test_quick_form_adds_a_single_test(qtbot, sim_window):
-    _, w = sim_window
+def test_quick_form_adds_a_single_test(qtbot, lockstep_window):
+    _, w = lockstep_window
     panel = w.tests_panel
     panel.kind_combo.setCurrentText("stabilise")
     panel.axis_combo.setCurrentText("roll")

@@ -2,13 +2,10 @@
 (values per axis and direction, the [friction.*] TOML, Cancel, STOP), the tune's verification
 runs in the Runs panel as A/B, the margins labelled by where they come from, the Bode page."""
 
-import threading
 import tomllib
 
 import pytest
 
-from app.core.session import Session
-from app.core.settings import Settings
 from app.core.testkinds import TestSpec
 from app.core.tuning.autotune import TuneOutcome
 from app.core.tuning.friction import replace_friction
@@ -18,34 +15,9 @@ from app.qt.tune_panel import TunePanel
 from assets import asset_path
 from plant.params import load_params
 from protocol.types import Gain, GainKey
+from tests.support.wait import parked_at
 
 pytestmark = pytest.mark.gui
-
-
-@pytest.fixture
-def sim_window(qtbot, tmp_path, monkeypatch):
-    monkeypatch.setenv("KARDAN_DATA_DIR", str(tmp_path / "data"))
-    session = Session("sim", telemetry_hz=50)  # lock-step: the job grants device time itself
-    w = MainWindow(session, Settings(), redraw_ms=0)
-    qtbot.addWidget(w)
-    w.show()
-    session.connect()
-    qtbot.waitUntil(lambda: session.state == "connected", timeout=60_000)
-    yield session, w
-    w.close()
-
-
-def _parked_at(job, fraction: float):
-    """Hold the job's thread at its first progress report past ``fraction`` until released
-    (lock-step runs faster than a click)."""
-    reached, release = threading.Event(), threading.Event()
-
-    def park(j) -> None:
-        if j.fraction > fraction and not release.is_set():
-            reached.set()
-            release.wait(30)
-    job.add_progress_listener(park)
-    return reached, release
 
 
 def _only(panel, axis: str) -> None:
@@ -53,8 +25,8 @@ def _only(panel, axis: str) -> None:
         box.setChecked(a == axis)
 
 
-def test_identify_friction_runs_as_a_job_and_offers_the_toml(qtbot, sim_window, tmp_path):
-    session, w = sim_window
+def test_identify_friction_runs_as_a_job_and_offers_the_toml(qtbot, lockstep_window, tmp_path):
+    session, w = lockstep_window
     panel = w.tune_panel.friction_panel
     assert panel.runs_panel is w.runs_panel
     _only(panel, "yaw")
@@ -82,12 +54,12 @@ def test_identify_friction_runs_as_a_job_and_offers_the_toml(qtbot, sim_window, 
 
 
 @pytest.mark.parametrize("how", ["cancel", "stop"])
-def test_identify_friction_cancel_and_stop(qtbot, sim_window, how):
-    session, w = sim_window
+def test_identify_friction_cancel_and_stop(qtbot, lockstep_window, how):
+    session, w = lockstep_window
     panel = w.tune_panel.friction_panel
     _only(panel, "roll")
     job = panel.start()
-    reached, release = _parked_at(job, 0.1)
+    reached, release = parked_at(job, 0.1)
     qtbot.waitUntil(reached.is_set, timeout=60_000)
     assert not w.gains_panel.isEnabled() and not w.setpoint_panel.isEnabled()  # a job must not be disturbed
     (panel.cancel_button if how == "cancel" else panel.stop_button).click()
@@ -109,11 +81,11 @@ SHORT = TestSpec("step", axis="roll", loop="pos", amplitude_rad=0.2, pre_s=0.2, 
                  name="pos step roll")
 
 
-def test_tune_end_shows_its_verification_runs_as_a_b(qtbot, sim_window):
+def test_tune_end_shows_its_verification_runs_as_a_b(qtbot, lockstep_window):
     """A tune function that records two real verification runs (the shape run_tune leaves)."""
     from app.core.testrun import run_tests
 
-    session, w = sim_window
+    session, w = lockstep_window
     seen = {}
 
     def fake_tune(client, *, link, log_dir, progress, token, **_kw):
