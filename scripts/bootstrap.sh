@@ -44,11 +44,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "bootstrap: installing Python packages into .venv" >&2
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null
   .venv/bin/python -m pip install -q -e ".[dev]"
-  echo "$want" > "$stamp"
-fi
-# numba compiles the simulator's kernels once per checkout (20-40 s): do it here, not in the
-# first connect of the window or inside the first test
-if ! .venv/bin/python -c "import sys; from plant.simulator import _kernels_cached; sys.exit(0 if _kernels_cached() else 1)" 2>/dev/null; then
-  echo "bootstrap: compiling the simulator's kernels (once per checkout)" >&2
+  # numba compiles the simulator's kernels (20-40 s): with the install, not in the window's
+  # first connect (after a pull that changes the plant, that connect compiles them again)
+  echo "bootstrap: compiling the simulator's kernels" >&2
   .venv/bin/python -c "from plant.simulator import load_kernels; load_kernels()"
+  echo "$want" > "$stamp"
 fi
